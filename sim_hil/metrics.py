@@ -1,0 +1,59 @@
+"""The paper's Table 2 metrics: one implementation for every evaluator (in-process, SIL).
+
+- average return: mean cumulative reward per agent per episode;
+- success rate (%): UAVs that reached their target and never collided;
+- collision rate (%): UAVs with at least one collision;
+- collision frequency: collisions per UAV per episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """What one episode did, per UAV."""
+
+    seed: int
+    returns: np.ndarray  # (N,) cumulative reward
+    arrived: np.ndarray  # (N,) bool: reached d <= d_min at least once
+    collisions: np.ndarray  # (N,) int: collision events
+    steps: int
+
+    @property
+    def success(self) -> np.ndarray:
+        return self.arrived & (self.collisions == 0)
+
+    def to_json(self) -> dict:
+        return {
+            "seed": int(self.seed),
+            "steps": int(self.steps),
+            "returns": [float(r) for r in self.returns],
+            "arrived": [bool(a) for a in self.arrived],
+            "collisions": [int(c) for c in self.collisions],
+        }
+
+
+def summarise(results: list[EpisodeResult]) -> dict[str, float | int]:
+    """The four metrics over a list of episodes (rates in percent, 0-100)."""
+    if not results:
+        raise ValueError("no episodes to summarise")
+    returns = np.concatenate([r.returns for r in results])
+    success = np.concatenate([r.success for r in results])
+    collisions = np.concatenate([r.collisions for r in results])
+    return {
+        "average_return": float(returns.mean()),
+        "success_rate": float(100.0 * success.mean()),
+        "collision_rate": float(100.0 * (collisions > 0).mean()),
+        "collision_frequency": float(collisions.mean()),
+        "episodes": len(results),
+        "mean_episode_steps": float(np.mean([r.steps for r in results])),
+    }
+
+
+def outcome_signature(result: EpisodeResult) -> tuple:
+    """What counts as an episode's outcome when two evaluators are compared episode by episode."""
+    return tuple(bool(s) for s in result.success) + tuple(int(c > 0) for c in result.collisions)

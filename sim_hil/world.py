@@ -1,0 +1,340 @@
+"""The paper's multi-UAV world: point-mass dynamics, PyBullet collisions, the seven-term reward.
+
+One class, `BatchedWorld`, steps B independent worlds at once (B = 1 is the single
+world). All worlds live in one PyBullet DIRECT client, laid out on a grid far apart,
+so one collision query answers for all of them. Each UAV is two bodies: its sphere
+(radius 0.2) for contacts, and a safety proxy (radius 0.2 + d_safe) whose contacts
+give the surface distance d_other to every obstacle or UAV within d_safe.
+
+Walls: the arena is a closed box. A UAV whose sphere would cross a wall is stopped
+at the wall (position clamped, the velocity into the wall zeroed); touching a wall is
+a collision, like touching an obstacle. A collision is counted once when a contact
+begins (per UAV and per thing touched); the UAV is not removed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet
+from swarmnav.runtime.graph import DEFAULT_K, NeighbourGraph, build_neighbour_graph, squared_norm
+from swarmnav.sim_hil.metrics import EpisodeResult
+from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario
+
+REWARD_TERMS = ("arrival", "move", "orientation", "time", "hold", "collision", "safety")
+ARRIVAL_REWARD = 50.0
+TIME_PENALTY = -0.05
+HOLD_REWARD = 2.5
+COLLISION_PENALTY = -100.0
+_WORLD_SPACING_M = 20.0
+_GRID_COLUMNS = 16
+_UAV, _PROXY, _OBSTACLE = 0, 1, 2
+_GROUP_UAV, _GROUP_OBSTACLE, _GROUP_PROXY = 1, 2, 4
+
+
+def reward_terms(
+    d_prev: np.ndarray,
+    d: np.ndarray,
+    velocity: np.ndarray,
+    to_target: np.ndarray,
+    new_collisions: np.ndarray,
+    d_other: np.ndarray,
+    first_arrival: np.ndarray,
+    config: WorldConfig,
+) -> np.ndarray:
+    """The paper's seven reward terms, unweighted, stacked on the last axis (REWARD_TERMS order).
+
+    d_prev, d: distance to target before and after the step; velocity, to_target: (..., 3)
+    after the step; new_collisions: collision events this step; d_other: surface distance
+    to the nearest obstacle or other UAV (inf if none within d_safe); first_arrival: bool.
+    The orientation term is 0 at zero speed or at the target, where the angle is undefined.
+    """
+    away = d > config.d_min_m
+    speed = np.sqrt(squared_norm(velocity))
+    denom = speed * d
+    dot = (velocity * to_target).sum(-1)
+    cos = np.divide(dot, denom, out=np.zeros_like(dot), where=denom > 1e-9)
+    terms = np.empty(d.shape + (7,))
+    terms[..., 0] = ARRIVAL_REWARD * first_arrival
+    terms[..., 1] = (d_prev - d) * away
+    terms[..., 2] = cos
+    terms[..., 3] = TIME_PENALTY * away
+    terms[..., 4] = HOLD_REWARD * ~away
+    terms[..., 5] = COLLISION_PENALTY * new_collisions
+    terms[..., 6] = np.where(d_other <= config.d_safe_m, d_other - config.d_safe_m, 0.0)
+    return terms
+
+
+@dataclass
+class StepResult:
+    graph: NeighbourGraph  # observation after the step (of the new episode where one was reset)
+    rewards: np.ndarray  # (B, N)
+    done: np.ndarray  # (B,) bool: the world's episode ended at this step
+    finished: list[tuple[int, EpisodeResult]]  # (world index, result) of the episodes that ended
+
+
+class BatchedWorld:
+    """B worlds of the same configuration, stepped together.
+
+    seed_source(world_index) gives the scenario seed of the next episode of a world when
+    its episode ends; returning None parks the world (it stops moving and reports nothing).
+    """
+
+    def __init__(
+        self,
+        config: WorldConfig,
+        n_worlds: int = 1,
+        *,
+        k: int = DEFAULT_K,
+        seed_source: Callable[[int], int | None] | None = None,
+    ) -> None:
+        if n_worlds < 1:
+            raise ValueError(f"n_worlds must be at least 1, got {n_worlds}")
+        self.config = config
+        self.n_worlds = n_worlds
+        self.k = k
+        self.seed_source = seed_source
+        b, n, m = n_worlds, config.n_uavs, config.n_obstacles
+        self._arena = np.asarray(config.arena_size_m, dtype=np.float64)
+        self._wall_low = np.full(3, config.uav_radius_m)
+        self._wall_high = self._arena - config.uav_radius_m
+        col, row = np.arange(b) % _GRID_COLUMNS, np.arange(b) // _GRID_COLUMNS
+        self._offsets = np.stack([col, row, np.zeros(b)], axis=-1) * _WORLD_SPACING_M
+
+        self.positions = np.zeros((b, n, 3))
+        self.velocities = np.zeros((b, n, 3))
+        self.targets = np.zeros((b, n, 3))
+        self.obstacles = np.zeros((b, m, 3))
+        self.seeds = np.full(b, -1, dtype=np.int64)
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.active = np.zeros(b, dtype=bool)
+        self._distance = np.zeros((b, n))
+        self._arrived = np.zeros((b, n), dtype=bool)
+        self._contacts = np.zeros((b, n, n + m + 1), dtype=bool)  # entities: UAVs, obstacles, wall
+        self._returns = np.zeros((b, n))
+        self._collisions = np.zeros((b, n), dtype=np.int64)
+        self._build_bodies()
+
+    # -- PyBullet -----------------------------------------------------------------------------
+    def _build_bodies(self) -> None:
+        c = self.config
+        self._client = pybullet.connect(pybullet.DIRECT)
+        cid = self._client
+        uav_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.uav_radius_m, physicsClientId=cid)
+        proxy_shape = pybullet.createCollisionShape(
+            pybullet.GEOM_SPHERE, radius=c.uav_radius_m + c.d_safe_m, physicsClientId=cid
+        )
+        obstacle_shape = pybullet.createCollisionShape(
+            pybullet.GEOM_SPHERE, radius=c.obstacle_radius_m, physicsClientId=cid
+        )
+        kinds, worlds, indices = [], [], []
+
+        def body(shape: int, mass: float, group: int, mask: int, kind: int, world: int, index: int) -> int:
+            far = [0.0, 0.0, -1000.0 - 10 * len(kinds)]
+            uid = pybullet.createMultiBody(mass, shape, -1, far, physicsClientId=cid)
+            pybullet.setCollisionFilterGroupMask(uid, -1, group, mask, physicsClientId=cid)
+            assert uid == len(kinds)
+            kinds.append(kind)
+            worlds.append(world)
+            indices.append(index)
+            return uid
+
+        self._uav_ids = np.zeros((self.n_worlds, c.n_uavs), dtype=np.int64)
+        self._proxy_ids = np.zeros_like(self._uav_ids)
+        self._obstacle_ids = np.zeros((self.n_worlds, c.n_obstacles), dtype=np.int64)
+        uav_mask = _GROUP_UAV | _GROUP_OBSTACLE | _GROUP_PROXY
+        for w in range(self.n_worlds):
+            for i in range(c.n_uavs):
+                u = body(uav_shape, 1.0, _GROUP_UAV, uav_mask, _UAV, w, i)
+                s = body(proxy_shape, 1.0, _GROUP_PROXY, _GROUP_UAV | _GROUP_OBSTACLE, _PROXY, w, i)
+                pybullet.setCollisionFilterPair(u, s, -1, -1, 0, physicsClientId=cid)
+                self._uav_ids[w, i], self._proxy_ids[w, i] = u, s
+            for j in range(c.n_obstacles):
+                self._obstacle_ids[w, j] = body(
+                    obstacle_shape, 0.0, _GROUP_OBSTACLE, _GROUP_UAV | _GROUP_PROXY, _OBSTACLE, w, j
+                )
+        self._body_kind = np.asarray(kinds)
+        self._body_world = np.asarray(worlds)
+        self._body_index = np.asarray(indices)
+
+    def _place_uavs(self, worlds: np.ndarray | None = None) -> None:
+        cid = self._client
+        q = (0.0, 0.0, 0.0, 1.0)
+        reset = pybullet.resetBasePositionAndOrientation
+        rows = range(self.n_worlds) if worlds is None else worlds
+        for w in rows:
+            pos = (self.positions[w] + self._offsets[w]).tolist()
+            for uid, sid, xyz in zip(self._uav_ids[w].tolist(), self._proxy_ids[w].tolist(), pos, strict=True):
+                reset(uid, xyz, q, physicsClientId=cid)
+                reset(sid, xyz, q, physicsClientId=cid)
+
+    def _query_contacts(self) -> tuple[np.ndarray, np.ndarray]:
+        """UAV contact matrix (B, N, N+M) and d_other (B, N) from one PyBullet collision pass."""
+        b, n, m = self.n_worlds, self.config.n_uavs, self.config.n_obstacles
+        pybullet.performCollisionDetection(physicsClientId=self._client)
+        points = pybullet.getContactPoints(physicsClientId=self._client)
+        contact = np.zeros((b, n, n + m), dtype=bool)
+        d_other = np.full((b, n), np.inf)
+        if not points:
+            return contact, d_other
+        arr = np.array([(cp[1], cp[2], cp[8]) for cp in points])
+        body_a, body_b, dist = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64), arr[:, 2]
+        kind_a, kind_b = self._body_kind[body_a], self._body_kind[body_b]
+        # Put the UAV (or proxy) first in every pair; obstacles never touch obstacles.
+        swap = kind_b < kind_a
+        body_a, body_b = np.where(swap, body_b, body_a), np.where(swap, body_a, body_b)
+        kind_a, kind_b = np.where(swap, kind_b, kind_a), np.where(swap, kind_a, kind_b)
+        world = self._body_world[body_a]
+        ia, ib = self._body_index[body_a], self._body_index[body_b]
+        entity_b = np.where(kind_b == _OBSTACLE, n + ib, ib)
+
+        hit = (kind_a == _UAV) & (kind_b != _PROXY) & (dist < 0.0)
+        contact[world[hit], ia[hit], entity_b[hit]] = True
+        both_uavs = hit & (kind_b == _UAV)
+        contact[world[both_uavs], ib[both_uavs], ia[both_uavs]] = True
+
+        # A proxy is d_safe larger than its UAV: its signed distance + d_safe is d_other.
+        near = (kind_a == _PROXY) & (dist < 0.0)
+        np.minimum.at(d_other, (world[near], ia[near]), dist[near] + self.config.d_safe_m)
+        near_b = (kind_a == _UAV) & (kind_b == _PROXY) & (dist < 0.0)
+        np.minimum.at(d_other, (world[near_b], ib[near_b]), dist[near_b] + self.config.d_safe_m)
+        return contact, d_other
+
+    # -- episodes -----------------------------------------------------------------------------
+    def reset(self, seeds: list[int] | np.ndarray) -> NeighbourGraph:
+        """Start a fresh episode in every world; seeds[w] is world w's scenario seed."""
+        if len(seeds) != self.n_worlds:
+            raise ValueError(f"need {self.n_worlds} seeds, got {len(seeds)}")
+        for w, seed in enumerate(seeds):
+            self._start_episode(w, generate_scenario(self.config, int(seed)))
+        return self.observe()
+
+    def load_scenario(self, world: int, scenario: Scenario) -> None:
+        """Start an episode from an explicit scenario (used by the SIL vehicles)."""
+        self._start_episode(world, scenario)
+
+    def _start_episode(self, w: int, scenario: Scenario) -> None:
+        cid = self._client
+        q = (0.0, 0.0, 0.0, 1.0)
+        if scenario.obstacles.shape != (self.config.n_obstacles, 3) or scenario.starts.shape != (
+            self.config.n_uavs,
+            3,
+        ):
+            raise ValueError("scenario does not match the world's UAV and obstacle counts")
+        self.obstacles[w] = scenario.obstacles
+        for uid, xyz in zip(self._obstacle_ids[w].tolist(), (scenario.obstacles + self._offsets[w]).tolist()):
+            pybullet.resetBasePositionAndOrientation(uid, xyz, q, physicsClientId=cid)
+        self.positions[w] = scenario.starts
+        self.velocities[w] = 0.0
+        self.targets[w] = scenario.targets
+        self.seeds[w] = scenario.seed
+        self.steps[w] = 0
+        self.active[w] = True
+        self._distance[w] = np.linalg.norm(scenario.targets - scenario.starts, axis=-1)
+        self._arrived[w] = False
+        self._contacts[w] = False
+        self._returns[w] = 0.0
+        self._collisions[w] = 0
+        self._place_uavs([w])
+
+    def observe(self) -> NeighbourGraph:
+        c = self.config
+        return build_neighbour_graph(
+            self.positions, self.velocities, self.targets, self.obstacles, c.arena_size_m,
+            k=self.k, sensor_range_m=c.sensor_range_m,
+        )  # fmt: skip
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Apply actions u in [-1, 1]^3 (B, N, 3) as accelerations u * a_max for one dt."""
+        c = self.config
+        u = np.asarray(actions, dtype=np.float64).reshape(self.positions.shape)
+        if not np.isfinite(u).all():
+            raise ValueError("actions contain NaN or inf")
+        active = self.active
+        accel = np.clip(u, -1.0, 1.0) * c.a_max_mps2
+        v = self.velocities + accel * c.dt_s
+        speed = np.sqrt(squared_norm(v))[..., None]
+        v *= np.minimum(1.0, c.v_max_mps / np.maximum(speed, 1e-12))
+        p = self.positions + v * c.dt_s
+        # The walls stop the UAV; touching one is a collision.
+        outside = (p < self._wall_low) | (p > self._wall_high)
+        p = np.clip(p, self._wall_low, self._wall_high)
+        v[outside] = 0.0
+        frozen = ~active
+        if frozen.any():
+            p[frozen], v[frozen] = self.positions[frozen], self.velocities[frozen]
+            outside[frozen] = False
+        self.positions, self.velocities = p, v
+        self._place_uavs()
+
+        contact, d_other = self._query_contacts()
+        contact = np.concatenate([contact, outside.any(-1)[..., None]], axis=-1)
+        new_collisions = (contact & ~self._contacts).sum(-1)
+        self._contacts = contact
+        to_target = self.targets - p
+        d = np.sqrt(squared_norm(to_target))
+        at_target = d <= c.d_min_m
+        first_arrival = at_target & ~self._arrived
+        terms = reward_terms(self._distance, d, v, to_target, new_collisions, d_other, first_arrival, c)
+        rewards = terms @ np.asarray(c.reward_weights)
+        rewards[frozen] = 0.0
+        new_collisions[frozen] = 0
+        self._distance = d
+        self._arrived |= at_target
+        self._returns += rewards
+        self._collisions += new_collisions
+        self.steps += active
+
+        done = active & (self._arrived.all(-1) | (self.steps >= c.max_steps))
+        finished = []
+        for w in np.flatnonzero(done).tolist():
+            finished.append(
+                (
+                    w,
+                    EpisodeResult(
+                        seed=int(self.seeds[w]),
+                        returns=self._returns[w].copy(),
+                        arrived=self._arrived[w].copy(),
+                        collisions=self._collisions[w].copy(),
+                        steps=int(self.steps[w]),
+                    ),
+                )
+            )
+            seed = self.seed_source(w) if self.seed_source is not None else None
+            if seed is None:
+                self.active[w] = False
+            else:
+                self._start_episode(w, generate_scenario(c, int(seed)))
+        return StepResult(self.observe(), rewards, done, finished)
+
+    _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
+              "_distance", "_arrived", "_contacts", "_returns", "_collisions")  # fmt: skip
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything needed to continue every episode exactly (for resumable training)."""
+        return {name: getattr(self, name).copy() for name in self._STATE}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        for name in self._STATE:
+            current = getattr(self, name)
+            if state[name].shape != current.shape:
+                raise ValueError(f"world state {name} has shape {state[name].shape}, expected {current.shape}")
+            setattr(self, name, np.array(state[name], dtype=current.dtype))
+        q = (0.0, 0.0, 0.0, 1.0)
+        for w in range(self.n_worlds):
+            for uid, xyz in zip(self._obstacle_ids[w].tolist(), (self.obstacles[w] + self._offsets[w]).tolist()):
+                pybullet.resetBasePositionAndOrientation(uid, xyz, q, physicsClientId=self._client)
+        self._place_uavs()
+
+    def close(self) -> None:
+        if self._client is not None and pybullet.isConnected(self._client):
+            pybullet.disconnect(self._client)
+        self._client = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass

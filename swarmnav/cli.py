@@ -1,0 +1,253 @@
+"""The `swarmnav` command: one subcommand per job, each a thin layer over a library function.
+
+Imports are lazy so that `swarmnav fly` on a vehicle needs only the runtime's dependencies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from swarmnav.runtime.errors import SwarmnavError
+
+SCENARIOS = ("easy", "medium", "hard")
+
+
+def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, default=default_scenario)
+    p.add_argument("--uavs", type=int, default=None, help="override the preset's number of UAVs (5)")
+    p.add_argument("--obstacles", type=int, default=None, help="override the preset's number of obstacles")
+
+
+def _write_json(path: str | None, payload: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(payload, indent=2) + "\n")
+
+
+# -- world ---------------------------------------------------------------------------------------
+def cmd_world(args: argparse.Namespace) -> int:
+    from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
+
+    config = scenario_config(args.scenario, args.uavs, args.obstacles)
+    scenario = generate_scenario(config, args.seed)
+    print(f"scenario {config.scenario} seed {args.seed}: {config.n_uavs} UAVs, {config.n_obstacles} obstacles")
+    for i, (s, t) in enumerate(zip(scenario.starts, scenario.targets)):
+        dist = float(((t - s) ** 2).sum() ** 0.5)
+        print(f"  uav {i}: start ({s[0]:.2f}, {s[1]:.2f}, {s[2]:.2f}) -> target ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f})"
+              f"  {dist:.2f} m")  # fmt: skip
+    if args.stats:
+        from swarmnav.sim_hil.stats import neighbourhood_counts
+
+        counts = neighbourhood_counts(config, args.stats)
+        print(f"entities within {config.sensor_range_m:g} m per agent over {args.stats} scenarios "
+              "(UAVs on their start-target lines):")  # fmt: skip
+        print("  " + "  ".join(f"{k} {v:.1f}" for k, v in counts.items()))
+    if args.plot:
+        from swarmnav.sim_hil.plot import plot_scenario
+
+        print(f"wrote {plot_scenario(scenario, config, args.plot)}")
+    if args.mission_out:
+        from swarmnav.runtime.mission import make_mission, write_mission
+
+        mission = make_mission(
+            scenario.starts, scenario.targets, scenario.obstacles, swarm=args.swarm,
+            arena_size_m=config.arena_size_m, uav_radius_m=config.uav_radius_m,
+            obstacle_radius_m=config.obstacle_radius_m, sensor_range_m=config.sensor_range_m,
+            scenario={"name": config.scenario, "seed": args.seed},
+        )  # fmt: skip
+        write_mission(mission, args.mission_out)
+        print(f"wrote {args.mission_out}")
+    return 0
+
+
+# -- eval ----------------------------------------------------------------------------------------
+def load_policy(spec: str, config):
+    """`scripted:goto`, `scripted:apf`, a checkpoint (.pt) or an exported actor (.onnx)."""
+    if spec.startswith("scripted:"):
+        from swarmnav.sim_hil.scripted import scripted_controller
+
+        return scripted_controller(spec.split(":", 1)[1], config)
+    path = Path(spec)
+    if not path.exists():
+        raise SwarmnavError(f"{spec}: no such policy file (or use scripted:goto / scripted:apf)")
+    if path.suffix == ".onnx":
+        from swarmnav.runtime.actor import OnnxPolicy
+
+        return OnnxPolicy(path)
+    from swarmnav.train.policy import TorchPolicy
+
+    return TorchPolicy(path)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from swarmnav.sim_hil.evaluate import evaluate
+    from swarmnav.sim_hil.scenario import scenario_config
+
+    config = scenario_config(args.scenario, args.uavs, args.obstacles)
+    policy = load_policy(args.policy, config)
+    k = getattr(policy, "k", 24)
+    report = evaluate(policy, config, args.episodes, args.seed, n_worlds=args.worlds, k=k, progress=not args.quiet)
+    s = report.summary
+    print(f"{args.policy} on {config.scenario} ({config.n_uavs} UAVs, {config.n_obstacles} obstacles), "
+          f"{s['episodes']} episodes from seed {args.seed}:")  # fmt: skip
+    print(f"  average return      {s['average_return']:.2f}")
+    print(f"  success rate        {s['success_rate']:.1f} %")
+    print(f"  collision rate      {s['collision_rate']:.1f} %")
+    print(f"  collision frequency {s['collision_frequency']:.3f}")
+    _write_json(
+        args.json,
+        report.to_json(
+            policy=args.policy, scenario=config.scenario, seed=args.seed, uavs=config.n_uavs,
+            obstacles=config.n_obstacles,
+        ),
+    )  # fmt: skip
+    return 0
+
+
+# -- bench ---------------------------------------------------------------------------------------
+def cmd_bench(args: argparse.Namespace) -> int:
+    from swarmnav.runtime.benchmark import print_table, write_json
+
+    if args.target == "world":
+        from swarmnav.sim_hil.bench import bench_world
+
+        figures = bench_world(args.scenario, seconds=args.seconds)
+        rows = [
+            {"form": "single world", "worlds": 1, "env_steps_per_s": figures["single_world_steps_per_s"]},
+            {
+                "form": "batched",
+                "worlds": figures["batched_worlds"],
+                "env_steps_per_s": figures["batched_env_steps_per_s"],
+            },
+        ]
+        print_table(f"world steps/s ({figures['scenario']}: {figures['uavs']} UAVs, {figures['obstacles']} obstacles, "
+                    "graph observations included, one process)", rows, ["form", "worlds", "env_steps_per_s"])  # fmt: skip
+    elif args.target == "train":
+        from swarmnav.train.bench import bench_train
+
+        figures = bench_train(args.algo, seconds=args.seconds)
+        rows = [figures]
+        print_table("training throughput (rollouts and updates together)", rows,
+                    ["algo", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
+    else:
+        raise SwarmnavError(f"unknown benchmark {args.target!r}")
+    write_json(args.json, args.target, figures)
+    return 0
+
+
+# -- train ---------------------------------------------------------------------------------------
+def cmd_train(args: argparse.Namespace) -> int:
+    from swarmnav.train.config import MAPPOConfig, curriculum_preset
+    from swarmnav.train.mappo import MAPPOTrainer
+
+    out = Path(args.out)
+    if args.resume:
+        if not (out / "checkpoint.pt").exists():
+            raise SwarmnavError(f"{out}: nothing to resume (no checkpoint.pt); drop --resume to start a run")
+        trainer = MAPPOTrainer.resume(out)
+        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps")
+    else:
+        if (out / "checkpoint.pt").exists():
+            raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
+        config = MAPPOConfig(algo=args.algo, n_worlds=args.worlds)
+        curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
+        trainer = MAPPOTrainer(config, curriculum, args.seed, out, n_uavs=args.uavs)
+        stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
+        print(f"training {args.algo} curriculum {args.curriculum} ({stages}) seed {args.seed} -> {out}")
+    try:
+        actor = trainer.train(progress_bar=not args.quiet)
+    finally:
+        trainer.close()
+    print(f"wrote {actor}")
+    return 0
+
+
+def cmd_curves(args: argparse.Namespace) -> int:
+    from swarmnav.train.curves import plot_training_curves
+
+    print(f"wrote {plot_training_curves(args.runs, args.out)}")
+    return 0
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    from swarmnav.sim_hil.results import write_results_table
+
+    print(f"wrote {write_results_table(args.runs, args.out)}")
+    return 0
+
+
+# -- the parser ----------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarmnav", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("world", help="generate a scenario, print it, draw it, write its mission")
+    _add_world_args(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plot", metavar="PNG", help="draw the scenario in 3D")
+    p.add_argument("--mission-out", metavar="JSON", help="write the scenario as a mission file")
+    p.add_argument("--swarm", default="swarm0", help="swarm name written into the mission")
+    p.add_argument("--stats", type=int, metavar="N", default=0,
+                   help="print neighbourhood statistics over N scenarios (how K was chosen)")  # fmt: skip
+    p.set_defaults(func=cmd_world)
+
+    p = sub.add_parser("eval", help="evaluate a policy with the paper's metrics")
+    p.add_argument("--policy", required=True, help="scripted:goto, scripted:apf, PATH.pt or PATH.onnx")
+    _add_world_args(p)
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
+    p.add_argument("--worlds", type=int, default=32, help="worlds stepped in parallel (does not change results)")
+    p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("bench", help="speed benchmarks: world, train")
+    p.add_argument("target", choices=("world", "train"))
+    p.add_argument("--scenario", choices=SCENARIOS, default="hard")
+    p.add_argument("--algo", default="ec-informappo")
+    p.add_argument("--seconds", type=float, default=10.0, help="rough time budget of the measurement")
+    p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("train", help="train EC-InforMAPPO / InforMAPPO over a curriculum")
+    p.add_argument("--algo", choices=("ec-informappo", "informappo"), default="ec-informappo")
+    p.add_argument("--curriculum", choices=("cl", "cl-3m-2m", "none"), default="cl")
+    p.add_argument("--scenario", choices=SCENARIOS, default="hard", help="the scenario of --curriculum none")
+    p.add_argument("--steps", type=int, default=5_000_000, help="env steps over the whole curriculum")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--uavs", type=int, default=None)
+    p.add_argument("--worlds", type=int, default=64, help="worlds stepped in parallel")
+    p.add_argument("--out", required=True, help="run folder: logs, checkpoints, the final actor.pt")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("curves", help="plot training curves (return, success vs env steps) of runs")
+    p.add_argument("runs", nargs="+", help="run folders (each with progress.csv)")
+    p.add_argument("--out", required=True, metavar="PNG")
+    p.set_defaults(func=cmd_curves)
+
+    p = sub.add_parser("table", help="regenerate the results table from evaluation JSONs")
+    p.add_argument("--runs", required=True, help="folder searched recursively for evaluation JSONs")
+    p.add_argument("--out", required=True, metavar="MD")
+    p.set_defaults(func=cmd_table)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except SwarmnavError as exc:
+        print(f"swarmnav: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("swarmnav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

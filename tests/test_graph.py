@@ -1,0 +1,162 @@
+"""The observation graph: the contract between training and flight."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarmnav.runtime.graph import (
+    EDGE_DIM,
+    ENTITY_TYPES,
+    GRAPH_SCHEMA_VERSION,
+    NODE_DIM,
+    SELF_DIM,
+    build_neighbour_graph,
+)
+
+ARENA = (6.0, 6.0, 2.0)
+TYPE = {name: 10 + i for i, name in enumerate(ENTITY_TYPES)}
+
+
+def random_world(rng, n=5, m=45):
+    p = rng.uniform(0.2, np.array(ARENA) - 0.2, (n, 3))
+    v = rng.normal(0, 0.7, (n, 3))
+    t = rng.uniform(0.2, np.array(ARENA) - 0.2, (n, 3))
+    o = rng.uniform(0.4, np.array(ARENA) - 0.4, (m, 3))
+    return p, v, t, o
+
+
+def slot_set(graph, agent):
+    """The agent's slots as a set of rounded feature rows (order-free)."""
+    rows = graph.node_features[agent][graph.mask[agent]]
+    return sorted(tuple(np.round(r, 5)) for r in rows)
+
+
+def test_shapes_dtypes_and_schema():
+    p, v, t, o = random_world(np.random.default_rng(0))
+    g = build_neighbour_graph(p, v, t, o, ARENA, k=24)
+    assert g.self_features.shape == (5, SELF_DIM) and g.self_features.dtype == np.float32
+    assert g.node_features.shape == (5, 24, NODE_DIM) and g.node_features.dtype == np.float32
+    assert g.edge_features.shape == (5, 24, EDGE_DIM)
+    assert g.mask.shape == (5, 24) and g.mask.dtype == bool
+    assert GRAPH_SCHEMA_VERSION == "swarmnav.graph/1"
+
+
+def test_features_follow_the_paper():
+    p, v, t, o = random_world(np.random.default_rng(1), m=0)
+    g = build_neighbour_graph(p, v, t, o, ARENA, k=24, sensor_range_m=100.0)
+    np.testing.assert_allclose(g.self_features[0], np.r_[t[0] - p[0], v[0]], rtol=1e-6)
+    # find UAV 1 in agent 0's slots by its relative position
+    uav_slots = np.flatnonzero(g.node_features[0, :, TYPE["uav"]] == 1)
+    rel = g.node_features[0, uav_slots, 0:3]
+    j = uav_slots[np.argmin(np.abs(rel - (p[1] - p[0])).sum(-1))]
+    np.testing.assert_allclose(g.node_features[0, j, 0:3], p[1] - p[0], rtol=1e-5)
+    np.testing.assert_allclose(g.node_features[0, j, 3:6], v[1] - v[0], rtol=1e-5)
+    np.testing.assert_allclose(g.node_features[0, j, 6:9], t[1] - p[1], rtol=1e-5)
+    np.testing.assert_allclose(g.node_features[0, j, 9], np.linalg.norm(p[1] - p[0]), rtol=1e-5)
+    np.testing.assert_allclose(g.edge_features[0, j], np.r_[p[1] - p[0], v[1] - v[0], np.linalg.norm(p[1] - p[0])], rtol=1e-5)
+    # the own target: relative position, zero velocity, no target of its own
+    tgt = np.flatnonzero(g.node_features[0, :, TYPE["target"]] == 1)
+    assert len(tgt) == 1
+    np.testing.assert_allclose(g.node_features[0, tgt[0], 0:3], t[0] - p[0], rtol=1e-5)
+    np.testing.assert_allclose(g.node_features[0, tgt[0], 3:6], -v[0], rtol=1e-5)
+    assert not g.node_features[0, tgt[0], 6:9].any()
+    # walls: six, each the nearest point of its plane
+    walls = g.node_features[0, g.node_features[0, :, TYPE["wall"]] == 1, 0:3]
+    assert len(walls) == 6
+    np.testing.assert_allclose(np.sort(np.abs(walls).sum(-1)), np.sort(np.r_[p[0], np.array(ARENA) - p[0]]), rtol=1e-5)
+    assert (np.count_nonzero(walls, axis=-1) <= 1).all()
+
+
+def test_slots_are_nearest_first_and_the_ego_is_not_its_own_neighbour():
+    p, v, t, o = random_world(np.random.default_rng(2))
+    g = build_neighbour_graph(p, v, t, o, ARENA, k=24)
+    for i in range(5):
+        d = g.node_features[i, g.mask[i], 9]
+        assert np.all(np.diff(d) >= 0)
+        assert not np.any((g.node_features[i, :, TYPE["uav"]] == 1) & (g.node_features[i, :, 9] == 0) & g.mask[i])
+
+
+def test_one_agent_onboard_equals_its_row_of_the_swarm():
+    p, v, t, o = random_world(np.random.default_rng(3))
+    full = build_neighbour_graph(p, v, t, o, ARENA)
+    for i in range(5):
+        one = build_neighbour_graph(p, v, t, o, ARENA, ego=[i])
+        np.testing.assert_array_equal(one.node_features[0], full.node_features[i])
+        np.testing.assert_array_equal(one.mask[0], full.mask[i])
+
+
+def test_batch_of_worlds_equals_worlds_one_by_one():
+    rng = np.random.default_rng(4)
+    worlds = [random_world(rng) for _ in range(3)]
+    stacked = [np.stack(x) for x in zip(*worlds)]
+    batch = build_neighbour_graph(*stacked, ARENA)
+    for b, w in enumerate(worlds):
+        single = build_neighbour_graph(*w, ARENA)
+        np.testing.assert_array_equal(batch.node_features[b], single.node_features)
+        np.testing.assert_array_equal(batch.self_features[b], single.self_features)
+
+
+world_seeds = st.integers(min_value=0, max_value=2**31 - 1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=world_seeds, n=st.integers(2, 8), m=st.integers(0, 60))
+def test_reordering_entities_does_not_change_the_graph(seed, n, m):
+    rng = np.random.default_rng(seed)
+    p, v, t, o = random_world(rng, n, m)
+    g = build_neighbour_graph(p, v, t, o, ARENA)
+    perm_u, perm_o = rng.permutation(n), rng.permutation(m)
+    g2 = build_neighbour_graph(p[perm_u], v[perm_u], t[perm_u], o[perm_o], ARENA)
+    for new_i, old_i in enumerate(perm_u):
+        np.testing.assert_array_equal(g2.node_features[new_i], g.node_features[old_i])
+        np.testing.assert_array_equal(g2.mask[new_i], g.mask[old_i])
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=world_seeds, r=st.floats(0.3, 3.0))
+def test_nothing_beyond_sensor_range_appears(seed, r):
+    p, v, t, o = random_world(np.random.default_rng(seed))
+    g = build_neighbour_graph(p, v, t, o, ARENA, sensor_range_m=r, k=64)
+    assert np.all(g.node_features[..., 9][g.mask] <= r + 1e-6)
+    # and everything within range does appear (k=64 leaves room for all)
+    for i in range(5):
+        d_obs = np.linalg.norm(o - p[i], axis=-1)
+        shown = (g.node_features[i, :, TYPE["obstacle"]] == 1) & g.mask[i]
+        assert shown.sum() == (d_obs <= r).sum()
+
+
+def test_no_neighbours_gives_all_false_mask_and_finite_zero_features():
+    p = np.array([[3.0, 3.0, 1.0]])
+    g = build_neighbour_graph(p, np.zeros((1, 3)), np.array([[5.9, 5.9, 1.9]]), np.zeros((0, 3)), (60, 60, 20),
+                              sensor_range_m=0.5)  # fmt: skip
+    assert not g.mask.any()
+    assert np.isfinite(g.node_features).all() and not g.node_features.any()
+    assert np.isfinite(g.edge_features).all() and not g.edge_features.any()
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=world_seeds, k=st.integers(1, 30))
+def test_overflow_keeps_the_k_nearest(seed, k):
+    p, v, t, o = random_world(np.random.default_rng(seed), 5, 60)
+    wide = build_neighbour_graph(p, v, t, o, ARENA, k=200)
+    narrow = build_neighbour_graph(p, v, t, o, ARENA, k=k)
+    for i in range(5):
+        d_all = np.sort(wide.node_features[i, wide.mask[i], 9])
+        d_kept = narrow.node_features[i, narrow.mask[i], 9]
+        np.testing.assert_allclose(d_kept, d_all[:k])
+
+
+def test_entity_exactly_at_sensor_range_is_included():
+    p = np.array([[1.0, 1.0, 1.0], [3.0, 1.0, 1.0]])  # 2.0 apart
+    g = build_neighbour_graph(p, np.zeros((2, 3)), p + 0.01, np.zeros((0, 3)), (60, 60, 20), sensor_range_m=2.0)
+    uav = (g.node_features[0, :, TYPE["uav"]] == 1) & g.mask[0]
+    assert uav.sum() == 1
+
+
+@pytest.mark.parametrize("k", [1, 8, 100])
+def test_fewer_entities_than_slots_pads_with_empty_slots(k):
+    p, v, t, o = random_world(np.random.default_rng(5), 2, 3)
+    g = build_neighbour_graph(p, v, t, o, ARENA, k=k)
+    assert g.mask.shape == (2, k)
+    assert not g.node_features[~g.mask].any()

@@ -1,0 +1,146 @@
+"""The world: the paper's dynamics, PyBullet contacts, collisions counted once, episodes."""
+
+import numpy as np
+import pytest
+
+from swarmnav.sim_hil.scenario import Scenario, generate_scenario, scenario_config
+from swarmnav.sim_hil.world import BatchedWorld
+
+CFG = scenario_config("easy", uavs=2, obstacles=1)
+
+
+def world_with(starts, targets, obstacles, cfg=CFG, **kw):
+    w = BatchedWorld(cfg, 1, **kw)
+    w.load_scenario(0, Scenario(0, np.asarray(obstacles, float), np.asarray(starts, float), np.asarray(targets, float)))
+    return w
+
+
+FAR_OBSTACLE = [[5.5, 5.5, 1.5]]
+
+
+def test_dynamics_are_the_papers_semi_implicit_euler():
+    w = world_with([[1, 1, 1], [4, 1, 1]], [[1, 4, 1], [4, 4, 1]], FAR_OBSTACLE)
+    u = np.array([[[0.5, 0.25, 0.0], [0.0, 0.0, -0.5]]])
+    w.step(u)
+    v1 = u[0] * CFG.a_max_mps2 * CFG.dt_s
+    np.testing.assert_allclose(w.velocities[0], v1)
+    np.testing.assert_allclose(w.positions[0], np.array([[1, 1, 1], [4, 1, 1]]) + v1 * CFG.dt_s)
+    w.step(u)
+    v2 = v1 + u[0] * CFG.a_max_mps2 * CFG.dt_s
+    np.testing.assert_allclose(w.positions[0], np.array([[1, 1, 1], [4, 1, 1]]) + (v1 + v2) * CFG.dt_s)
+
+
+def test_speed_is_limited_and_actions_are_clipped():
+    w = world_with([[1, 1, 1], [4, 1, 1]], [[1, 4, 1], [4, 4, 1]], FAR_OBSTACLE)
+    for _ in range(30):
+        w.step(np.array([[[5.0, 0, 0], [0, 1.0, 0]]]))
+    assert np.linalg.norm(w.velocities[0], axis=-1).max() <= CFG.v_max_mps + 1e-9
+    with pytest.raises(ValueError, match="NaN"):
+        w.step(np.full((1, 2, 3), np.nan))
+
+
+def test_wall_stops_the_uav_and_counts_one_collision():
+    w = world_with([[0.5, 3, 1], [4, 3, 1]], [[3, 3, 1], [4, 5.5, 1]], FAR_OBSTACLE)
+    for _ in range(10):
+        r = w.step(np.array([[[-1.0, 0, 0], [0, 0, 0]]]))
+    assert w.positions[0, 0, 0] == pytest.approx(CFG.uav_radius_m)
+    assert w.velocities[0, 0, 0] == 0.0
+    assert w._collisions[0, 0] == 1  # in contact for several steps, counted once
+    assert w._collisions[0, 1] == 0
+    assert r.rewards.shape == (1, 2)
+
+
+def test_obstacle_contact_is_counted_once_when_it_begins_and_again_after_leaving():
+    # UAV 0 flies through an obstacle at (2, 3, 1)
+    w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]])
+    counts = []
+    for _ in range(25):
+        w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]]))
+        counts.append(int(w._collisions[0, 0]))
+    assert counts[-1] == 1  # one contact episode, many steps long
+    assert counts.index(1) > 0
+
+
+def test_uav_uav_contact_is_a_collision_for_both():
+    w = world_with([[1, 3, 1], [2, 3, 1]], [[4, 1, 1], [4, 5, 1]], FAR_OBSTACLE)
+    for _ in range(6):
+        w.step(np.array([[[1.0, 0, 0], [-1.0, 0, 0]]]))
+    assert list(w._collisions[0]) == [1, 1]
+
+
+def test_d_other_from_pybullet_matches_the_geometry():
+    cfg = scenario_config("easy", uavs=2, obstacles=1)
+    # UAV 0 0.25 from the obstacle surface; UAV 1 far from all
+    w = world_with([[2.0 + 0.4 + 0.2 + 0.25, 3, 1], [5, 5, 1]], [[5, 1, 1], [1, 5, 1]], [[2.0, 3.0, 1.0]], cfg)
+    contact, d_other = w._query_contacts()
+    assert d_other[0, 0] == pytest.approx(0.25, abs=1e-4)
+    assert d_other[0, 1] == np.inf
+    assert not contact.any()
+
+
+def test_episode_ends_early_when_every_uav_has_arrived_and_arrived_uavs_hold():
+    w = world_with([[1, 1, 1], [4, 1, 1]], [[1, 1.05, 1], [4, 3.5, 1]], FAR_OBSTACLE)
+    r = w.step(np.zeros((1, 2, 3)))
+    assert w._arrived[0, 0] and not r.done[0]
+    # UAV 0 arrived at the first step: 50 + hold 2.5 (+ orientation 0 at zero speed)
+    assert r.rewards[0, 0] == pytest.approx(50 + 2.5)
+    r = w.step(np.zeros((1, 2, 3)))
+    assert r.rewards[0, 0] == pytest.approx(2.5)  # hold, no second arrival bonus
+    done = False
+    for _ in range(100):
+        to = w.targets[0] - w.positions[0]
+        u = np.clip(2 * to - 1.5 * w.velocities[0], -1, 1)[None]
+        r = w.step(u)
+        if r.done[0]:
+            done = True
+            break
+    assert done and w.steps[0] < 100
+    (_, result), = r.finished
+    assert result.arrived.all() and result.steps == w.steps[0]
+
+
+def test_time_limit_ends_the_episode_at_100_steps():
+    w = world_with([[1, 1, 1], [4, 1, 1]], [[1, 5, 1], [4, 5, 1]], FAR_OBSTACLE)
+    for t in range(100):
+        r = w.step(np.zeros((1, 2, 3)))
+        assert r.done[0] == (t == 99)
+    assert r.finished[0][1].steps == 100 and not r.finished[0][1].arrived.any()
+
+
+def test_batched_worlds_do_not_interact_and_match_single_worlds():
+    cfg = scenario_config("hard")
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (30, 3, 5, 3))
+    batch = BatchedWorld(cfg, 3)
+    batch.reset([10, 11, 12])
+    singles = [BatchedWorld(cfg, 1) for _ in range(3)]
+    for s, seed in zip(singles, [10, 11, 12]):
+        s.reset([seed])
+    for t in range(30):
+        rb = batch.step(actions[t])
+        for b, s in enumerate(singles):
+            rs = s.step(actions[t][b : b + 1])
+            np.testing.assert_allclose(rb.rewards[b], rs.rewards[0])
+    for b, s in enumerate(singles):
+        np.testing.assert_array_equal(batch._collisions[b], s._collisions[0])
+
+
+def test_state_dict_round_trip_continues_identically():
+    cfg = scenario_config("medium")
+    a = BatchedWorld(cfg, 2)
+    a.reset([1, 2])
+    acts = np.random.default_rng(1).uniform(-1, 1, (20, 2, 5, 3))
+    for t in range(10):
+        a.step(acts[t])
+    b = BatchedWorld(cfg, 2)
+    b.load_state_dict(a.state_dict())
+    for t in range(10, 20):
+        ra, rb = a.step(acts[t]), b.step(acts[t])
+        np.testing.assert_array_equal(ra.rewards, rb.rewards)
+        np.testing.assert_array_equal(ra.graph.node_features, rb.graph.node_features)
+
+
+def test_scenario_mismatch_is_refused():
+    w = BatchedWorld(CFG, 1)
+    with pytest.raises(ValueError, match="does not match"):
+        w.load_scenario(0, generate_scenario(scenario_config("hard"), 0))

@@ -1,0 +1,95 @@
+"""Checkpoint files: the actor file that evaluation and export read, and atomic writes.
+
+An actor file is a dict saved with torch.save:
+``{"kind": "swarmnav.actor", "schema": <graph schema>, "algo", "hidden_dim", "gnn_layers", "k",
+"world": <WorldConfig fields>, "actor": <state_dict>, "trained_env_steps", "curriculum", "seed"}``.
+A training checkpoint (``kind = swarmnav.training_checkpoint``) holds the actor too, so
+evaluation and export accept either.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import torch
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
+from swarmnav.sim_hil.scenario import WorldConfig
+from swarmnav.train.config import MAPPOConfig
+from swarmnav.train.networks import GraphActor
+
+ACTOR_KIND = "swarmnav.actor"
+TRAINING_KIND = "swarmnav.training_checkpoint"
+
+
+def actor_payload(actor: GraphActor, config: MAPPOConfig, world: WorldConfig, **meta) -> dict:
+    return {
+        "kind": ACTOR_KIND,
+        "schema": GRAPH_SCHEMA_VERSION,
+        "algo": config.algo,
+        "hidden_dim": config.hidden_dim,
+        "gnn_layers": config.gnn_layers,
+        "k": config.k,
+        "world": dataclasses.asdict(world),
+        "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
+        **meta,
+    }
+
+
+def save_atomic(payload: dict, path: str | Path) -> None:
+    """Write to a temporary file and rename, so an interrupted save never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
+    """Load a swarmnav checkpoint, failing with one clear line on anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise SwarmnavError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a bad file
+        raise SwarmnavError(f"{path}: not a readable torch checkpoint ({type(exc).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("kind") not in (ACTOR_KIND, TRAINING_KIND):
+        raise SwarmnavError(f"{path}: not a swarmnav actor checkpoint")
+    if kind is not None and payload["kind"] != kind:
+        raise SwarmnavError(f"{path}: is a {payload['kind']}, expected a {kind}")
+    if payload.get("schema") != GRAPH_SCHEMA_VERSION:
+        raise SwarmnavError(
+            f"{path}: observation schema {payload.get('schema')!r} differs from this build's {GRAPH_SCHEMA_VERSION!r}"
+        )
+    return payload
+
+
+def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
+    """The actor of an actor file or training checkpoint, in eval mode, with its metadata."""
+    payload = load_checkpoint(path)
+    if payload["kind"] == TRAINING_KIND:
+        cfg = MAPPOConfig(**payload["config"])
+        stages = payload["curriculum"]
+        stage = min(payload["progress"]["stage"], len(stages) - 1)
+        from swarmnav.sim_hil.scenario import scenario_config
+
+        meta = {
+            "algo": cfg.algo, "hidden_dim": cfg.hidden_dim, "gnn_layers": cfg.gnn_layers, "k": cfg.k,
+            "world": dataclasses.asdict(scenario_config(stages[stage][0], uavs=payload["n_uavs"])),
+            "trained_env_steps": payload["progress"]["env_steps"], "curriculum": payload["curriculum_name"],
+            "seed": payload["seed"],
+        }  # fmt: skip
+        state = payload["actor"]
+    else:
+        meta = {k: v for k, v in payload.items() if k != "actor"}
+        state = payload["actor"]
+    actor = GraphActor(meta["hidden_dim"], meta["gnn_layers"], tied_edge=meta["algo"] == "informappo")
+    try:
+        actor.load_state_dict(state)
+    except RuntimeError as exc:
+        raise SwarmnavError(f"{path}: actor weights do not match its own description ({exc})") from None
+    actor.eval()
+    return actor, meta

@@ -1,0 +1,90 @@
+"""Hyperparameters of the MAPPO family and the curriculum presets, with documented defaults.
+
+Field names follow the paper's Table 1 where it names the quantity. Everything the paper
+leaves open takes the value of the MAPPO literature (marlbenchmark/on-policy) unless a
+comment says why not. docs/TRAINING.md explains each choice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from swarmnav.runtime.errors import SwarmnavError
+
+GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
+
+
+@dataclass
+class MAPPOConfig:
+    algo: str = "ec-informappo"
+    # Table 1
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_ratio: float = 0.2
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    gnn_layers: int = 2
+    hidden_dim: int = 64
+    minibatch_size: int = 1024  # agent transitions per minibatch (rounded to whole env steps)
+    buffer_size: int = 32000  # agent transitions per update = n_worlds * rollout_steps * n_agents (Table 1: 32768)
+    # Left open by the paper (MAPPO defaults unless noted)
+    n_worlds: int = 64  # worlds stepped in parallel; 64 x 100 steps x 5 agents = buffer_size
+    ppo_epochs: int = 5
+    entropy_coef: float = 0.005
+    value_loss_coef: float = 1.0
+    max_grad_norm: float = 10.0
+    huber_delta: float = 10.0
+    value_norm: bool = True
+    value_clip: float = 0.2
+    advantage_norm: bool = True
+    anneal_lr: bool = True  # linear decay over each curriculum stage; stabilises the end of training
+    k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
+    torch_threads: int = 2
+    device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
+
+    def __post_init__(self) -> None:
+        if self.algo not in GRAPH_ALGORITHMS:
+            raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
+
+    @property
+    def tied_edge(self) -> bool:
+        return self.algo == "informappo"
+
+    def rollout_steps(self, n_agents: int) -> int:
+        return max(1, self.buffer_size // (self.n_worlds * n_agents))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Stage:
+    scenario: str
+    env_steps: int
+
+
+@dataclass(frozen=True)
+class Curriculum:
+    name: str
+    stages: tuple[Stage, ...] = field(default_factory=tuple)
+
+    @property
+    def total_env_steps(self) -> int:
+        return sum(s.env_steps for s in self.stages)
+
+
+def curriculum_preset(name: str, scenario: str = "hard", total_env_steps: int = 5_000_000) -> Curriculum:
+    """`cl` easy -> medium -> hard (20/30/50% of the budget), `cl-3m-2m` medium 60% -> hard 40%,
+    `none` one scenario from scratch. Fractions are of ``total_env_steps`` (5M by default)."""
+    t = total_env_steps
+    if name == "cl":
+        easy, medium = int(0.2 * t), int(0.3 * t)
+        stages = (Stage("easy", easy), Stage("medium", medium), Stage("hard", t - easy - medium))
+    elif name == "cl-3m-2m":
+        medium = int(0.6 * t)
+        stages = (Stage("medium", medium), Stage("hard", t - medium))
+    elif name == "none":
+        stages = (Stage(scenario, t),)
+    else:
+        raise SwarmnavError(f"unknown curriculum {name!r}: choose cl, cl-3m-2m or none")
+    return Curriculum(name, stages)
