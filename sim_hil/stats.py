@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from swarmnav.runtime.graph import build_neighbour_graph
 from swarmnav.sim_hil.scenario import WorldConfig, generate_scenario
 
@@ -17,7 +16,13 @@ def neighbourhood_counts(config: WorldConfig, scenarios: int = 300, points_per_l
         for f in np.linspace(0.0, 1.0, points_per_line):
             p = s.starts + (s.targets - s.starts) * f
             g = build_neighbour_graph(
-                p, np.zeros_like(p), s.targets, s.obstacles, config.arena_size_m, k=512, sensor_range_m=config.sensor_range_m
+                p,
+                np.zeros_like(p),
+                s.targets,
+                s.obstacles,
+                config.arena_size_m,
+                k=512,
+                sensor_range_m=config.sensor_range_m,
             )
             counts.extend(g.mask.sum(-1).tolist())
     c = np.asarray(counts)

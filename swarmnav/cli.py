@@ -132,6 +132,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         rows = [figures]
         print_table("training throughput (rollouts and updates together)", rows,
                     ["algo", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
+    elif args.target == "actor":
+        from swarmnav.export.bench import bench_actor
+
+        if not args.onnx:
+            raise SwarmnavError("bench actor needs --onnx PATH (and optionally --torch PATH.pt to compare)")
+        figures = bench_actor(args.onnx, args.torch, calls=args.calls)
+        print_table("actor latency per call (one intra-op thread)", figures["rows"],
+                    ["model", "runtime", "batch", "parameters", "median_us", "p99_us"])  # fmt: skip
     else:
         raise SwarmnavError(f"unknown benchmark {args.target!r}")
     write_json(args.json, args.target, figures)
@@ -179,6 +187,53 @@ def cmd_table(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- export --------------------------------------------------------------------------------------
+def cmd_distill(args: argparse.Namespace) -> int:
+    from swarmnav.export.distill import DistillConfig, distill
+
+    cfg = DistillConfig(hidden_dim=args.hidden, gnn_layers=args.layers, steps=args.steps, seed=args.seed)
+    print(f"wrote {distill(args.teacher, args.out, cfg)}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from swarmnav.export.onnx_export import export_onnx, require_actor_checkpoint
+
+    require_actor_checkpoint(args.policy)
+    evaluation = None
+    if args.evaluation:
+        try:
+            evaluation = json.loads(Path(args.evaluation).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise SwarmnavError(f"{args.evaluation}: not a readable evaluation JSON ({exc})") from None
+        evaluation = {k: v for k, v in evaluation.items() if k != "per_episode"}
+    print(f"wrote {export_onnx(args.policy, args.out, evaluation)}")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from swarmnav.runtime.actor import OnnxActor
+
+    actor = OnnxActor(args.onnx)
+    print(f"{args.onnx}:")
+    for key, value in sorted(actor.metadata.items()):
+        print(f"  {key}: {value}")
+    return 0
+
+
+def cmd_parity(args: argparse.Namespace) -> int:
+    from swarmnav.export.parity import parity_report
+
+    report = parity_report(args.policy, args.onnx, episodes=args.episodes, observations=args.observations)
+    print(f"open loop: {report['observations']:,} observations, max |diff| {report['max_abs_diff']:.2e}, "
+          f"mean |diff| {report['mean_abs_diff']:.2e} m/s^2")  # fmt: skip
+    for scenario, r in report["closed_loop"].items():
+        print(f"closed loop {scenario}: torch {r['torch_success_rate']:.1f}% onnx {r['onnx_success_rate']:.1f}% "
+              f"success, {r['differing_episodes']} of {r['episodes']} episodes differ")  # fmt: skip
+    _write_json(args.json, report)
+    return 0
+
+
 # -- the parser ----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarmnav", description=__doc__.splitlines()[0])
@@ -205,7 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")
-    p.add_argument("target", choices=("world", "train"))
+    p.add_argument("target", choices=("world", "train", "actor"))
+    p.add_argument("--onnx", nargs="+", default=[], help="bench actor: exported actors to time")
+    p.add_argument("--torch", nargs="*", default=[], help="bench actor: checkpoints to time in torch eager")
+    p.add_argument("--calls", type=int, default=5000, help="bench actor: timed calls per configuration")
     p.add_argument("--scenario", choices=SCENARIOS, default="hard")
     p.add_argument("--algo", default="ec-informappo")
     p.add_argument("--seconds", type=float, default=10.0, help="rough time budget of the measurement")
@@ -224,6 +282,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("distill", help="DAgger-distil a trained actor into a smaller student")
+    p.add_argument("--teacher", required=True, help="teacher checkpoint (.pt)")
+    p.add_argument("--out", required=True, help="student checkpoint to write (.pt)")
+    p.add_argument("--hidden", type=int, default=20, help="student hidden width (teacher: 64)")
+    p.add_argument("--layers", type=int, default=2, help="student attention layers")
+    p.add_argument("--steps", type=int, default=300_000, help="env steps flown while distilling")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_distill)
+
+    p = sub.add_parser("export", help="export an actor checkpoint to ONNX with its contract inside")
+    p.add_argument("--policy", required=True, help="actor checkpoint (.pt), teacher or student")
+    p.add_argument("--out", required=True, help="ONNX file to write")
+    p.add_argument("--evaluation", help="evaluation JSON whose summary goes into the model's metadata")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("inspect", help="print an exported actor's metadata")
+    p.add_argument("onnx")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("parity", help="prove torch and ONNX agree, open and closed loop")
+    p.add_argument("--policy", required=True)
+    p.add_argument("--onnx", required=True)
+    p.add_argument("--episodes", type=int, default=200, help="closed-loop episodes per scenario (0 to skip)")
+    p.add_argument("--observations", type=int, default=10_200, help="recorded open-loop observations")
+    p.add_argument("--json", metavar="PATH")
+    p.set_defaults(func=cmd_parity)
 
     p = sub.add_parser("curves", help="plot training curves (return, success vs env steps) of runs")
     p.add_argument("runs", nargs="+", help="run folders (each with progress.csv)")

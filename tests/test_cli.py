@@ -15,7 +15,15 @@ def test_eval_scripted_writes_the_metrics_json(tmp_path, capsys):
                "--json", str(out), "--quiet"])  # fmt: skip
     assert rc == 0
     data = json.loads(out.read_text())
-    for key in ("success_rate", "collision_rate", "collision_frequency", "average_return", "episodes", "scenario", "seed"):
+    for key in (
+        "success_rate",
+        "collision_rate",
+        "collision_frequency",
+        "average_return",
+        "episodes",
+        "scenario",
+        "seed",
+    ):
         assert key in data
     assert data["episodes"] == 6 and data["scenario"] == "easy" and data["seed"] == 0
     assert 0 <= data["success_rate"] <= 100 and 0 <= data["collision_rate"] <= 100
@@ -25,12 +33,28 @@ def test_eval_scripted_writes_the_metrics_json(tmp_path, capsys):
 
 def test_eval_is_deterministic_and_independent_of_the_batch(tmp_path):
     a, b = tmp_path / "a.json", tmp_path / "b.json"
-    common = ["eval", "--policy", "scripted:apf", "--scenario", "hard", "--episodes", "5", "--seed", "1000000", "--quiet"]
+    common = [
+        "eval",
+        "--policy",
+        "scripted:apf",
+        "--scenario",
+        "hard",
+        "--episodes",
+        "5",
+        "--seed",
+        "1000000",
+        "--quiet",
+    ]
     main(common + ["--worlds", "5", "--json", str(a)])
     main(common + ["--worlds", "2", "--json", str(b)])
     ea, eb = json.loads(a.read_text())["per_episode"], json.loads(b.read_text())["per_episode"]
     for x, y in zip(ea, eb, strict=True):
-        assert (x["seed"], x["arrived"], x["collisions"], x["steps"]) == (y["seed"], y["arrived"], y["collisions"], y["steps"])
+        assert (x["seed"], x["arrived"], x["collisions"], x["steps"]) == (
+            y["seed"],
+            y["arrived"],
+            y["collisions"],
+            y["steps"],
+        )
         # numpy's SIMD paths round differently for other array shapes: equal to ~1e-12, not bitwise
         assert x["returns"] == pytest.approx(y["returns"], rel=1e-9)
 

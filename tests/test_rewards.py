@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.sim_hil.world import REWARD_TERMS, reward_terms
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from swarmnav.sim_hil.scenario import SCENARIO_OBSTACLES, ScenarioError, generate_scenario, scenario_config
 
 
@@ -33,7 +32,9 @@ def test_starts_and_targets_are_collision_free_with_margin(scenario):
         s = generate_scenario(cfg, seed)
         size = np.array(cfg.arena_size_m)
         assert s.obstacles.shape == (cfg.n_obstacles, 3) and s.starts.shape == (5, 3)
-        assert np.all(s.obstacles >= cfg.obstacle_radius_m - 1e-9) and np.all(s.obstacles <= size - cfg.obstacle_radius_m)
+        assert np.all(s.obstacles >= cfg.obstacle_radius_m - 1e-9) and np.all(
+            s.obstacles <= size - cfg.obstacle_radius_m
+        )
         od = np.linalg.norm(s.obstacles[:, None] - s.obstacles[None], axis=-1) + np.eye(len(s.obstacles)) * 9
         assert od.min() >= 2 * cfg.obstacle_radius_m
         gap = cfg.obstacle_radius_m + cfg.uav_radius_m + cfg.clearance_m

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from swarmnav.sim_hil.scenario import Scenario, generate_scenario, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 
@@ -95,7 +94,7 @@ def test_episode_ends_early_when_every_uav_has_arrived_and_arrived_uavs_hold():
             done = True
             break
     assert done and w.steps[0] < 100
-    (_, result), = r.finished
+    ((_, result),) = r.finished
     assert result.arrived.all() and result.steps == w.steps[0]
 
 

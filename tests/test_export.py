@@ -1,0 +1,146 @@
+"""Export: one ONNX file that carries its contract, refuses bad input, and agrees with torch."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from swarmnav.export.onnx_export import export_onnx
+from swarmnav.export.parity import closed_loop_parity, open_loop_parity
+from swarmnav.runtime.actor import OnnxActor, OnnxPolicy
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
+from swarmnav.sim_hil.scenario import WorldConfig
+from swarmnav.train.checkpoint import actor_payload, save_atomic
+from swarmnav.train.config import MAPPOConfig
+from swarmnav.train.networks import GraphActor
+
+from swarmnav.cli import main
+
+
+@pytest.fixture(scope="module")
+def fresh_actor(tmp_path_factory):
+    """A freshly initialised actor (with a non-trivial mean, so parity is not trivially zero)."""
+    d = tmp_path_factory.mktemp("fresh")
+    torch.manual_seed(0)
+    actor = GraphActor()
+    with torch.no_grad():
+        actor.head[-1].weight.normal_(0, 0.3)
+    pt = d / "fresh.pt"
+    save_atomic(actor_payload(actor, MAPPOConfig(), WorldConfig(), trained_env_steps=0), pt)
+    return pt, export_onnx(pt, d / "fresh.onnx", {"success_rate": 1.5})
+
+
+def test_export_is_a_checked_self_contained_model_with_its_contract(fresh_actor):
+    _, path = fresh_actor
+    model = onnx.load(path)
+    onnx.checker.check_model(model, full_check=True)
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    assert [i.name for i in model.graph.input] == ["self_features", "node_features", "edge_features", "mask"]
+    assert [o.name for o in model.graph.output] == ["acceleration"]
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    assert dims[0].dim_param  # the agents dimension is dynamic
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["observation_schema"] == GRAPH_SCHEMA_VERSION and meta["k"] == "24"
+    for key in ("sensor_range_m", "a_max_mps2", "dt_s", "node_features", "algorithm", "source_sha256", "evaluation"):
+        assert key in meta
+    assert json.loads(meta["evaluation"]) == {"success_rate": 1.5}
+    assert json.loads(meta["node_features"])[9] == "distance"
+
+
+def test_onnx_runs_any_batch_and_clamps_to_a_max(fresh_actor):
+    _, path = fresh_actor
+    actor = OnnxActor(path)
+    for batch in (1, 5, 13):
+        x = {"self_features": np.random.randn(batch, 6).astype(np.float32),
+             "node_features": np.random.randn(batch, 24, 14).astype(np.float32),
+             "edge_features": np.random.randn(batch, 24, 7).astype(np.float32),
+             "mask": np.random.rand(batch, 24) > 0.5}  # fmt: skip
+        out = actor.run(x)
+        assert out.shape == (batch, 3) and np.all(np.abs(out) <= actor.a_max_mps2)
+
+
+def test_open_loop_parity_on_a_fresh_actor(fresh_actor):
+    pt, path = fresh_actor
+    report = open_loop_parity(pt, path, observations=3000)
+    assert report["observations"] >= 3000
+    assert report["max_abs_diff"] <= 1e-5 and report["edge_case_max_abs_diff"] <= 1e-5
+
+
+def test_closed_loop_parity_on_a_fresh_actor(fresh_actor):
+    pt, path = fresh_actor
+    report = closed_loop_parity(pt, path, episodes=8)
+    for r in report.values():
+        assert r["differing_episodes"] == 0
+        assert r["torch_success_rate"] == r["onnx_success_rate"]
+
+
+def test_eval_of_the_onnx_file_equals_eval_of_the_checkpoint(fresh_actor, tmp_path):
+    pt, path = fresh_actor
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    for policy, out in ((pt, a), (path, b)):
+        main(
+            ["eval", "--policy", str(policy), "--scenario", "medium", "--episodes", "6", "--json", str(out), "--quiet"]
+        )
+    ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
+    assert ra["success_rate"] == rb["success_rate"] and ra["collision_rate"] == rb["collision_rate"]
+
+
+def run_cli(*argv):
+    proc = subprocess.run([sys.executable, "-m", "swarmnav.cli", *argv], capture_output=True, text=True)
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and "pybullet build time" not in line]
+    return proc.returncode, lines, proc.stdout
+
+
+def test_inspect_prints_the_metadata(fresh_actor):
+    _, path = fresh_actor
+    rc, _, out = run_cli("inspect", str(path))
+    assert rc == 0 and "observation_schema: swarmnav.graph/1" in out and "k: 24" in out
+
+
+def test_bad_input_gets_one_line_and_a_nonzero_exit(fresh_actor, tmp_path):
+    pt, path = fresh_actor
+    truncated = tmp_path / "truncated.onnx"
+    truncated.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"not a model at all")
+    not_actor = tmp_path / "not_actor.pt"
+    torch.save({"weights": torch.zeros(3)}, not_actor)
+    old = tmp_path / "old.pt"
+    payload = torch.load(pt, weights_only=False)
+    payload["schema"] = "swarmnav.graph/0"
+    torch.save(payload, old)
+    cases = [
+        (("inspect", str(truncated)), "not a loadable ONNX model"),
+        (("inspect", str(garbage)), "not a loadable ONNX model"),
+        (("parity", "--policy", str(pt), "--onnx", str(truncated)), "not a loadable ONNX model"),
+        (("export", "--policy", str(not_actor), "--out", str(tmp_path / "x.onnx")), "not a swarmnav actor"),
+        (("export", "--policy", str(old), "--out", str(tmp_path / "y.onnx")), "schema"),
+        (("export", "--policy", str(path), "--out", str(tmp_path / "z.onnx")), "is an ONNX file"),
+    ]
+    for argv, message in cases:
+        rc, lines, _ = run_cli(*argv)
+        assert rc == 2, argv
+        assert len(lines) == 1 and message in lines[0], (argv, lines)
+
+
+def test_runtime_refuses_models_of_another_contract(fresh_actor, tmp_path):
+    _, path = fresh_actor
+    model = onnx.load(path)
+    for key, value, message in (("observation_schema", "swarmnav.graph/0", "schema"), ("k", "16", "K=16")):
+        m = onnx.load(path)
+        for p in m.metadata_props:
+            if p.key == key:
+                p.value = value
+        bad = tmp_path / f"bad_{key}.onnx"
+        onnx.save(m, bad)
+        with pytest.raises(SwarmnavError, match=message):
+            OnnxActor(bad)
+    del model.metadata_props[:]
+    bare = tmp_path / "bare.onnx"
+    onnx.save(model, bare)
+    with pytest.raises(SwarmnavError, match="metadata lacks"):
+        OnnxPolicy(bare)

@@ -1,0 +1,129 @@
+"""Training: checkpoints, exact resume, curriculum transfer, and a real learning check."""
+
+import numpy as np
+import pytest
+import torch
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.sim_hil.evaluate import evaluate
+from swarmnav.sim_hil.scenario import scenario_config
+from swarmnav.train.checkpoint import load_actor, load_checkpoint
+from swarmnav.train.config import Curriculum, MAPPOConfig, Stage, curriculum_preset
+from swarmnav.train.mappo import MAPPOTrainer
+from swarmnav.train.policy import TorchPolicy
+
+SMALL = dict(n_worlds=4, buffer_size=4 * 10 * 5, minibatch_size=100, ppo_epochs=2)
+PER_UPDATE = 4 * 10  # env steps per update with SMALL
+
+
+def small_trainer(out, curriculum=None, seed=0, **kw):
+    curriculum = curriculum or Curriculum("test", (Stage("easy", 10 * PER_UPDATE),))
+    return MAPPOTrainer(MAPPOConfig(**{**SMALL, **kw}), curriculum, seed, out)
+
+
+def params(module):
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_curriculum_presets():
+    cl = curriculum_preset("cl")
+    assert [s.scenario for s in cl.stages] == ["easy", "medium", "hard"] and cl.total_env_steps == 5_000_000
+    assert [(s.scenario, s.env_steps) for s in curriculum_preset("cl-3m-2m").stages] == [("medium", 3_000_000),
+                                                                                          ("hard", 2_000_000)]  # fmt: skip
+    assert [(s.scenario, s.env_steps) for s in curriculum_preset("none", "medium").stages] == [("medium", 5_000_000)]
+    with pytest.raises(SwarmnavError):
+        curriculum_preset("backwards")
+
+
+def test_checkpoint_round_trip(tmp_path):
+    t = small_trainer(tmp_path)
+    t.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    actor_path = t._save_actor(tmp_path / "a.pt")
+    actor, meta = load_actor(actor_path)
+    assert_same(params(actor), params(t.actor))
+    assert meta["algo"] == "ec-informappo" and meta["k"] == 24 and meta["trained_env_steps"] == PER_UPDATE
+    # the training checkpoint holds the same actor
+    actor2, _ = load_actor(tmp_path / "checkpoint.pt")
+    assert_same(params(actor2), params(t.actor))
+    t.close()
+
+
+def test_resume_continues_exactly(tmp_path):
+    straight = small_trainer(tmp_path / "straight")
+    straight.train(max_env_steps=3 * PER_UPDATE, progress_bar=False)
+    interrupted = small_trainer(tmp_path / "resumed")
+    interrupted.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    interrupted.close()
+    resumed = MAPPOTrainer.resume(tmp_path / "resumed")
+    assert resumed.progress.env_steps == PER_UPDATE
+    resumed.train(max_env_steps=3 * PER_UPDATE, progress_bar=False)
+    assert_same(params(resumed.actor), params(straight.actor))
+    assert_same(params(resumed.critic), params(straight.critic))
+    straight.close()
+    resumed.close()
+
+
+def test_a_curriculum_stage_starts_from_the_previous_stages_weights(tmp_path):
+    curriculum = Curriculum("two", (Stage("easy", PER_UPDATE), Stage("medium", PER_UPDATE)))
+    t = small_trainer(tmp_path, curriculum)
+    t.train(max_env_steps=PER_UPDATE, progress_bar=False)  # exactly stage 0
+    end_of_stage0 = params(t.actor)
+    stage0_file, _ = load_actor(tmp_path / "actor_stage0_easy.pt")
+    assert_same(params(stage0_file), end_of_stage0)
+    t.close()
+    resumed = MAPPOTrainer.resume(tmp_path)
+    assert resumed.progress.stage == 1
+    assert_same(params(resumed.actor), end_of_stage0)
+    resumed.train(progress_bar=False)
+    assert resumed.world_config(1).n_obstacles == 30
+    final, meta = load_actor(tmp_path / "actor.pt")
+    assert meta["world"]["scenario"] == "medium"
+    assert not torch.equal(final.encoder.embed.weight, stage0_file.encoder.embed.weight)
+    resumed.close()
+
+
+def test_bad_checkpoints_are_refused_with_one_line(tmp_path):
+    bogus = tmp_path / "x.pt"
+    torch.save({"hello": 1}, bogus)
+    with pytest.raises(SwarmnavError, match="not a swarmnav actor"):
+        load_checkpoint(bogus)
+    (tmp_path / "junk.pt").write_bytes(b"\x00garbage")
+    with pytest.raises(SwarmnavError, match="not a readable"):
+        load_checkpoint(tmp_path / "junk.pt")
+    t = small_trainer(tmp_path / "r")
+    path = t._save_actor(tmp_path / "a.pt")
+    payload = torch.load(path, weights_only=False)
+    payload["schema"] = "swarmnav.graph/0"
+    torch.save(payload, tmp_path / "old.pt")
+    with pytest.raises(SwarmnavError, match="schema"):
+        load_checkpoint(tmp_path / "old.pt")
+    t.close()
+
+
+class RandomPolicy:
+    name = "random"
+
+    def __init__(self, seed=0):
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, graph):
+        return self.rng.uniform(-1, 1, graph.self_features.shape[:-1] + (3,))
+
+
+def test_short_training_clearly_beats_a_random_policy(tmp_path):
+    """A real learning check: 96k env steps on a light scenario (about a minute on 2 cores)."""
+    curriculum = Curriculum("learn", (Stage("easy", 96_000),))
+    cfg = MAPPOConfig(n_worlds=32, buffer_size=32 * 50 * 5)
+    trainer = MAPPOTrainer(cfg, curriculum, 0, tmp_path, n_uavs=3)
+    actor_path = trainer.train(progress_bar=False)
+    trainer.close()
+    config = scenario_config("easy", uavs=3)
+    trained = evaluate(TorchPolicy(actor_path), config, 40, seed=1_000_000).summary
+    random = evaluate(RandomPolicy(), config, 40, seed=1_000_000).summary
+    assert trained["average_return"] > random["average_return"] + 150, (trained, random)
+    assert trained["collision_rate"] < random["collision_rate"] - 20
