@@ -1,1 +1,1 @@
-"""placeholder"""
+"""Distil a student, export ONNX with its contract, prove parity."""

@@ -35,7 +35,7 @@ def bench_actor(onnx_paths: list[str | Path], torch_paths: list[str | Path] | No
         actor = OnnxActor(path, threads=1)
         for batch in (1, 5):
             x = _inputs(batch, actor.k)
-            stats = latency_stats_us(_time_calls(lambda x=x: actor.run(x), calls))
+            stats = latency_stats_us(_time_calls(lambda x=x, actor=actor: actor.run(x), calls))
             rows.append({"model": Path(path).name, "runtime": "onnxruntime", "batch": batch,
                          "parameters": int(actor.metadata.get("parameters", 0)), **stats})  # fmt: skip
     for path in torch_paths or []:
@@ -48,7 +48,7 @@ def bench_actor(onnx_paths: list[str | Path], torch_paths: list[str | Path] | No
             x = _inputs(batch, int(meta["k"]))
             tx = tuple(torch.from_numpy(x[n]) for n in INPUT_NAMES)
 
-            def call(tx=tx):
+            def call(tx=tx, actor=actor):
                 with torch.no_grad():
                     torch.tanh(actor(*tx))
 

@@ -234,6 +234,26 @@ def cmd_parity(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- flight: bridge, vehicles, runtime ---------------------------------------------------------
+def cmd_bridge(args: argparse.Namespace) -> int:
+    from swarmnav.bridge.mavlink_bridge import run_bridge
+
+    return run_bridge(
+        vehicle=args.vehicle, mavlink=args.mavlink, swarm=args.swarm, zenoh_config=args.zenoh_config,
+        zenoh_port=args.zenoh_port, setpoint_rate_hz=args.setpoint_rate, origin_ned=tuple(args.origin_ned),
+        arm_and_offboard=not args.no_arm, duration_s=args.duration,
+    )  # fmt: skip
+
+
+def cmd_vehicles(args: argparse.Namespace) -> int:
+    from swarmnav.sim_hil.vehicles import run_vehicles
+
+    return run_vehicles(
+        scenario=args.scenario, seed=args.seed, uavs=args.uavs, obstacles=args.obstacles, clock=args.clock,
+        position_rate_hz=args.position_rate, duration_s=args.duration, episodes=args.episodes,
+    )  # fmt: skip
+
+
 # -- the parser ----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarmnav", description=__doc__.splitlines()[0])
@@ -309,6 +329,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--observations", type=int, default=10_200, help="recorded open-loop observations")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=cmd_parity)
+
+    p = sub.add_parser("bridge", help="MAVLink <-> Zenoh bridge for one vehicle (PX4 SITL conventions)")
+    p.add_argument("--vehicle", type=int, required=True, help="MAVLink system id of the vehicle (1-254)")
+    p.add_argument("--mavlink", default=None, help="pymavlink connection (default udpin://0.0.0.0:14540+id-1)")
+    p.add_argument("--swarm", default="swarm0")
+    p.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (default: peer mode on loopback)")
+    p.add_argument("--zenoh-port", type=int, default=None, help="loopback hub port (default 7447 or $SWARMNAV_ZENOH_PORT)")
+    p.add_argument("--setpoint-rate", type=float, default=20.0, help="setpoint stream rate to the vehicle, Hz (>= 10)")
+    p.add_argument("--origin-ned", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("N", "E", "D"),
+                   help="the vehicle's local NED origin relative to the arena corner, m")  # fmt: skip
+    p.add_argument("--no-arm", action="store_true", help="do not arm and enter offboard (monitor only)")
+    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.set_defaults(func=cmd_bridge)
+
+    p = sub.add_parser("vehicles", help="simulated PX4-style MAVLink vehicles flying in the PyBullet world")
+    _add_world_args(p)
+    p.add_argument("--seed", type=int, default=0, help="scenario seed (episode i flies seed + i)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--position-rate", type=float, default=50.0, help="LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate, Hz")
+    p.add_argument("--episodes", type=int, default=None, help="stop after this many episodes (default: run until ^C)")
+    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.set_defaults(func=cmd_vehicles)
 
     p = sub.add_parser("curves", help="plot training curves (return, success vs env steps) of runs")
     p.add_argument("runs", nargs="+", help="run folders (each with progress.csv)")

@@ -1,1 +1,1 @@
-"""placeholder"""
+"""EC-InforMAPPO, InforMAPPO and the curriculum (torch)."""
