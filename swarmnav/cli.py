@@ -132,6 +132,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
         rows = [figures]
         print_table("training throughput (rollouts and updates together)", rows,
                     ["algo", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
+    elif args.target == "runtime":
+        from swarmnav.runtime.bench import bench_runtime
+
+        if not args.onnx:
+            raise SwarmnavError("bench runtime needs --onnx PATH")
+        figures = bench_runtime(args.onnx[0], ticks=args.calls)
+        rows = [{"mode": m, **figures[m]} for m in ("swarm", "one_vehicle")]
+        print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + safety, one thread)", rows,
+                    ["mode", "median_us", "p90_us", "p99_us", "samples"])  # fmt: skip
     elif args.target == "actor":
         from swarmnav.export.bench import bench_actor
 
@@ -254,6 +263,15 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
     )  # fmt: skip
 
 
+def cmd_fly(args: argparse.Namespace) -> int:
+    from swarmnav.runtime.fly import run_fly
+
+    if (args.vehicle is None) == (not args.swarm):
+        raise SwarmnavError("fly needs exactly one of --vehicle ID (onboard, one vehicle) or --swarm (all vehicles)")
+    return run_fly(args.onnx, args.mission, args.vehicle, args.rate, args.trigger, args.zenoh_config, args.zenoh_port,
+                   args.duration)  # fmt: skip
+
+
 # -- the parser ----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarmnav", description=__doc__.splitlines()[0])
@@ -280,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")
-    p.add_argument("target", choices=("world", "train", "actor"))
+    p.add_argument("target", choices=("world", "train", "actor", "runtime"))
     p.add_argument("--onnx", nargs="+", default=[], help="bench actor: exported actors to time")
     p.add_argument("--torch", nargs="*", default=[], help="bench actor: checkpoints to time in torch eager")
     p.add_argument("--calls", type=int, default=5000, help="bench actor: timed calls per configuration")
@@ -342,6 +360,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-arm", action="store_true", help="do not arm and enter offboard (monitor only)")
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_bridge)
+
+    p = sub.add_parser("fly", help="the onboard runtime: telemetry in over Zenoh, acceleration setpoints out")
+    p.add_argument("--onnx", required=True, help="exported actor (.onnx)")
+    p.add_argument("--mission", required=True, help="mission JSON (swarmnav world --mission-out writes one)")
+    p.add_argument("--vehicle", type=int, default=None, help="fly this one vehicle (its MAVLink system id)")
+    p.add_argument("--swarm", action="store_true", help="fly every vehicle of the mission in one process")
+    p.add_argument("--rate", type=float, default=10.0, help="tick rate, Hz (up to 50)")
+    p.add_argument("--trigger", choices=("timer", "telemetry"), default="timer",
+                   help="tick on the clock, or when every vehicle has reported a new step (lockstep SIL)")  # fmt: skip
+    p.add_argument("--zenoh-config", default=None)
+    p.add_argument("--zenoh-port", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("vehicles", help="simulated PX4-style MAVLink vehicles flying in the PyBullet world")
     _add_world_args(p)

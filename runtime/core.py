@@ -1,0 +1,136 @@
+"""One tick of the onboard runtime, without any I/O: latest telemetry in, setpoints out.
+
+`RuntimeCore` keeps the latest accepted telemetry of every vehicle of the mission, and on
+each tick builds the neighbour graph of its ego vehicles (one vehicle onboard, or the whole
+swarm batched into one onnxruntime call), runs the actor and applies the safety layer.
+The Zenoh process around it is runtime/fly.py; benchmarks and tests drive it directly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarmnav.runtime.actor import OnnxActor
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import build_neighbour_graph
+from swarmnav.runtime.mission import Mission
+from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, clamp, geofence
+from swarmnav.runtime.wire import (
+    FLAG_CLAMPED,
+    FLAG_GEOFENCE,
+    FLAG_HOLD_BAD_OUTPUT,
+    FLAG_HOLD_STALE_SELF,
+    FLAG_POLICY,
+    Setpoint,
+    Telemetry,
+)
+
+
+@dataclass
+class _Latest:
+    telemetry: Telemetry
+    received_s: float  # local monotonic receive time
+
+
+class RuntimeCore:
+    def __init__(
+        self,
+        actor: OnnxActor,
+        mission: Mission,
+        egos: list[int],
+        safety: SafetyConfig | None = None,
+    ) -> None:
+        self.actor = actor
+        self.mission = mission
+        self.safety = safety or SafetyConfig()
+        for vid in egos:
+            mission.index_of(vid)  # raises for a vehicle not in the mission
+        if abs(mission.sensor_range_m - actor.sensor_range_m) > 1e-9:
+            raise SwarmnavError(
+                f"mission sensor range {mission.sensor_range_m} m differs from the model's {actor.sensor_range_m} m"
+            )
+        self.egos = list(egos)
+        self.counters = SafetyCounters()
+        self._latest: dict[int, _Latest] = {}
+        self._seq = 0
+        self._targets = {vid: mission.targets[i] for i, vid in enumerate(mission.vehicle_ids)}
+        arena = np.asarray(mission.arena_size_m, dtype=np.float64)
+        margin = mission.uav_radius_m + self.safety.geofence_margin_m
+        self._fence_low, self._fence_high = np.full(3, margin), arena - margin
+
+    # -- input ---------------------------------------------------------------------------------
+    def accept(self, telemetry: Telemetry, received_s: float | None = None) -> None:
+        """Take a decoded (already validated) telemetry record; records of unknown vehicles are dropped."""
+        if telemetry.vehicle not in self._targets:
+            self.counters.extra["telemetry_unknown_vehicle"] = self.counters.extra.get("telemetry_unknown_vehicle", 0) + 1
+            return
+        self.counters.telemetry_received += 1
+        self._latest[telemetry.vehicle] = _Latest(telemetry, time.monotonic() if received_s is None else received_s)
+
+    def reject(self) -> None:
+        self.counters.telemetry_rejected += 1
+
+    def latest_boot_ms(self) -> dict[int, int]:
+        return {vid: item.telemetry.t_boot_ms for vid, item in self._latest.items()}
+
+    # -- the tick ------------------------------------------------------------------------------
+    def tick(self, now_s: float | None = None) -> list[Setpoint]:
+        """Setpoints for every ego vehicle that has telemetry (a brake-and-hold for stale ones)."""
+        now_s = time.monotonic() if now_s is None else now_s
+        cfg, c = self.safety, self.counters
+        c.ticks += 1
+        a_max = self.actor.a_max_mps2
+        fresh = [vid for vid, item in self._latest.items() if now_s - item.received_s <= cfg.stale_neighbour_s]
+        stale = len(self._latest) - len(fresh)
+        c.neighbours_dropped_stale += stale
+        setpoints: list[Setpoint] = []
+        flying: list[int] = []
+        wall_ns = time.time_ns()
+        for vid in self.egos:
+            item = self._latest.get(vid)
+            if item is None:
+                c.hold_no_telemetry += 1
+                continue  # nothing known about ourselves: nothing to command
+            if now_s - item.received_s > cfg.stale_self_s:
+                c.hold_stale_self += 1
+                setpoints.append(self._setpoint(vid, item.telemetry, brake(item.telemetry.velocity, a_max,
+                                                cfg.hold_time_constant_s), FLAG_HOLD_STALE_SELF, wall_ns))  # fmt: skip
+                continue
+            flying.append(vid)
+        if flying:
+            order = sorted(fresh)
+            tel = [self._latest[v].telemetry for v in order]
+            p = np.array([t.position for t in tel], dtype=np.float64)
+            v = np.array([t.velocity for t in tel], dtype=np.float64)
+            targets = np.array([self._targets[vid] for vid in order])
+            ego_idx = [order.index(vid) for vid in flying]
+            graph = build_neighbour_graph(
+                p, v, targets, self.mission.obstacles, self.mission.arena_size_m,
+                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx,
+            )  # fmt: skip
+            accel = self.actor.accelerations(graph).astype(np.float64)
+            bad = ~np.isfinite(accel).all(axis=-1)
+            flags = np.zeros(len(flying), dtype=np.int64)
+            if bad.any():
+                c.hold_bad_output += int(bad.sum())
+                accel[bad] = brake(v[ego_idx][bad], a_max, cfg.hold_time_constant_s)
+                flags[bad] |= FLAG_HOLD_BAD_OUTPUT
+            accel, clamped = clamp(accel, a_max)
+            c.clamped += int(clamped.sum())
+            flags[clamped] |= FLAG_CLAMPED
+            accel, fenced = geofence(p[ego_idx], v[ego_idx], accel, self._fence_low, self._fence_high, a_max)
+            c.geofence += int(fenced.sum())
+            flags[fenced] |= FLAG_GEOFENCE
+            for row, vid in enumerate(flying):
+                setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, accel[row],
+                                                int(flags[row]) or FLAG_POLICY, wall_ns))  # fmt: skip
+        c.setpoints += len(setpoints)
+        return setpoints
+
+    def _setpoint(self, vid: int, source: Telemetry, accel, flags: int, wall_ns: int) -> Setpoint:
+        self._seq += 1
+        return Setpoint(vehicle=vid, seq=self._seq, t_wall_ns=wall_ns, t_boot_ms=source.t_boot_ms,
+                        acceleration=tuple(float(x) for x in accel), flags=flags)  # fmt: skip

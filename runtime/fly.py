@@ -1,0 +1,174 @@
+"""`swarmnav fly`: the onboard runtime process.
+
+Subscribes to every vehicle's telemetry of the swarm on Zenoh, ticks (default 10 Hz, up to
+50 Hz), and publishes each ego vehicle's acceleration setpoint (congestion control BLOCK).
+``--vehicle ID`` runs one vehicle (onboard); ``--swarm`` runs all of the mission's
+vehicles in one process, batched into one onnxruntime call per tick.
+
+Triggers: ``timer`` ticks on the wall clock (flight, realtime SIL); ``telemetry`` ticks as
+soon as every live vehicle has reported the same newest time_boot_ms (one round of
+lockstep SIL), with the timer period as a fallback.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+from swarmnav.runtime.actor import OnnxActor
+from swarmnav.runtime.core import RuntimeCore
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.mission import load_mission
+from swarmnav.runtime.safety import SafetyConfig
+from swarmnav.runtime.wire import WireError, counters_key, decode_telemetry, encode_setpoint, key
+from swarmnav.runtime.zenoh_session import open_session
+
+MAX_RATE_HZ = 50.0
+
+
+class FlyProcess:
+    def __init__(
+        self,
+        onnx_path: str | Path,
+        mission_path: str | Path,
+        *,
+        vehicle: int | None = None,
+        rate_hz: float = 10.0,
+        trigger: str = "timer",
+        zenoh_config: str | None = None,
+        zenoh_port: int | None = None,
+        safety: SafetyConfig | None = None,
+        name: str | None = None,
+    ) -> None:
+        if not 0 < rate_hz <= MAX_RATE_HZ:
+            raise SwarmnavError(f"--rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
+        if trigger not in ("timer", "telemetry"):
+            raise SwarmnavError(f"unknown trigger {trigger!r}: timer or telemetry")
+        self.mission = load_mission(mission_path)
+        self.actor = OnnxActor(onnx_path)
+        egos = list(self.mission.vehicle_ids) if vehicle is None else [vehicle]
+        self.core = RuntimeCore(self.actor, self.mission, egos, safety)
+        self.period_s = 1.0 / rate_hz
+        self.trigger = trigger
+        self.name = name or ("swarm" if vehicle is None else f"vehicle{vehicle}")
+        self.swarm = self.mission.swarm
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._last_ticked_boot_ms = -1
+        self.session = open_session(zenoh_config, zenoh_port)
+        import zenoh
+
+        self._subscriber = self.session.declare_subscriber(key(self.swarm, "*", "telemetry"), self._on_telemetry)
+        self._publishers = {
+            vid: self.session.declare_publisher(key(self.swarm, vid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK)
+            for vid in egos
+        }
+        self._counter_pub = self.session.declare_publisher(counters_key(self.swarm, self.name))
+        self._closed = False
+
+    def _on_telemetry(self, sample) -> None:
+        try:
+            telemetry = decode_telemetry(sample.payload.to_bytes())
+        except WireError:
+            with self._lock:
+                self.core.reject()
+            return
+        with self._lock:
+            self.core.accept(telemetry)
+        self._wake.set()
+
+    def _round_complete(self) -> bool:
+        """Telemetry trigger: every live vehicle reported the same newest time_boot_ms, not ticked yet."""
+        boot = self.core.latest_boot_ms()
+        if not boot:
+            return False
+        newest = max(boot.values())
+        return newest > self._last_ticked_boot_ms and all(b == newest for b in boot.values())
+
+    def tick_once(self) -> int:
+        with self._lock:
+            setpoints = self.core.tick()
+            boot = self.core.latest_boot_ms()
+        if boot:
+            self._last_ticked_boot_ms = max(boot.values())
+        for sp in setpoints:
+            self._publishers[sp.vehicle].put(encode_setpoint(sp))
+        return len(setpoints)
+
+    def run(self, duration_s: float | None = None) -> None:
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        next_tick = time.monotonic()
+        next_counters = time.monotonic() + 1.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if t_end is not None and now >= t_end:
+                break
+            if self.trigger == "timer":
+                if now < next_tick:
+                    self._stop.wait(min(next_tick - now, 0.05))
+                    continue
+                next_tick = max(next_tick + self.period_s, now)
+                self.tick_once()
+            else:
+                self._wake.wait(timeout=self.period_s)
+                self._wake.clear()
+                with self._lock:
+                    ready = self._round_complete()
+                if ready or time.monotonic() >= next_tick:
+                    self.tick_once()
+                    next_tick = time.monotonic() + self.period_s
+            if time.monotonic() >= next_counters:
+                self._counter_pub.put(json.dumps(self.counters()))
+                next_counters += 1.0
+
+    def counters(self) -> dict:
+        with self._lock:
+            return self.core.counters.as_dict()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._counter_pub.put(json.dumps(self.counters()))
+        except Exception:
+            pass
+        self._subscriber.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        self._counter_pub.undeclare()
+        self.session.close()
+
+
+def run_fly(
+    onnx: str,
+    mission: str,
+    vehicle: int | None,
+    rate_hz: float,
+    trigger: str,
+    zenoh_config: str | None,
+    zenoh_port: int | None,
+    duration_s: float | None,
+) -> int:
+    proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger,
+                      zenoh_config=zenoh_config, zenoh_port=zenoh_port)  # fmt: skip
+    signal.signal(signal.SIGTERM, lambda *_: proc.stop())
+    what = "all vehicles" if vehicle is None else f"vehicle {vehicle}"
+    print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger)", flush=True)
+    try:
+        proc.run(duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        counters = proc.counters()
+        proc.close()
+        print("runtime counters: " + json.dumps(counters), flush=True)
+    return 0

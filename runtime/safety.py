@@ -1,0 +1,80 @@
+"""Safety around the model: what may reach it, and what may leave it.
+
+In: telemetry older than a limit is stale (own -> brake and hold; a neighbour -> dropped
+from the graph); non-finite or absurd records are rejected at decode (runtime/wire.py).
+Out: a non-finite output becomes hold; outputs are clamped to a_max per axis; a geofence
+brakes any axis whose stopping distance would carry the UAV through the arena's walls.
+Every intervention is counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    stale_self_s: float = 0.5  # own telemetry older than this: hold
+    stale_neighbour_s: float = 1.0  # a neighbour older than this is dropped from the graph
+    hold_time_constant_s: float = 0.4  # braking: a = -v / tau, clamped to a_max
+    geofence_margin_m: float = 0.1  # beyond the UAV radius, inside the arena walls
+
+
+@dataclass
+class SafetyCounters:
+    ticks: int = 0
+    setpoints: int = 0
+    hold_stale_self: int = 0
+    hold_no_telemetry: int = 0
+    hold_bad_output: int = 0
+    neighbours_dropped_stale: int = 0
+    clamped: int = 0
+    geofence: int = 0
+    telemetry_received: int = 0
+    telemetry_rejected: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = {k: v for k, v in vars(self).items() if k != "extra"}
+        d.update(self.extra)
+        return d
+
+
+def brake(velocity: np.ndarray, a_max: float, tau_s: float) -> np.ndarray:
+    """The acceleration that brings the UAV to a stop and holds it there."""
+    return np.clip(-np.asarray(velocity, dtype=np.float64) / tau_s, -a_max, a_max)
+
+
+def clamp(acceleration: np.ndarray, a_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis clamp to [-a_max, a_max]; returns (clamped, which rows changed)."""
+    out = np.clip(acceleration, -a_max, a_max)
+    return out, np.any(out != acceleration, axis=-1)
+
+
+def geofence(
+    position: np.ndarray,
+    velocity: np.ndarray,
+    acceleration: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    a_max: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Brake on every axis where the UAV, moving outward, could not stop before the fence.
+
+    position, velocity, acceleration: (A, 3); low, high: the fence (A, 3) or (3,).
+    Returns the new accelerations and which rows were changed.
+    """
+    stop = velocity * np.abs(velocity) / (2.0 * a_max)  # signed stopping distance at full braking
+    ahead = position + stop
+    out_low = (ahead < low) & (velocity < 0)
+    out_high = (ahead > high) & (velocity > 0)
+    # already beyond the fence: never accelerate further out
+    beyond_low = (position < low) & (acceleration < 0)
+    beyond_high = (position > high) & (acceleration > 0)
+    a = acceleration.copy()
+    a = np.where(out_low, a_max, a)
+    a = np.where(out_high, -a_max, a)
+    a = np.where(beyond_low | beyond_high, 0.0, a)
+    return a, np.any(a != acceleration, axis=-1)

@@ -1,0 +1,242 @@
+"""The onboard runtime: light imports, contract checks, safety, and a real Zenoh round trip."""
+
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from swarmnav.export.onnx_export import export_onnx
+from swarmnav.runtime.actor import OnnxActor
+from swarmnav.runtime.core import RuntimeCore
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.mission import load_mission, make_mission, parse_mission, write_mission
+from swarmnav.runtime.safety import SafetyConfig, brake, geofence
+from swarmnav.runtime.wire import (
+    FLAG_GEOFENCE,
+    FLAG_HOLD_STALE_SELF,
+    Setpoint,
+    Telemetry,
+    WireError,
+    decode_setpoint,
+    decode_telemetry,
+    encode_setpoint,
+    encode_telemetry,
+    key,
+)
+from swarmnav.sim_hil.scenario import WorldConfig, generate_scenario, scenario_config
+from swarmnav.train.checkpoint import actor_payload, save_atomic
+from swarmnav.train.config import MAPPOConfig
+from swarmnav.train.networks import GraphActor
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rt")
+    torch.manual_seed(0)
+    actor = GraphActor()
+    with torch.no_grad():
+        actor.head[-1].weight.normal_(0, 0.5)
+    pt = d / "a.pt"
+    save_atomic(actor_payload(actor, MAPPOConfig(), WorldConfig(), trained_env_steps=0), pt)
+    return export_onnx(pt, d / "a.onnx")
+
+
+@pytest.fixture(scope="module")
+def mission_file(tmp_path_factory):
+    cfg = scenario_config("hard")
+    s = generate_scenario(cfg, 3)
+    path = tmp_path_factory.mktemp("mission") / "mission.json"
+    write_mission(make_mission(s.starts, s.targets, s.obstacles, swarm="t", scenario={"name": "hard", "seed": 3}), path)
+    return path
+
+
+def telemetry_for(mission, t_boot_ms=100, velocity=(0.0, 0.0, 0.0)):
+    return [Telemetry(vid, 1, time.time_ns(), t_boot_ms, tuple(mission.starts[i]), velocity)
+            for i, vid in enumerate(mission.vehicle_ids)]  # fmt: skip
+
+
+def test_runtime_imports_and_ticks_without_torch_or_pybullet(model, mission_file):
+    code = textwrap.dedent(f"""
+        import sys, builtins
+        real_import = builtins.__import__
+        def guard(name, *a, **k):
+            if name.split('.')[0] in ('torch', 'pybullet'):
+                raise ImportError('the runtime must not import ' + name)
+            return real_import(name, *a, **k)
+        builtins.__import__ = guard
+        from swarmnav.runtime.actor import OnnxActor
+        from swarmnav.runtime.core import RuntimeCore
+        from swarmnav.runtime.mission import load_mission
+        from swarmnav.runtime.wire import Telemetry
+        import swarmnav.runtime.fly, swarmnav.cli
+        m = load_mission({str(mission_file)!r})
+        core = RuntimeCore(OnnxActor({str(model)!r}), m, list(m.vehicle_ids))
+        for i, vid in enumerate(m.vehicle_ids):
+            core.accept(Telemetry(vid, 1, 0, 100, tuple(m.starts[i]), (0.0, 0.0, 0.0)))
+        sp = core.tick()
+        assert len(sp) == 5, sp
+        assert 'torch' not in sys.modules and 'pybullet' not in sys.modules
+        print('ok')
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "ok"
+
+
+def test_swarm_tick_equals_the_graph_and_actor_applied_directly(model, mission_file):
+    from swarmnav.runtime.graph import build_neighbour_graph
+
+    m = load_mission(mission_file)
+    actor = OnnxActor(model)
+    core = RuntimeCore(actor, m, list(m.vehicle_ids))
+    for t in telemetry_for(m, velocity=(0.1, 0.0, 0.0)):
+        core.accept(t)
+    setpoints = core.tick()
+    g = build_neighbour_graph(m.starts, np.tile([0.1, 0, 0], (5, 1)), m.targets, m.obstacles, m.arena_size_m)
+    expected = actor.accelerations(g)
+    got = np.array([sp.acceleration for sp in setpoints])
+    np.testing.assert_allclose(got, np.clip(expected, -2, 2), atol=1e-6)
+    assert [sp.t_boot_ms for sp in setpoints] == [100] * 5
+    # one vehicle onboard gives the same setpoint as its row in the swarm
+    one = RuntimeCore(actor, m, [3])
+    for t in telemetry_for(m, velocity=(0.1, 0.0, 0.0)):
+        one.accept(t)
+    np.testing.assert_allclose(one.tick()[0].acceleration, got[2], atol=1e-6)
+
+
+def test_stale_own_telemetry_brakes_and_stale_neighbours_are_dropped(model, mission_file):
+    m = load_mission(mission_file)
+    core = RuntimeCore(OnnxActor(model), m, [1, 2], SafetyConfig(stale_self_s=0.5, stale_neighbour_s=1.0))
+    now = 1000.0
+    tel = telemetry_for(m, velocity=(1.0, -0.5, 0.0))
+    core.accept(tel[0], received_s=now - 0.8)  # vehicle 1: stale for itself, still a fresh-enough neighbour
+    core.accept(tel[1], received_s=now)
+    core.accept(tel[2], received_s=now - 5.0)  # vehicle 3: gone
+    sp = {s.vehicle: s for s in core.tick(now)}
+    assert sp[1].flags == FLAG_HOLD_STALE_SELF
+    np.testing.assert_allclose(sp[1].acceleration, brake(np.array([1.0, -0.5, 0.0]), 2.0, 0.4))
+    assert core.counters.hold_stale_self == 1 and core.counters.neighbours_dropped_stale == 1
+    assert not sp[2].flags & FLAG_HOLD_STALE_SELF
+
+
+def test_geofence_brakes_toward_the_inside():
+    p = np.array([[0.5, 3.0, 1.0], [3.0, 3.0, 1.0]])
+    v = np.array([[-1.5, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    a = np.array([[-2.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    out, changed = geofence(p, v, a, np.full(3, 0.3), np.array([5.7, 5.7, 1.7]), 2.0)
+    assert changed.tolist() == [True, False]
+    assert out[0, 0] == 2.0 and out[1, 0] == 1.0
+
+
+def test_geofence_flag_reaches_the_setpoint(model, mission_file):
+    m = load_mission(mission_file)
+    core = RuntimeCore(OnnxActor(model), m, [1])
+    t = Telemetry(1, 1, 0, 5, (0.35, 3.0, 1.0), (-1.5, 0.0, 0.0))
+    core.accept(t)
+    sp = core.tick()[0]
+    assert sp.flags & FLAG_GEOFENCE and sp.acceleration[0] > 0
+
+
+def test_wire_rejects_garbage_wrong_versions_and_nan():
+    t = Telemetry(2, 7, 123, 456, (1.0, 2.0, 0.5), (0.1, 0.0, 0.0))
+    data = encode_telemetry(t)
+    assert decode_telemetry(data).vehicle == 2
+    for bad, message in [
+        (b"", "shorter"),
+        (b"xx" + data[2:], "not a swarmnav"),
+        (data[:2] + bytes([2]) + data[3:], "kind"),
+        (data[:3] + bytes([9]) + data[4:], "version"),
+        (data[:-1], "bytes"),
+        (encode_telemetry(Telemetry(2, 7, 123, 456, (float("nan"), 0, 0), (0, 0, 0))), "not finite"),
+        (encode_telemetry(Telemetry(2, 7, 123, 456, (0, 0, 0), (1e6, 0, 0))), "absurd"),
+    ]:
+        with pytest.raises(WireError, match=message):
+            decode_telemetry(bad)
+    with pytest.raises(WireError):
+        decode_setpoint(data)  # a telemetry payload on the setpoint key
+    sp = Setpoint(2, 1, 5, 456, (0.5, -0.5, 0.0), 0)
+    assert decode_setpoint(encode_setpoint(sp)) == sp
+
+
+def test_mission_validation(tmp_path, mission_file):
+    data = json.loads(mission_file.read_text())
+    assert parse_mission(data).vehicle_ids == (1, 2, 3, 4, 5)
+    for mutate, message in [
+        (lambda d: d.update(format="other"), "not a swarmnav.mission/1"),
+        (lambda d: d["vehicles"][0].update(target=[0, "x", 1]), "malformed|finite"),
+        (lambda d: d["vehicles"][1].update(id=1), "unique"),
+        (lambda d: d.update(vehicles=[]), "no vehicles"),
+        (lambda d: d["vehicles"][0].update(start=[float("nan"), 0, 0]), "finite"),
+    ]:
+        broken = json.loads(json.dumps(data))
+        mutate(broken)
+        with pytest.raises(SwarmnavError, match=message):
+            parse_mission(broken)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(SwarmnavError, match="not valid JSON"):
+        load_mission(tmp_path / "bad.json")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_fly_process_over_real_zenoh(model, mission_file):
+    """Telemetry in, setpoints out, over real Zenoh; garbage is counted and flying goes on."""
+    import zenoh
+
+    from swarmnav.runtime.fly import FlyProcess
+    from swarmnav.runtime.zenoh_session import open_session
+
+    port = free_port()
+    proc = FlyProcess(model, mission_file, rate_hz=20, zenoh_port=port)
+    runner = threading.Thread(target=proc.run, kwargs={"duration_s": 20}, daemon=True)
+    runner.start()
+    peer = open_session(port=port)
+    got: dict[int, list] = {}
+    sub = peer.declare_subscriber(key("t", "*", "setpoint"), lambda s: got.setdefault(
+        decode_setpoint(s.payload.to_bytes()).vehicle, []).append(decode_setpoint(s.payload.to_bytes())))  # fmt: skip
+    m = load_mission(mission_file)
+    pubs = {vid: peer.declare_publisher(key("t", vid, "telemetry"), congestion_control=zenoh.CongestionControl.BLOCK)
+            for vid in m.vehicle_ids}  # fmt: skip
+    try:
+        deadline = time.monotonic() + 10
+        step = 0
+        while time.monotonic() < deadline and not all(len(got.get(v, [])) >= 5 for v in m.vehicle_ids):
+            step += 1
+            for t in telemetry_for(m, t_boot_ms=step * 100):
+                pubs[t.vehicle].put(encode_telemetry(t))
+            pubs[1].put(b"garbage")
+            pubs[2].put(b"SN\x01\x09" + bytes(73))  # wrong wire version
+            time.sleep(0.05)
+        assert all(len(got.get(v, [])) >= 5 for v in m.vehicle_ids), {v: len(x) for v, x in got.items()}
+        counters = proc.counters()
+        assert counters["telemetry_rejected"] >= 2 and counters["telemetry_received"] >= 25
+        # vehicle 4 stops reporting: it drops out of the others' graphs and its own runtime holds
+        time.sleep(0.0)
+        t_stop = time.monotonic()
+        while time.monotonic() - t_stop < 1.5:
+            step += 1
+            for t in telemetry_for(m, t_boot_ms=step * 100):
+                if t.vehicle != 4:
+                    pubs[t.vehicle].put(encode_telemetry(t))
+            time.sleep(0.05)
+        assert any(sp.flags & FLAG_HOLD_STALE_SELF for sp in got[4])
+        assert proc.counters()["neighbours_dropped_stale"] > 0
+    finally:
+        proc.stop()
+        runner.join(timeout=5)
+        proc.close()
+        sub.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+        peer.close()
