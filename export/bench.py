@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from swarmnav.runtime.actor import INPUT_NAMES, OnnxActor
 from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.graph import build_neighbour_graph
@@ -40,6 +41,7 @@ def bench_actor(onnx_paths: list[str | Path], torch_paths: list[str | Path] | No
                          "parameters": int(actor.metadata.get("parameters", 0)), **stats})  # fmt: skip
     for path in torch_paths or []:
         import torch
+
         from swarmnav.train.checkpoint import load_actor
 
         torch.set_num_threads(1)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from swarmnav.export.onnx_export import sha256_of
 from swarmnav.runtime.actor import INPUT_NAMES
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, scenario_config

@@ -16,6 +16,9 @@ import warnings
 from pathlib import Path
 
 import torch
+from torch import nn
+
+from swarmnav import __version__
 from swarmnav.runtime.actor import INPUT_NAMES, OUTPUT_NAME, REQUIRED_METADATA
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import (
@@ -30,9 +33,6 @@ from swarmnav.runtime.graph import (
 )
 from swarmnav.train.checkpoint import load_actor
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
-from torch import nn
-
-from swarmnav import __version__
 
 OPSET = 18
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from swarmnav.runtime.actor import INPUT_NAMES, OnnxActor, OnnxPolicy
 from swarmnav.runtime.graph import NeighbourGraph, build_neighbour_graph
 from swarmnav.sim_hil.evaluate import evaluate
@@ -30,9 +31,7 @@ def _concat(graphs: list[NeighbourGraph]) -> dict[str, np.ndarray]:
     return {name: np.concatenate([p[name] for p in parts]) for name in INPUT_NAMES}
 
 
-def recorded_observations(
-    policy: TorchPolicy, per_scenario: int = 3400, seed: int = 2_000_000
-) -> dict[str, np.ndarray]:
+def recorded_observations(policy: TorchPolicy, per_scenario: int = 3400, seed: int = 2_000_000) -> dict[str, np.ndarray]:
     """Graphs met while the policy flies (with exploration noise, to cover more states)."""
     graphs = []
     rng = np.random.default_rng(seed)
@@ -67,9 +66,7 @@ def edge_case_observations(k: int) -> dict[str, np.ndarray]:
     cases.append(build_neighbour_graph(p, rng.normal(0, 1, (2, 3)), p[::-1], cloud, arena, k=k))
     # entities exactly at sensor range (2.0 m), UAV and obstacle
     p = np.array([[1.0, 3.0, 1.0], [3.0, 3.0, 1.0]])
-    cases.append(
-        build_neighbour_graph(p, np.zeros((2, 3)), p + [0, 1, 0], np.array([[1.0, 1.0, 1.0]]), (60, 60, 20), k=k)
-    )
+    cases.append(build_neighbour_graph(p, np.zeros((2, 3)), p + [0, 1, 0], np.array([[1.0, 1.0, 1.0]]), (60, 60, 20), k=k))
     # an arrived UAV (on its target, hovering) and one flying fast
     s = generate_scenario(cfg, 5)
     v = np.zeros((5, 3))
@@ -110,9 +107,7 @@ def open_loop_parity(policy_path: str | Path, onnx_path: str | Path, observation
     }
 
 
-def closed_loop_parity(
-    policy_path: str | Path, onnx_path: str | Path, episodes: int = 200, seed: int = 1_000_000
-) -> dict:
+def closed_loop_parity(policy_path: str | Path, onnx_path: str | Path, episodes: int = 200, seed: int = 1_000_000) -> dict:
     torch_policy, onnx_policy = TorchPolicy(policy_path), OnnxPolicy(onnx_path)
     report = {}
     for scenario in SCENARIOS:

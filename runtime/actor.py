@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import DEFAULT_K, EDGE_DIM, GRAPH_SCHEMA_VERSION, NODE_DIM, SELF_DIM, NeighbourGraph
 

@@ -64,7 +64,9 @@ class FlyProcess:
 
         self._subscriber = self.session.declare_subscriber(key(self.swarm, "*", "telemetry"), self._on_telemetry)
         self._publishers = {
-            vid: self.session.declare_publisher(key(self.swarm, vid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK)
+            vid: self.session.declare_publisher(
+                key(self.swarm, vid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
             for vid in egos
         }
         self._counter_pub = self.session.declare_publisher(counters_key(self.swarm, self.name))

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from swarmnav.runtime.errors import SwarmnavError
 
 MISSION_FORMAT = "swarmnav.mission/1"
@@ -65,9 +66,7 @@ def make_mission(
             {"id": i + 1, "start": [float(x) for x in s], "target": [float(x) for x in t]}
             for i, (s, t) in enumerate(zip(np.asarray(starts), np.asarray(targets)))
         ],
-        "obstacles": [
-            {"center": [float(x) for x in c], "radius_m": float(obstacle_radius_m)} for c in np.asarray(obstacles)
-        ],
+        "obstacles": [{"center": [float(x) for x in c], "radius_m": float(obstacle_radius_m)} for c in np.asarray(obstacles)],
         "scenario": scenario or {},
     }
 

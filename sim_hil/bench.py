@@ -7,6 +7,7 @@ import os
 import time
 
 import numpy as np
+
 from swarmnav.sim_hil.scenario import scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 

@@ -31,7 +31,7 @@ class EpisodeResult:
         return {
             "seed": int(self.seed),
             "steps": int(self.steps),
-            "returns": [float(r) for r in self.returns],
+            "returns": [round(float(r), 4) for r in self.returns],
             "arrived": [bool(a) for a in self.arrived],
             "collisions": [int(c) for c in self.collisions],
         }

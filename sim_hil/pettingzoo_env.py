@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+
 from swarmnav.runtime.graph import DEFAULT_K, EDGE_DIM, NODE_DIM, SELF_DIM
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld

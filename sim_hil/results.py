@@ -43,12 +43,15 @@ PAPER_TABLE_2 = {
 }
 
 
-def collect_evaluations(root: str | Path) -> list[dict]:
-    root = Path(root)
-    if not root.exists():
-        raise SwarmnavError(f"{root}: no such folder")
+def collect_evaluations(roots: list[str | Path] | str | Path) -> list[dict]:
+    roots = [roots] if isinstance(roots, (str, Path)) else roots
+    paths = []
+    for root in map(Path, roots):
+        if not root.exists():
+            raise SwarmnavError(f"{root}: no such folder")
+        paths.extend(sorted(root.rglob("*.json")))
     found = []
-    for path in sorted(root.rglob("*.json")):
+    for path in paths:
         try:
             data = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError):
@@ -57,7 +60,7 @@ def collect_evaluations(root: str | Path) -> list[dict]:
             data["_path"] = str(path)
             found.append(data)
     if not found:
-        raise SwarmnavError(f"{root}: no evaluation JSONs found (write them with `swarmnav eval --json`)")
+        raise SwarmnavError(f"{', '.join(map(str, roots))}: no evaluation JSONs found (write them with `swarmnav eval --json`)")
     return found
 
 
@@ -99,7 +102,7 @@ def render_table(evaluations: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_results_table(root: str | Path, out: str | Path) -> Path:
+def write_results_table(root, out: str | Path) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(render_table(collect_evaluations(root)))

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import squared_norm
 
@@ -98,8 +99,7 @@ def _sequential_fill(
     while len(placed) < count:
         if drawn >= _MAX_CANDIDATES:
             raise ScenarioError(
-                f"could not place {what}: only {len(placed)} of {count} fit after {drawn} tries "
-                "(the scenario is too dense)"
+                f"could not place {what}: only {len(placed)} of {count} fit after {drawn} tries (the scenario is too dense)"
             )
         pool_size = min(_POOL_SIZE, max(16, 2 * (count - len(placed))))
         pool = rng.uniform(low, high, size=(pool_size, 3))
@@ -166,7 +166,5 @@ def generate_scenario(config: WorldConfig, seed: int) -> Scenario:
                 & _far_from(pool, starts[i : i + 1], config.min_target_distance_m)
             )
 
-        targets = np.vstack(
-            [targets, _sequential_fill(rng, 1, low, high, 0.0, free, f"the target of UAV {i + 1} {among}")]
-        )
+        targets = np.vstack([targets, _sequential_fill(rng, 1, low, high, 0.0, free, f"the target of UAV {i + 1} {among}")])
     return Scenario(seed=seed, obstacles=obstacles, starts=starts, targets=targets)

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from swarmnav.runtime.graph import NeighbourGraph, squared_norm
 from swarmnav.sim_hil.scenario import WorldConfig
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from swarmnav.runtime.graph import build_neighbour_graph
 from swarmnav.sim_hil.scenario import WorldConfig, generate_scenario
 

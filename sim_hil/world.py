@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pybullet
+
 from swarmnav.runtime.graph import DEFAULT_K, NeighbourGraph, build_neighbour_graph, squared_norm
 from swarmnav.sim_hil.metrics import EpisodeResult
 from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario
@@ -123,12 +124,8 @@ class BatchedWorld:
         self._client = pybullet.connect(pybullet.DIRECT)
         cid = self._client
         uav_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.uav_radius_m, physicsClientId=cid)
-        proxy_shape = pybullet.createCollisionShape(
-            pybullet.GEOM_SPHERE, radius=c.uav_radius_m + c.d_safe_m, physicsClientId=cid
-        )
-        obstacle_shape = pybullet.createCollisionShape(
-            pybullet.GEOM_SPHERE, radius=c.obstacle_radius_m, physicsClientId=cid
-        )
+        proxy_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.uav_radius_m + c.d_safe_m, physicsClientId=cid)
+        obstacle_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.obstacle_radius_m, physicsClientId=cid)
         kinds, worlds, indices = [], [], []
 
         def body(shape: int, mass: float, group: int, mask: int, kind: int, world: int, index: int) -> int:
@@ -152,9 +149,7 @@ class BatchedWorld:
                 pybullet.setCollisionFilterPair(u, s, -1, -1, 0, physicsClientId=cid)
                 self._uav_ids[w, i], self._proxy_ids[w, i] = u, s
             for j in range(c.n_obstacles):
-                self._obstacle_ids[w, j] = body(
-                    obstacle_shape, 0.0, _GROUP_OBSTACLE, _GROUP_UAV | _GROUP_PROXY, _OBSTACLE, w, j
-                )
+                self._obstacle_ids[w, j] = body(obstacle_shape, 0.0, _GROUP_OBSTACLE, _GROUP_UAV | _GROUP_PROXY, _OBSTACLE, w, j)
         self._body_kind = np.asarray(kinds)
         self._body_world = np.asarray(worlds)
         self._body_index = np.asarray(indices)

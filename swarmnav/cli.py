@@ -22,9 +22,17 @@ def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") 
 
 
 def _write_json(path: str | None, payload: dict) -> None:
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(payload, indent=2) + "\n")
+    """Indented JSON, except that each per-episode record stays on one line (1000 episodes stay small)."""
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    episodes = payload.get("per_episode")
+    head = {k: v for k, v in payload.items() if k != "per_episode"}
+    text = json.dumps(head, indent=2)
+    if episodes is not None:
+        rows = ",\n    ".join(json.dumps(e, separators=(",", ":")) for e in episodes)
+        text = text[:-2] + f',\n  "per_episode": [\n    {rows}\n  ]\n}}'
+    Path(path).write_text(text + "\n")
 
 
 # -- world ---------------------------------------------------------------------------------------
@@ -97,11 +105,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"  success rate        {s['success_rate']:.1f} %")
     print(f"  collision rate      {s['collision_rate']:.1f} %")
     print(f"  collision frequency {s['collision_frequency']:.3f}")
+    meta = getattr(policy, "meta", None) or getattr(getattr(policy, "actor", None), "metadata", None) or {}
+    extra = {"label": args.label} if args.label else {}
+    if meta.get("trained_env_steps") not in (None, ""):
+        extra["trained_env_steps"] = int(meta["trained_env_steps"])
     _write_json(
         args.json,
         report.to_json(
             policy=args.policy, scenario=config.scenario, seed=args.seed, uavs=config.n_uavs,
-            obstacles=config.n_obstacles,
+            obstacles=config.n_obstacles, **extra,
         ),
     )  # fmt: skip
     return 0
@@ -294,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
     p.add_argument("--worlds", type=int, default=32, help="worlds stepped in parallel (does not change results)")
     p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")
+    p.add_argument("--label", help="row name in the results table (e.g. EC-InforMAPPO-CL)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 
@@ -389,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_curves)
 
     p = sub.add_parser("table", help="regenerate the results table from evaluation JSONs")
-    p.add_argument("--runs", required=True, help="folder searched recursively for evaluation JSONs")
+    p.add_argument("--runs", required=True, nargs="+", help="folders searched recursively for evaluation JSONs")
     p.add_argument("--out", required=True, metavar="MD")
     p.set_defaults(func=cmd_table)
     return parser

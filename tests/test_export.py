@@ -8,6 +8,8 @@ import numpy as np
 import onnx
 import pytest
 import torch
+
+from swarmnav.cli import main
 from swarmnav.export.onnx_export import export_onnx
 from swarmnav.export.parity import closed_loop_parity, open_loop_parity
 from swarmnav.runtime.actor import OnnxActor, OnnxPolicy
@@ -17,8 +19,6 @@ from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.train.checkpoint import actor_payload, save_atomic
 from swarmnav.train.config import MAPPOConfig
 from swarmnav.train.networks import GraphActor
-
-from swarmnav.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.evaluate import evaluate
 from swarmnav.sim_hil.scenario import scenario_config

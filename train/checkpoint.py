@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 import torch
+
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
 from swarmnav.sim_hil.scenario import WorldConfig

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
+
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig, scenario_config
@@ -24,7 +26,6 @@ from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import actor_payload, load_checkpoint, save_atomic
 from swarmnav.train.config import Curriculum, MAPPOConfig
 from swarmnav.train.networks import GraphActor, GraphCritic, squashed_gaussian_log_prob
-from torch import nn
 
 
 class ValueNorm(nn.Module):
@@ -143,8 +144,7 @@ class MAPPOTrainer:
     def _tensors(self, graph: NeighbourGraph) -> tuple[torch.Tensor, ...]:
         x = graph.as_inputs()
         return tuple(
-            torch.from_numpy(x[name]).to(self.device)
-            for name in ("self_features", "node_features", "edge_features", "mask")
+            torch.from_numpy(x[name]).to(self.device) for name in ("self_features", "node_features", "edge_features", "mask")
         )
 
     # -- one update ----------------------------------------------------------------------------

@@ -23,8 +23,9 @@ from __future__ import annotations
 import math
 
 import torch
-from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM
 from torch import nn
+
+from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM
 
 _MASK_FILL = -1e9
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0

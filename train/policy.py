@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from swarmnav.runtime.graph import NeighbourGraph
 from swarmnav.train.checkpoint import load_actor
 
@@ -20,7 +21,5 @@ class TorchPolicy:
     def act(self, graph: NeighbourGraph) -> np.ndarray:
         x = graph.as_inputs()
         with torch.no_grad():
-            mu = self.actor(
-                *(torch.from_numpy(x[n]) for n in ("self_features", "node_features", "edge_features", "mask"))
-            )
+            mu = self.actor(*(torch.from_numpy(x[n]) for n in ("self_features", "node_features", "edge_features", "mask")))
         return torch.tanh(mu).numpy().astype(np.float64).reshape(graph.self_features.shape[:-1] + (3,))
