@@ -56,10 +56,20 @@ class RuntimeCore:
         self.counters = SafetyCounters()
         self._latest: dict[int, _Latest] = {}
         self._seq = 0
+        self.set_mission(mission)
+
+    def set_mission(self, mission: Mission) -> None:
+        """Fly a new mission (new targets and obstacle map) from the next tick on; telemetry is kept."""
+        missing = [vid for vid in self.egos if vid not in mission.vehicle_ids]
+        if missing:
+            raise SwarmnavError(f"the new mission lacks vehicle(s) {missing} that this runtime flies")
+        self.mission = mission
         self._targets = {vid: mission.targets[i] for i, vid in enumerate(mission.vehicle_ids)}
         arena = np.asarray(mission.arena_size_m, dtype=np.float64)
         margin = mission.uav_radius_m + self.safety.geofence_margin_m
         self._fence_low, self._fence_high = np.full(3, margin), arena - margin
+        # telemetry of vehicles that left the mission is forgotten
+        self._latest = {vid: item for vid, item in self._latest.items() if vid in self._targets}
 
     # -- input ---------------------------------------------------------------------------------
     def accept(self, telemetry: Telemetry, received_s: float | None = None) -> None:

@@ -21,9 +21,17 @@ from pathlib import Path
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.core import RuntimeCore
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.mission import load_mission
+from swarmnav.runtime.mission import load_mission, parse_mission
 from swarmnav.runtime.safety import SafetyConfig
-from swarmnav.runtime.wire import WireError, counters_key, decode_telemetry, encode_setpoint, key
+from swarmnav.runtime.wire import (
+    WireError,
+    counters_key,
+    decode_telemetry,
+    encode_setpoint,
+    key,
+    mission_ack_key,
+    mission_key,
+)
 from swarmnav.runtime.zenoh_session import open_session
 
 MAX_RATE_HZ = 50.0
@@ -63,6 +71,10 @@ class FlyProcess:
         import zenoh
 
         self._subscriber = self.session.declare_subscriber(key(self.swarm, "*", "telemetry"), self._on_telemetry)
+        self._mission_sub = self.session.declare_subscriber(mission_key(self.swarm), self._on_mission)
+        self._mission_ack = self.session.declare_publisher(
+            mission_ack_key(self.swarm, self.name), congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._publishers = {
             vid: self.session.declare_publisher(
                 key(self.swarm, vid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
@@ -82,6 +94,20 @@ class FlyProcess:
         with self._lock:
             self.core.accept(telemetry)
         self._wake.set()
+
+    def _on_mission(self, sample) -> None:
+        """A new mission (next SIL episode, or a re-plan): swap it in and acknowledge with its scenario."""
+        try:
+            mission = parse_mission(json.loads(sample.payload.to_bytes()), "mission update")
+            with self._lock:
+                self.core.set_mission(mission)
+                self._last_ticked_boot_ms = -1
+        except (SwarmnavError, ValueError, UnicodeDecodeError) as exc:
+            with self._lock:
+                self.core.counters.extra["missions_rejected"] = self.core.counters.extra.get("missions_rejected", 0) + 1
+            print(f"rejected mission update: {exc}", flush=True)
+            return
+        self._mission_ack.put(json.dumps(mission.scenario))
 
     def _round_complete(self) -> bool:
         """Telemetry trigger: every live vehicle reported the same newest time_boot_ms, not ticked yet."""
@@ -144,6 +170,8 @@ class FlyProcess:
         except Exception:
             pass
         self._subscriber.undeclare()
+        self._mission_sub.undeclare()
+        self._mission_ack.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
         self._counter_pub.undeclare()

@@ -6,6 +6,8 @@ Keys (``<vehicle>`` is the MAVLink system id)::
     swarmnav/<swarm>/<vehicle>/setpoint    runtime -> bridge   Setpoint (congestion control BLOCK)
     swarmnav/<swarm>/<vehicle>/state       bridge -> anyone    LinkState
     swarmnav/<swarm>/<vehicle>/alive       liveliness token of a live vehicle (held by its bridge)
+    swarmnav/<swarm>/mission               anyone -> runtime  JSON mission (swarmnav.mission/1) to fly from now on
+    swarmnav/<swarm>/runtime/<name>/mission_ack   runtime -> anyone   the swapped-in mission's "scenario" object
     swarmnav/<swarm>/runtime/<name>/counters   runtime -> anyone   JSON counters
 
 Payloads are little-endian structs behind a 4-byte header ``b"SN" kind version``; a
@@ -61,6 +63,16 @@ def key(swarm: str, vehicle: int | str, topic: str) -> str:
 
 def counters_key(swarm: str, name: str) -> str:
     return f"swarmnav/{swarm}/runtime/{name}/counters"
+
+
+def mission_key(swarm: str) -> str:
+    """The swarm's current mission (JSON, swarmnav.mission/1): a runtime swaps it in when it changes."""
+    return f"swarmnav/{swarm}/mission"
+
+
+def mission_ack_key(swarm: str, name: str) -> str:
+    """A runtime acknowledges each mission it swapped in with the mission's `scenario` object (JSON)."""
+    return f"swarmnav/{swarm}/runtime/{name}/mission_ack"
 
 
 def vehicle_from_key(key_expr: str) -> int:
