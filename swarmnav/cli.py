@@ -123,6 +123,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from swarmnav.runtime.benchmark import print_table, write_json
 
+    if args.target == "report":
+        from swarmnav.runtime.bench_report import write_benchmark_report
+
+        print(f"wrote {write_benchmark_report(args.folder, args.out)}")
+        return 0
     if args.target == "world":
         from swarmnav.sim_hil.bench import bench_world
 
@@ -141,6 +146,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from swarmnav.train.bench import bench_train
 
         figures = bench_train(args.algo, seconds=args.seconds)
+        cost = figures["actor_cost"]
+        cost_rows = [{"form": form, **cost[form]} for form in ("factorised", "literal")]
+        print_table(f"actor cost per agent (torch, {cost['torch_threads']} threads, batch {cost['batch']}, K={cost['k']})",
+                    cost_rows, ["form", "forward_us_per_agent", "forward_backward_us_per_agent"])  # fmt: skip
         rows = [figures]
         print_table("training throughput (rollouts and updates together)", rows,
                     ["algo", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
@@ -163,6 +172,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     ["model", "runtime", "batch", "parameters", "median_us", "p99_us"])  # fmt: skip
     else:
         raise SwarmnavError(f"unknown benchmark {args.target!r}")
+    if args.note:
+        figures["note"] = args.note
     write_json(args.json, args.target, figures)
     return 0
 
@@ -311,7 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")
-    p.add_argument("target", choices=("world", "train", "actor", "runtime"))
+    p.add_argument("target", choices=("world", "train", "actor", "runtime", "report"))
+    p.add_argument("--folder", default="docs/bench", help="bench report: folder of benchmark JSONs")
+    p.add_argument("--out", default="docs/BENCHMARKS.md", help="bench report: markdown to write")
+    p.add_argument("--note", default="", help="a note stored with the figures (e.g. what else was running)")
     p.add_argument("--onnx", nargs="+", default=[], help="bench actor: exported actors to time")
     p.add_argument("--torch", nargs="*", default=[], help="bench actor: checkpoints to time in torch eager")
     p.add_argument("--calls", type=int, default=5000, help="bench actor: timed calls per configuration")
