@@ -29,6 +29,7 @@ SCENARIOS = ("easy", "medium", "hard")
 class DistillConfig:
     hidden_dim: int = 20  # 2 layers at 20 cost 23% of the 64-wide teacher's FLOPs (goal: <= 25%)
     gnn_layers: int = 2
+    attention_heads: int = 1
     steps: int = 300_000  # env steps flown over all rounds
     rounds: int = 6
     n_worlds: int = 16
@@ -48,7 +49,7 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     teacher, meta = load_actor(teacher_path)
     k = int(meta["k"])
     tied = meta["algo"] == "informappo"
-    student = GraphActor(cfg.hidden_dim, cfg.gnn_layers, tied_edge=tied)
+    student = GraphActor(cfg.hidden_dim, cfg.gnn_layers, tied_edge=tied, heads=cfg.attention_heads)
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
@@ -96,13 +97,16 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
         "kind": ACTOR_KIND,
         "hidden_dim": cfg.hidden_dim,
         "gnn_layers": cfg.gnn_layers,
+        "attention_heads": cfg.attention_heads,
         "actor": {key: value.detach().clone() for key, value in student.state_dict().items()},
         "distilled_from": str(teacher_path),
         "teacher_sha256": sha256_of(teacher_path),
         "teacher_parameters": count_parameters(teacher),
-        "teacher_flops_per_agent": actor_flops_per_agent(int(meta["hidden_dim"]), int(meta["gnn_layers"]), k),
+        "teacher_flops_per_agent": actor_flops_per_agent(
+            int(meta["hidden_dim"]), int(meta["gnn_layers"]), k, heads=int(meta.get("attention_heads", 1))
+        ),
         "parameters": count_parameters(student),
-        "flops_per_agent": actor_flops_per_agent(cfg.hidden_dim, cfg.gnn_layers, k),
+        "flops_per_agent": actor_flops_per_agent(cfg.hidden_dim, cfg.gnn_layers, k, heads=cfg.attention_heads),
         "distill_env_steps": cfg.steps,
     }
     if "schema" not in payload:

@@ -79,7 +79,7 @@ def export_onnx(policy_path: str | Path, out_path: str | Path, evaluation: dict 
             verbose=False,
         )  # fmt: skip
     proto = program.model_proto
-    hidden, layers = int(meta["hidden_dim"]), int(meta["gnn_layers"])
+    hidden, layers, heads = int(meta["hidden_dim"]), int(meta["gnn_layers"]), int(meta.get("attention_heads", 1))
     props = {
         "swarmnav_version": __version__,
         "observation_schema": GRAPH_SCHEMA_VERSION,
@@ -99,8 +99,9 @@ def export_onnx(policy_path: str | Path, out_path: str | Path, evaluation: dict 
         "algorithm": str(meta["algo"]),
         "hidden_dim": str(hidden),
         "gnn_layers": str(layers),
+        "attention_heads": str(heads),
         "parameters": str(count_parameters(actor)),
-        "flops_per_agent": str(actor_flops_per_agent(hidden, layers, k)),
+        "flops_per_agent": str(actor_flops_per_agent(hidden, layers, k, heads=heads)),
         "trained_env_steps": str(meta.get("trained_env_steps", "")),
         "curriculum": str(meta.get("curriculum", "")),
         "distilled_from_sha256": str(meta.get("teacher_sha256", "")),

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from swarmnav.runtime.graph import (
     EDGE_DIM,
     ENTITY_TYPES,

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.sim_hil.world import REWARD_TERMS, reward_terms
 

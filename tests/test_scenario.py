@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from swarmnav.sim_hil.scenario import SCENARIO_OBSTACLES, ScenarioError, generate_scenario, scenario_config
 
 

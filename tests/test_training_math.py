@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from swarmnav.train.mappo import ValueNorm, compute_gae
 from swarmnav.train.networks import GraphActor, StarAttention, squashed_gaussian_log_prob
 
@@ -46,27 +47,28 @@ def test_value_norm_tracks_mean_and_std():
 
 
 def naive_attention(layer: StarAttention, h, slots, mask):
-    """The paper's formula computed literally: K_ij, V_ij per slot, softmax over unmasked j."""
+    """The paper's formula computed literally: K_ij, V_ij per slot, softmax over unmasked j, per head."""
     w_k, w_v = layer.slot_weights()
-    b_k = layer.key.bias
-    keys = slots @ w_k.t() + b_k
+    keys = slots @ w_k.t() + layer.key.bias
     values = slots @ w_v.t() + layer.value.bias
     q = layer.query(h)
+    d = layer.hidden_dim // layer.heads
     out = torch.zeros_like(h)
     for b in range(h.shape[0]):
         idx = mask[b].nonzero().flatten()
         if len(idx) == 0:
             continue
-        logits = keys[b, idx] @ q[b] / np.sqrt(layer.hidden_dim)
-        alpha = torch.softmax(logits, dim=0)
-        out[b] = (alpha[:, None] * values[b, idx]).sum(0)
+        for n in range(layer.heads):
+            cols = slice(n * d, (n + 1) * d)
+            alpha = torch.softmax(keys[b, idx, cols] @ q[b, cols] / np.sqrt(d), dim=0)
+            out[b, cols] = (alpha[:, None] * values[b, idx, cols]).sum(0)
     return out
 
 
-@pytest.mark.parametrize("tied", [False, True])
-def test_factorised_attention_equals_the_formula(tied):
+@pytest.mark.parametrize("tied, heads", [(False, 1), (True, 1), (False, 4), (True, 2)])
+def test_factorised_attention_equals_the_formula(tied, heads):
     torch.manual_seed(1)
-    layer = StarAttention(16, tied_edge=tied)
+    layer = StarAttention(16, tied_edge=tied, heads=heads)
     h, slots = torch.randn(7, 16), torch.randn(7, 9, 21)
     mask = torch.rand(7, 9) > 0.4
     mask[0] = False  # a fully masked row
@@ -82,12 +84,13 @@ def test_fully_masked_actor_input_gives_finite_actions():
     assert torch.isfinite(mu).all()
 
 
-def test_informappo_layer_agrees_with_torch_geometric_transformerconv():
+@pytest.mark.parametrize("heads", [1, 4])
+def test_informappo_layer_agrees_with_torch_geometric_transformerconv(heads):
     tg = pytest.importorskip("torch_geometric.nn")
     torch.manual_seed(2)
     hidden, node_dim, edge_dim = 16, 14, 7
-    layer = StarAttention(hidden, node_dim, edge_dim, tied_edge=True)
-    conv = tg.TransformerConv((node_dim, hidden), hidden, heads=1, edge_dim=edge_dim, root_weight=False)
+    layer = StarAttention(hidden, node_dim, edge_dim, tied_edge=True, heads=heads)
+    conv = tg.TransformerConv((node_dim, hidden), hidden // heads, heads=heads, edge_dim=edge_dim, root_weight=False)
     with torch.no_grad():
         conv.lin_query.weight.copy_(layer.query.weight)
         conv.lin_query.bias.copy_(layer.query.bias)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from swarmnav.sim_hil.scenario import Scenario, generate_scenario, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 

@@ -32,6 +32,7 @@ def actor_payload(actor: GraphActor, config: MAPPOConfig, world: WorldConfig, **
         "algo": config.algo,
         "hidden_dim": config.hidden_dim,
         "gnn_layers": config.gnn_layers,
+        "attention_heads": config.attention_heads,
         "k": config.k,
         "world": dataclasses.asdict(world),
         "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
@@ -79,6 +80,7 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
 
         meta = {
             "algo": cfg.algo, "hidden_dim": cfg.hidden_dim, "gnn_layers": cfg.gnn_layers, "k": cfg.k,
+            "attention_heads": cfg.attention_heads,
             "world": dataclasses.asdict(scenario_config(stages[stage][0], uavs=payload["n_uavs"])),
             "trained_env_steps": payload["progress"]["env_steps"], "curriculum": payload["curriculum_name"],
             "seed": payload["seed"],
@@ -87,7 +89,9 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
     else:
         meta = {k: v for k, v in payload.items() if k != "actor"}
         state = payload["actor"]
-    actor = GraphActor(meta["hidden_dim"], meta["gnn_layers"], tied_edge=meta["algo"] == "informappo")
+    actor = GraphActor(
+        meta["hidden_dim"], meta["gnn_layers"], tied_edge=meta["algo"] == "informappo", heads=int(meta.get("attention_heads", 1))
+    )
     try:
         actor.load_state_dict(state)
     except RuntimeError as exc:

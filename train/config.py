@@ -25,6 +25,7 @@ class MAPPOConfig:
     critic_lr: float = 1e-3
     gnn_layers: int = 2
     hidden_dim: int = 64
+    attention_heads: int = 1  # the paper's single head; more heads attend to several neighbours at once
     minibatch_size: int = 1024  # agent transitions per minibatch (rounded to whole env steps)
     buffer_size: int = 32000  # agent transitions per update = n_worlds * rollout_steps * n_agents (Table 1: 32768)
     # Left open by the paper (MAPPO defaults unless noted)

@@ -114,8 +114,9 @@ class MAPPOTrainer:
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(seed)
         self.device = _device(config.device)
-        self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge).to(self.device)
-        self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge).to(self.device)
+        heads = config.attention_heads
+        self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
+        self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)

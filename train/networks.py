@@ -34,9 +34,14 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 class StarAttention(nn.Module):
     """One ego-centric attention layer over K slots; ``tied_edge=True`` gives TransformerConv semantics."""
 
-    def __init__(self, hidden_dim: int, node_dim: int = NODE_DIM, edge_dim: int = EDGE_DIM, tied_edge: bool = False):
+    def __init__(
+        self, hidden_dim: int, node_dim: int = NODE_DIM, edge_dim: int = EDGE_DIM, tied_edge: bool = False, heads: int = 1
+    ):
         super().__init__()
+        if hidden_dim % heads:
+            raise ValueError(f"hidden_dim {hidden_dim} is not divisible by heads {heads}")
         self.hidden_dim = hidden_dim
+        self.heads = heads
         self.node_dim = node_dim
         self.tied_edge = tied_edge
         self.query = nn.Linear(hidden_dim, hidden_dim)
@@ -61,21 +66,31 @@ class StarAttention(nn.Module):
         """h (B, H) ego state, slots (B, K, S), mask (B, K) bool -> sum_j alpha_ij V_ij (B, H)."""
         w_key, w_value = self.slot_weights()
         q = self.query(h)
-        q_slot = q @ w_key  # (B, S): Q_i . (W_K s_j) == (W_K^T Q_i) . s_j; Q_i . b_K is constant over j
-        logits = torch.einsum("bks,bs->bk", slots, q_slot) / math.sqrt(self.hidden_dim)
-        logits = logits.masked_fill(~mask, _MASK_FILL)
-        alpha = torch.softmax(logits, dim=-1) * mask
-        pooled = torch.einsum("bk,bks->bs", alpha, slots)
-        return pooled @ w_value.t() + alpha.sum(-1, keepdim=True) * self.value.bias
+        if self.heads == 1:
+            q_slot = q @ w_key  # (B, S): Q_i . (W_K s_j) == (W_K^T Q_i) . s_j; Q_i . b_K is constant over j
+            logits = torch.einsum("bks,bs->bk", slots, q_slot) / math.sqrt(self.hidden_dim)
+            logits = logits.masked_fill(~mask, _MASK_FILL)
+            alpha = torch.softmax(logits, dim=-1) * mask
+            pooled = torch.einsum("bk,bks->bs", alpha, slots)
+            return pooled @ w_value.t() + alpha.sum(-1, keepdim=True) * self.value.bias
+        # Multi-head: head n uses rows n*d:(n+1)*d of W_Q, W_K and W_V (d = hidden / heads).
+        n, d, s = self.heads, self.hidden_dim // self.heads, slots.shape[-1]
+        q_slot = torch.einsum("bnd,nds->bns", q.view(-1, n, d), w_key.view(n, d, s))
+        logits = torch.einsum("bks,bns->bnk", slots, q_slot) / math.sqrt(d)
+        logits = logits.masked_fill(~mask[:, None, :], _MASK_FILL)
+        alpha = torch.softmax(logits, dim=-1) * mask[:, None, :]
+        pooled = torch.einsum("bnk,bks->bns", alpha, slots)
+        out = torch.einsum("bns,nds->bnd", pooled, w_value.view(n, d, s)) + alpha.sum(-1)[..., None] * self.value.bias.view(n, d)
+        return out.reshape(-1, self.hidden_dim)
 
 
 class GraphEncoder(nn.Module):
     """Ego embedding, then ``layers`` attention layers with the paper's residual update."""
 
-    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False):
+    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, heads: int = 1):
         super().__init__()
         self.embed = nn.Linear(SELF_DIM, hidden_dim)
-        self.layers = nn.ModuleList(StarAttention(hidden_dim, tied_edge=tied_edge) for _ in range(layers))
+        self.layers = nn.ModuleList(StarAttention(hidden_dim, tied_edge=tied_edge, heads=heads) for _ in range(layers))
 
     def forward(
         self, self_features: torch.Tensor, node_features: torch.Tensor, edge_features: torch.Tensor, mask: torch.Tensor
@@ -103,9 +118,9 @@ def _mlp(sizes: list[int], final_gain: float) -> nn.Sequential:
 class GraphActor(nn.Module):
     """mu = MLP([x_agg_i, o_i]); a = tanh(u), u ~ N(mu, exp(log_std)) with a state-independent log_std."""
 
-    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, action_dim: int = 3):
+    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, action_dim: int = 3, heads: int = 1):
         super().__init__()
-        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge)
+        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads)
         self.head = _mlp([hidden_dim + SELF_DIM, hidden_dim, hidden_dim, action_dim], final_gain=0.01)
         self.log_std = nn.Parameter(torch.full((action_dim,), -0.5))
 
@@ -125,9 +140,9 @@ class GraphCritic(nn.Module):
     per agent, and one value per world cannot predict five different returns.
     """
 
-    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False):
+    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, heads: int = 1):
         super().__init__()
-        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge)
+        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads)
         self.head = _mlp([2 * hidden_dim, hidden_dim, hidden_dim, 1], final_gain=1.0)
 
     def forward(self, self_features, node_features, edge_features, mask, n_agents: int) -> torch.Tensor:
@@ -150,11 +165,11 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def actor_flops_per_agent(hidden_dim: int, layers: int, k: int, action_dim: int = 3) -> int:
+def actor_flops_per_agent(hidden_dim: int, layers: int, k: int, action_dim: int = 3, heads: int = 1) -> int:
     """Multiply-adds x 2 of one actor forward for one agent (matmuls only), in the factorised form."""
     s = NODE_DIM + EDGE_DIM
     macs = SELF_DIM * hidden_dim  # embed
-    per_layer = hidden_dim * hidden_dim + hidden_dim * s + 2 * k * s + s * hidden_dim
+    per_layer = hidden_dim * hidden_dim + hidden_dim * s + 2 * heads * k * s + s * hidden_dim
     macs += layers * per_layer
     macs += (hidden_dim + SELF_DIM) * hidden_dim + hidden_dim * hidden_dim + hidden_dim * action_dim
     return 2 * macs
