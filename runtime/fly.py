@@ -101,7 +101,6 @@ class FlyProcess:
             mission = parse_mission(json.loads(sample.payload.to_bytes()), "mission update")
             with self._lock:
                 self.core.set_mission(mission)
-                self._last_ticked_boot_ms = -1
         except (SwarmnavError, ValueError, UnicodeDecodeError) as exc:
             with self._lock:
                 self.core.counters.extra["missions_rejected"] = self.core.counters.extra.get("missions_rejected", 0) + 1
@@ -115,6 +114,9 @@ class FlyProcess:
         if not boot:
             return False
         newest = max(boot.values())
+        # a vehicle clock that went backwards (reboot) starts a new count
+        if newest < self._last_ticked_boot_ms:
+            self._last_ticked_boot_ms = -1
         return newest > self._last_ticked_boot_ms and all(b == newest for b in boot.values())
 
     def tick_once(self) -> int:

@@ -19,7 +19,7 @@ class SafetyConfig:
     stale_self_s: float = 0.5  # own telemetry older than this: hold
     stale_neighbour_s: float = 1.0  # a neighbour older than this is dropped from the graph
     hold_time_constant_s: float = 0.4  # braking: a = -v / tau, clamped to a_max
-    geofence_margin_m: float = 0.1  # beyond the UAV radius, inside the arena walls
+    geofence_margin_m: float = 0.0  # beyond the UAV radius: the fence is where the UAV would touch a wall
 
 
 @dataclass

@@ -70,7 +70,7 @@ def reward_terms(
 
 @dataclass
 class StepResult:
-    graph: NeighbourGraph  # observation after the step (of the new episode where one was reset)
+    graph: NeighbourGraph | None  # observation after the step (of the new episode where one was reset)
     rewards: np.ndarray  # (B, N)
     done: np.ndarray  # (B,) bool: the world's episode ended at this step
     finished: list[tuple[int, EpisodeResult]]  # (world index, result) of the episodes that ended
@@ -241,8 +241,11 @@ class BatchedWorld:
             k=self.k, sensor_range_m=c.sensor_range_m,
         )  # fmt: skip
 
-    def step(self, actions: np.ndarray) -> StepResult:
-        """Apply actions u in [-1, 1]^3 (B, N, 3) as accelerations u * a_max for one dt."""
+    def step(self, actions: np.ndarray, observe: bool = True) -> StepResult:
+        """Apply actions u in [-1, 1]^3 (B, N, 3) as accelerations u * a_max for one dt.
+
+        observe=False skips building the graph (StepResult.graph is None): for callers that only
+        need the physics, such as the simulated MAVLink vehicles."""
         c = self.config
         u = np.asarray(actions, dtype=np.float64).reshape(self.positions.shape)
         if not np.isfinite(u).all():
@@ -302,7 +305,7 @@ class BatchedWorld:
                 self.active[w] = False
             else:
                 self._start_episode(w, generate_scenario(c, int(seed)))
-        return StepResult(self.observe(), rewards, done, finished)
+        return StepResult(self.observe() if observe else None, rewards, done, finished)
 
     _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
               "_distance", "_arrived", "_contacts", "_returns", "_collisions")  # fmt: skip

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.reports import write_report_json as _write_json
 
 SCENARIOS = ("easy", "medium", "hard")
 
@@ -19,20 +20,6 @@ def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") 
     p.add_argument("--scenario", choices=SCENARIOS, default=default_scenario)
     p.add_argument("--uavs", type=int, default=None, help="override the preset's number of UAVs (5)")
     p.add_argument("--obstacles", type=int, default=None, help="override the preset's number of obstacles")
-
-
-def _write_json(path: str | None, payload: dict) -> None:
-    """Indented JSON, except that each per-episode record stays on one line (1000 episodes stay small)."""
-    if not path:
-        return
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    episodes = payload.get("per_episode")
-    head = {k: v for k, v in payload.items() if k != "per_episode"}
-    text = json.dumps(head, indent=2)
-    if episodes is not None:
-        rows = ",\n    ".join(json.dumps(e, separators=(",", ":")) for e in episodes)
-        text = text[:-2] + f',\n  "per_episode": [\n    {rows}\n  ]\n}}'
-    Path(path).write_text(text + "\n")
 
 
 # -- world ---------------------------------------------------------------------------------------
@@ -295,6 +282,13 @@ def cmd_fly(args: argparse.Namespace) -> int:
                    args.duration)  # fmt: skip
 
 
+def cmd_sil(args: argparse.Namespace) -> int:
+    from swarmnav.sim_hil.sil import run_sil
+
+    return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
+                   args.uavs, args.obstacles, progress=not args.quiet)  # fmt: skip
+
+
 # -- the parser ----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarmnav", description=__doc__.splitlines()[0])
@@ -410,6 +404,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None, help="stop after this many episodes (default: run until ^C)")
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_vehicles)
+
+    p = sub.add_parser("sil", help="software-in-the-loop: the shipped actor flies simulated MAVLink vehicles")
+    p.add_argument("--policy", default=None, help="exported actor (default: the shipped student in policies/)")
+    _add_world_args(p)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--deployment", choices=("swarm", "per-vehicle"), default="swarm",
+                   help="one runtime for the swarm, or one runtime process per vehicle")  # fmt: skip
+    p.add_argument("--json", metavar="PATH", help="write the report")
+    p.add_argument("--plot", metavar="PNG", help="draw the first episode's trajectories in 3D")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sil)
 
     p = sub.add_parser("curves", help="plot training curves (return, success vs env steps) of runs")
     p.add_argument("runs", nargs="+", help="run folders (each with progress.csv)")

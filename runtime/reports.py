@@ -1,0 +1,19 @@
+"""Report files: indented JSON whose per-episode records stay one per line (1000 episodes stay small)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def write_report_json(path: str | Path | None, payload: dict) -> None:
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    episodes = payload.get("per_episode")
+    head = {k: v for k, v in payload.items() if k != "per_episode"}
+    text = json.dumps(head, indent=2)
+    if episodes is not None:
+        rows = ",\n    ".join(json.dumps(e, separators=(",", ":")) for e in episodes)
+        text = text[:-2] + f',\n  "per_episode": [\n    {rows}\n  ]\n}}'
+    Path(path).write_text(text + "\n")
