@@ -176,8 +176,10 @@ class SilHarness:
             for i in range(n):
                 self._spawn(f"runtime{i + 1}", fly + ["--vehicle", str(i + 1)])
         for i in range(n):
-            self._spawn(f"bridge{i + 1}", ["-m", "swarmnav.cli", "bridge", "--vehicle", str(i + 1), "--swarm", self.swarm,
-                                           "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port)])  # fmt: skip
+            self._spawn(f"bridge{i + 1}", [
+                "-m", "swarmnav.cli", "bridge", "--vehicle", str(i + 1), "--swarm", self.swarm,
+                "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port),
+            ])  # fmt: skip
         trajectories = self.work_dir / "trajectories.npz"
         world = self._spawn("vehicles", [
             "-m", "swarmnav.sim_hil.sil_world", "--scenario", self.config.scenario, "--uavs", str(n),
