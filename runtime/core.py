@@ -131,9 +131,10 @@ class RuntimeCore:
             accel, clamped = clamp(accel, a_max)
             c.clamped += int(clamped.sum())
             flags[clamped] |= FLAG_CLAMPED
-            accel, fenced = geofence(p[ego_idx], v[ego_idx], accel, self._fence_low, self._fence_high, a_max)
-            c.geofence += int(fenced.sum())
-            flags[fenced] |= FLAG_GEOFENCE
+            if cfg.geofence:
+                accel, fenced = geofence(p[ego_idx], v[ego_idx], accel, self._fence_low, self._fence_high, a_max)
+                c.geofence += int(fenced.sum())
+                flags[fenced] |= FLAG_GEOFENCE
             for row, vid in enumerate(flying):
                 setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, accel[row],
                                                 int(flags[row]) or FLAG_POLICY, wall_ns))  # fmt: skip

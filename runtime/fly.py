@@ -189,9 +189,10 @@ def run_fly(
     zenoh_config: str | None,
     zenoh_port: int | None,
     duration_s: float | None,
+    geofence: bool = True,
 ) -> int:
-    proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger,
-                      zenoh_config=zenoh_config, zenoh_port=zenoh_port)  # fmt: skip
+    proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, zenoh_config=zenoh_config,
+                      zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence))  # fmt: skip
     signal.signal(signal.SIGTERM, lambda *_: proc.stop())
     what = "all vehicles" if vehicle is None else f"vehicle {vehicle}"
     print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger)", flush=True)

@@ -20,6 +20,7 @@ class SafetyConfig:
     stale_neighbour_s: float = 1.0  # a neighbour older than this is dropped from the graph
     hold_time_constant_s: float = 0.4  # braking: a = -v / tau, clamped to a_max
     geofence_margin_m: float = 0.0  # beyond the UAV radius: the fence is where the UAV would touch a wall
+    geofence: bool = True  # off only to compare a flight step by step with an evaluation that has no fence
 
 
 @dataclass

@@ -101,6 +101,7 @@ class SilHarness:
         obstacles: int | None = None,
         work_dir: str | Path | None = None,
         progress: bool = True,
+        geofence: bool = True,
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -117,6 +118,7 @@ class SilHarness:
         self.config = scenario_config(scenario, uavs, obstacles)
         self.episodes, self.seed, self.clock, self.deployment = episodes, seed, clock, deployment
         self.progress = progress
+        self.geofence = geofence
         self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="swarmnav-sil-"))
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.swarm = f"sil{os.getpid()}"
@@ -167,7 +169,7 @@ class SilHarness:
                                    scenario={"name": self.config.scenario, "seed": self.seed}), mission_path)  # fmt: skip
         trigger = "telemetry" if self.clock == "lockstep" else "timer"
         fly = ["-m", "swarmnav.cli", "fly", "--onnx", str(self.policy), "--mission", str(mission_path),
-               "--trigger", trigger, "--zenoh-port", str(zenoh_port)]  # fmt: skip
+               "--trigger", trigger, "--zenoh-port", str(zenoh_port)] + ([] if self.geofence else ["--no-geofence"])  # fmt: skip
         if self.deployment == "swarm":
             runtimes = ["swarm"]
             self._spawn("runtime", fly + ["--swarm"])
@@ -258,9 +260,10 @@ def _last_counters(child: Child) -> dict:
 def run_sil(
     policy: str | None, scenario: str, episodes: int, seed: int, clock: str, deployment: str,
     json_path: str | None, plot_path: str | None, uavs: int | None = None, obstacles: int | None = None,
-    progress: bool = True,
+    progress: bool = True, geofence: bool = True,
 ) -> int:  # fmt: skip
-    harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress)
+    harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress,
+                         geofence=geofence)  # fmt: skip
     print(f"sil: {harness.policy.name}, {episodes} episodes of {scenario} from seed {seed}, {clock} clock, "
           f"{deployment} deployment; logs in {harness.work_dir}", flush=True)  # fmt: skip
     try:
@@ -280,6 +283,7 @@ def run_sil(
     if json_path:
         payload = {
             "policy": str(harness.policy), "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment,
+            "geofence": geofence,
             "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles, **s, "wall_s": report.wall_s,
             "setpoint_latency": report.latency, "counters": report.counters,
             "per_episode": [e.to_json() for e in report.episodes],

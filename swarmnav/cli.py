@@ -279,14 +279,14 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if (args.vehicle is None) == (not args.swarm):
         raise SwarmnavError("fly needs exactly one of --vehicle ID (onboard, one vehicle) or --swarm (all vehicles)")
     return run_fly(args.onnx, args.mission, args.vehicle, args.rate, args.trigger, args.zenoh_config, args.zenoh_port,
-                   args.duration)  # fmt: skip
+                   args.duration, geofence=not args.no_geofence)  # fmt: skip
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.sil import run_sil
 
     return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
-                   args.uavs, args.obstacles, progress=not args.quiet)  # fmt: skip
+                   args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence)  # fmt: skip
 
 
 # -- the parser ----------------------------------------------------------------------------------
@@ -394,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None)
     p.add_argument("--zenoh-port", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.add_argument("--no-geofence", action="store_true", help="turn the geofence off (step-by-step comparisons only)")
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("vehicles", help="simulated PX4-style MAVLink vehicles flying in the PyBullet world")
@@ -415,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one runtime for the swarm, or one runtime process per vehicle")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the report")
     p.add_argument("--plot", metavar="PNG", help="draw the first episode's trajectories in 3D")
+    p.add_argument("--no-geofence", action="store_true",
+                   help="fly without the runtime's geofence, to compare step by step with `swarmnav eval`")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sil)
 
