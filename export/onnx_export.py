@@ -111,6 +111,9 @@ def export_onnx(policy_path: str | Path, out_path: str | Path, evaluation: dict 
     }
     missing = set(REQUIRED_METADATA) - props.keys()
     assert not missing, missing
+    for node in proto.graph.node:  # the exporter's per-node source traces: half the file, no use onboard
+        del node.metadata_props[:]
+        node.doc_string = ""
     del proto.metadata_props[:]
     for key, value in props.items():
         entry = proto.metadata_props.add()

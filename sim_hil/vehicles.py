@@ -395,6 +395,11 @@ class SimulatedSwarm:
         with self._lock:
             return np.stack(self._trajectory)
 
+    def current_collisions(self) -> np.ndarray:
+        """Collision events of each UAV so far in the current episode."""
+        with self._lock:
+            return self._world.episode_collisions[0]
+
     def positions(self) -> np.ndarray:
         """(N, 3) world positions now (x east, y north, z up)."""
         with self._lock:

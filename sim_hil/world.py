@@ -307,6 +307,11 @@ class BatchedWorld:
                 self._start_episode(w, generate_scenario(c, int(seed)))
         return StepResult(self.observe() if observe else None, rewards, done, finished)
 
+    @property
+    def episode_collisions(self) -> np.ndarray:
+        """Collision events of each UAV so far in each world's current episode, (B, N)."""
+        return self._collisions.copy()
+
     _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
               "_distance", "_arrived", "_contacts", "_returns", "_collisions")  # fmt: skip
 

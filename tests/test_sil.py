@@ -100,3 +100,89 @@ def test_a_dead_process_fails_the_run_cleanly(fresh_onnx, tmp_path):
     with pytest.raises(SwarmnavError, match="runtime exited"):
         harness.run()
     assert all(c.proc.poll() is not None for c in harness.children)
+
+
+class RealtimeRig:
+    """Simulated vehicles (in this process) + one bridge per vehicle + one swarm runtime, as processes."""
+
+    def __init__(self, onnx, tmp_path, uavs=3, seed=11):
+        from swarmnav.runtime.mission import write_mission
+        from swarmnav.sim_hil.sil import _free_port, _free_udp_block
+        from swarmnav.sim_hil.vehicles import SimulatedSwarm
+
+        self.config = scenario_config("easy", uavs=uavs)
+        self.zenoh_port = _free_port()
+        vehicle_base, gcs_base = _free_udp_block(uavs), _free_udp_block(uavs)
+        self.swarm = SimulatedSwarm(self.config, seed=seed, clock="realtime", vehicle_port_base=vehicle_base,
+                                    gcs_port_base=gcs_base, swarm="rig")  # fmt: skip
+        mission = tmp_path / "mission.json"
+        m = self.swarm.mission()
+        m["swarm"] = "rig"
+        write_mission(m, mission)
+        cli = [sys.executable, "-m", "swarmnav.cli"]
+        self.procs = {"runtime": subprocess.Popen(cli + ["fly", "--onnx", str(onnx), "--mission", str(mission), "--swarm",
+                                                         "--zenoh-port", str(self.zenoh_port)],
+                                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)}  # fmt: skip
+        for i in range(uavs):
+            self.procs[f"bridge{i + 1}"] = subprocess.Popen(
+                cli + ["bridge", "--vehicle", str(i + 1), "--swarm", "rig", "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}",
+                       "--zenoh-port", str(self.zenoh_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+        self.swarm.start()
+
+    def wait_all(self, mode, timeout_s, which=None):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            status = self.swarm.vehicle_status()
+            if all(s.mode == mode for s in status if which is None or s.system_id in which):
+                return time.monotonic()
+            time.sleep(0.02)
+        raise AssertionError(f"not all in {mode} after {timeout_s} s: {self.swarm.vehicle_status()}")
+
+    def close(self):
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.swarm.close()
+
+
+@pytest.mark.skipif(not DEFAULT_POLICY.exists(), reason="no shipped policy yet")
+def test_stopping_the_runtime_brings_every_vehicle_to_hold_within_1_5_s(tmp_path):
+    rig = RealtimeRig(DEFAULT_POLICY, tmp_path)
+    try:
+        rig.wait_all("OFFBOARD", 30)
+        time.sleep(1.0)  # flying
+        before = rig.swarm.current_collisions()
+        rig.procs["runtime"].kill()  # a crash, not a clean exit
+        t_stop = time.monotonic()
+        t_hold = rig.wait_all("HOLD", 5)
+        assert t_hold - t_stop <= 1.5
+        time.sleep(1.5)
+        assert np.abs(rig.swarm.velocities()).max() < 0.05  # braked to a hover
+        assert (rig.swarm.current_collisions() == before).all()
+    finally:
+        rig.close()
+
+
+@pytest.mark.skipif(not DEFAULT_POLICY.exists(), reason="no shipped policy yet")
+def test_killing_one_bridge_does_not_stop_the_others(tmp_path):
+    rig = RealtimeRig(DEFAULT_POLICY, tmp_path)
+    try:
+        rig.wait_all("OFFBOARD", 30)
+        rig.procs["bridge2"].kill()
+        time.sleep(0.3)
+        counts = [s.setpoints_received for s in rig.swarm.vehicle_stats()]
+        rig.wait_all("HOLD", 3, which={2})  # its offboard stream is gone: PX4's offboard loss
+        time.sleep(0.5)
+        after = [s.setpoints_received for s in rig.swarm.vehicle_stats()]
+        status = {s.system_id: s.mode for s in rig.swarm.vehicle_status()}
+        assert status[1] == "OFFBOARD" and status[3] == "OFFBOARD"
+        assert after[0] > counts[0] + 10 and after[2] > counts[2] + 10
+        assert after[1] == counts[1]
+    finally:
+        rig.close()

@@ -1,0 +1,621 @@
+"""The per-vehicle MAVLink <-> Zenoh bridge: telemetry out, acceleration setpoints in, arm/offboard, link state.
+
+One bridge owns one vehicle's MAVLink link (bridge/mavlink_link.py) and one Zenoh session. Everything
+MAVLink happens on the bridge's own loop (one thread, ``select`` with the next deadline as timeout, so
+an idle bridge sleeps); the Zenoh setpoint callback only queues the payload and wakes the loop.
+
+Keys (``swarmnav/<swarm>/<vehicle>/...``, wire.py has the payloads):
+    telemetry        out: one Telemetry per LOCAL_POSITION_NED (congestion control DROP, express)
+    setpoint         in:  Setpoint -> SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135)
+    state            out: LinkState at 2 Hz and on every change (congestion control BLOCK)
+    alive            liveliness token, held while the vehicle's heartbeat is fresh
+    bridge_counters  out: JSON counters every second
+
+See docs/BRIDGE.md for running it against PX4 SITL and for the choices made here.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import select
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from swarmnav.bridge.frames import local_ned_to_world_position, ned_to_world, world_to_ned
+from swarmnav.bridge.mavlink_link import AUTOPILOT_COMPONENT_ID, VehicleLink, dialect, to_pymavlink_connection
+from swarmnav.runtime import wire
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.zenoh_session import open_session
+
+TYPE_MASK_ACCELERATION = 3135  # 0x0C3F: ignore position, velocity, yaw, yaw rate; use afx, afy, afz
+PX4_MAIN_MODE_OFFBOARD = 6
+MIN_SETPOINT_RATE_HZ = 10.0
+HEARTBEAT_TIMEOUT_S = 3.0  # no HEARTBEAT for this long: link down
+SETPOINT_MAX_AGE_S = 1.0  # an older setpoint is not re-streamed: the vehicle's offboard-loss failsafe takes over
+RUNTIME_SILENCE_S = 0.3  # in OFFBOARD with no new setpoint this long (3 runtime ticks): command HOLD
+PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3
+OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints at > 2 Hz for > 1 s before it accepts OFFBOARD
+# time_boot_ms of the zero-acceleration priming setpoints: they answer no telemetry, so they must not echo
+# any real time_boot_ms (a lockstep vehicle would take one for the answer to its state); 49.7 days of uptime
+PRIMING_T_BOOT_MS = 0xFFFFFFFF
+COMMAND_ACK_TIMEOUT_S = 0.5
+COMMAND_RETRIES = 3  # after the first attempt, as MAVSDK does
+COMMAND_ROUND_PAUSE_S = 2.0  # after a command failed every attempt: the slow pace of trying again
+STATE_PERIOD_S = 0.5
+COUNTERS_PERIOD_S = 1.0
+OWN_HEARTBEAT_PERIOD_S = 1.0
+_WARN_EVERY_S = 5.0
+
+COUNTER_NAMES = (
+    "telemetry_published", "setpoints_received", "setpoints_rejected", "setpoints_sent", "mavlink_bad_data",
+    "mavlink_wrong_system", "telemetry_rejected", "commands_acked", "commands_failed", "heartbeat_losses",
+    "holds_commanded",
+)  # fmt: skip
+
+
+@dataclass
+class _Command:
+    """One COMMAND_LONG in flight: retried with an incrementing ``confirmation`` until ACCEPTED."""
+
+    name: str
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    attempt: int = 0
+    deadline: float = 0.0
+
+
+def _arm_command() -> _Command:
+    return _Command("ARM", dialect.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+def _offboard_command() -> _Command:
+    # param1 base mode MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 PX4 main mode OFFBOARD, param3 sub mode 0
+    flags = float(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+    return _Command("OFFBOARD", dialect.MAV_CMD_DO_SET_MODE, (flags, float(PX4_MAIN_MODE_OFFBOARD), 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+def _hold_command() -> _Command:
+    # PX4 Hold = AUTO.LOITER: main mode 4, sub mode 3; the autopilot brakes and hovers by itself
+    flags = float(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+    return _Command("HOLD", dialect.MAV_CMD_DO_SET_MODE,
+                    (flags, float(PX4_MAIN_MODE_AUTO), float(PX4_SUB_MODE_AUTO_LOITER), 0.0, 0.0, 0.0, 0.0))  # fmt: skip
+
+
+def is_offboard(custom_mode: int) -> bool:
+    """PX4 custom_mode = main_mode << 16 | sub_mode << 24; OFFBOARD is main mode 6."""
+    return (custom_mode >> 16) & 0xFF == PX4_MAIN_MODE_OFFBOARD
+
+
+def _print_to_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+class MavlinkBridge:
+    """Bridge one vehicle (MAVLink system id ``vehicle``) to the swarm's Zenoh keys.
+
+    The constructor validates its arguments and opens the MAVLink link and the Zenoh session (raising
+    SwarmnavError with the reason); ``run()`` loops until ``stop()`` or ``duration_s`` and then closes
+    everything; ``start()`` runs it in a background thread, ``join()`` waits for it.
+    """
+
+    def __init__(self, vehicle: int, mavlink: str | None = None, swarm: str = "swarm0", zenoh_config=None,
+                 zenoh_port: int | None = None, setpoint_rate_hz: float = 20.0, origin_ned=(0.0, 0.0, 0.0),
+                 arm_and_offboard: bool = True, log: Callable[[str], None] | None = None) -> None:  # fmt: skip
+        if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 254:
+            raise SwarmnavError(f"vehicle {vehicle!r}: a MAVLink system id is an integer from 1 to 254")
+        if not (math.isfinite(setpoint_rate_hz) and setpoint_rate_hz >= MIN_SETPOINT_RATE_HZ):
+            raise SwarmnavError(f"setpoint rate {setpoint_rate_hz} Hz: PX4 offboard needs a steady stream, "
+                                f"use at least {MIN_SETPOINT_RATE_HZ:g} Hz")  # fmt: skip
+        try:
+            origin_ned = tuple(float(x) for x in origin_ned)
+        except (TypeError, ValueError):
+            origin_ned = ()
+        if len(origin_ned) != 3 or not all(math.isfinite(x) for x in origin_ned):
+            raise SwarmnavError(f"origin_ned {origin_ned}: expected three finite numbers (north, east, down in m)")
+        if not swarm or any(c in swarm for c in "/*$?#"):
+            raise SwarmnavError(f"swarm {swarm!r}: a swarm name is one Zenoh key segment (no / * $ ? #)")
+        self.vehicle = vehicle
+        self.swarm = swarm
+        self.origin_ned = origin_ned
+        self.setpoint_period_s = 1.0 / setpoint_rate_hz
+        self.arm_and_offboard = arm_and_offboard
+        self.connection = to_pymavlink_connection(mavlink, vehicle)
+        self._log_line = log or _print_to_stderr
+
+        self._counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self.error: BaseException | None = None
+        # vehicle state, from its messages
+        self._first_heartbeat_at: float | None = None
+        self._last_heartbeat_at: float | None = None
+        self._link_up = False
+        self._armed = False
+        self._custom_mode = 0
+        self._attitude = (0.0, 0.0, 0.0)
+        self._landed_state = 0
+        self._battery_pct = -1
+        self._global = (0, 0, 0)
+        self._telemetry_seq = 0
+        self._published_state: tuple | None = None
+        # setpoints
+        self._inbox: collections.deque[bytes] = collections.deque(maxlen=1024)
+        self._latest_setpoint: wire.Setpoint | None = None
+        self._latest_setpoint_at = -math.inf
+        self._streaming_fresh = False
+        self._zero_setpoint = wire.Setpoint(vehicle, 0, 0, PRIMING_T_BOOT_MS, (0.0, 0.0, 0.0))
+        # arm + offboard
+        self._offboard_done = not arm_and_offboard
+        self._round: list[_Command] | None = None
+        self._pending: _Command | None = None
+        self._round_not_before = math.inf
+        self._holding_for_silence = False  # we commanded HOLD because the runtime went silent
+        self._warned_at: dict[str, float] = {}
+
+        # The Zenoh callback wakes the loop through this pair, so it exists before the subscriber does.
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._link: VehicleLink | None = None
+        self._session = None
+        try:
+            self._link = VehicleLink(self.connection, vehicle)
+            self._open_zenoh(zenoh_config, zenoh_port)
+        except BaseException:
+            for opened in (self._session, self._link, self._wake_r, self._wake_w):
+                if opened is not None:
+                    opened.close()
+            raise
+
+    def _open_zenoh(self, zenoh_config, zenoh_port) -> None:
+        self._session = open_session(zenoh_config, zenoh_port)
+        k = lambda topic: wire.key(self.swarm, self.vehicle, topic)  # noqa: E731
+        self.alive_key = k("alive")
+        # Telemetry: DROP, because a fresher record is always on its way and a slow subscriber must not stall
+        # the loop that forwards setpoints; express, because batching would only add latency at 50 Hz.
+        self._telemetry_pub = self._session.declare_publisher(
+            k("telemetry"), congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+        # State is rare and a lost "link down" matters: BLOCK. Counters are diagnostics: DROP.
+        self._state_pub = self._session.declare_publisher(k("state"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._counters_pub = self._session.declare_publisher(
+            k("bridge_counters"), congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._token = None
+        self._setpoint_sub = self._session.declare_subscriber(k("setpoint"), self._on_setpoint_sample)
+
+    # -- public --------------------------------------------------------------------------------
+    @property
+    def counters(self) -> dict[str, int]:
+        counters = dict(self._counters)
+        counters["mavlink_bad_data"] = self._link.bad_data
+        counters["mavlink_wrong_system"] = self._link.wrong_system
+        return counters
+
+    @property
+    def mavlink_address(self) -> tuple | None:
+        """The (host, port) the bridge's UDP link is bound to (None for other links)."""
+        return self._link.local_address
+
+    def state(self) -> wire.LinkState:
+        now = time.monotonic()
+        age_ms = 0xFFFFFFFF if self._last_heartbeat_at is None else int((now - self._last_heartbeat_at) * 1000)
+        return wire.LinkState(
+            vehicle=self.vehicle, t_wall_ns=time.time_ns(), link_up=self._link_up, armed=self._armed,
+            custom_mode=self._custom_mode, heartbeat_age_ms=age_ms, offboard=is_offboard(self._custom_mode),
+        )  # fmt: skip
+
+    def start(self) -> MavlinkBridge:
+        """Run the bridge in a background thread (for tests and embedding)."""
+        self._thread = threading.Thread(target=self._run_in_thread, name=f"bridge-{self.vehicle}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Ask the loop to finish (thread- and signal-safe); it closes everything on its way out."""
+        self._stop.set()
+        self._wake()
+
+    def join(self, timeout: float | None = 10.0) -> dict[str, int]:
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise TimeoutError(f"bridge {self.vehicle} did not stop within {timeout} s")
+        if self.error is not None:
+            raise self.error
+        return self.counters
+
+    def __enter__(self) -> MavlinkBridge:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self.stop()
+            self._thread.join(10.0)
+        else:
+            self.close()
+
+    def run(self, duration_s: float | None = None) -> dict[str, int]:
+        """Bridge until ``stop()`` (or SIGINT/SIGTERM in run_bridge) or ``duration_s``; returns the counters."""
+        if self._closed:
+            raise SwarmnavError(f"bridge {self.vehicle} is closed: make a new MavlinkBridge to run again")
+        end = math.inf if duration_s is None else time.monotonic() + duration_s
+        now = time.monotonic()
+        self._next_state_at = now
+        self._next_counters_at = now + COUNTERS_PERIOD_S
+        self._next_own_heartbeat_at = now
+        self._next_stream_at = now
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now >= end:
+                    break
+                timeout = max(0.0, min(self._next_deadline(now), end) - now)
+                link_fd, wake_fd = self._link.fileno(), self._wake_r.fileno()
+                readable, _, _ = select.select([link_fd, wake_fd], [], [], timeout)
+                if wake_fd in readable:
+                    self._drain_wake()
+                now = time.monotonic()
+                self._handle_setpoints(now)
+                if link_fd in readable:
+                    for message in self._link.receive():
+                        try:
+                            self._handle_message(message, now)
+                        except Exception as exc:  # one odd message must not take the bridge down
+                            self._warn_throttled("message", f"{message.get_type()} not handled: {exc!r}", now)
+                self._on_timers(time.monotonic())
+        finally:
+            self.close()
+        return self.counters
+
+    def _run_in_thread(self) -> None:
+        try:
+            self.run()
+        except BaseException as exc:  # surfaced by join()
+            self.error = exc
+
+    def close(self) -> None:
+        """Undeclare everything, close the session and the link (idempotent; run() does it on exit)."""
+        if self._closed:
+            return
+        self._closed = True
+        steps = (
+            self._setpoint_sub.undeclare,
+            self._drop_token,
+            lambda: self._publish_state(link_up=False),  # consumers: this bridge no longer reaches the vehicle
+            self._publish_counters,
+            self._telemetry_pub.undeclare,
+            self._state_pub.undeclare,
+            self._counters_pub.undeclare,
+            self._session.close,
+            self._link.close,
+            self._wake_r.close,
+            self._wake_w.close,
+        )
+        for step in steps:
+            try:
+                step()
+            except Exception as exc:  # keep closing the rest
+                self._log(f"while closing: {exc}")
+
+    # -- the loop's pieces ---------------------------------------------------------------------
+    def _log(self, message: str) -> None:
+        self._log_line(f"bridge {self.vehicle}: {message}")
+
+    def _warn_throttled(self, what: str, message: str, now: float) -> None:
+        if now - self._warned_at.get(what, -math.inf) >= _WARN_EVERY_S:
+            self._warned_at[what] = now
+            self._log(message)
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:  # full (the loop is already awake) or closed (the bridge is gone)
+            pass
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except OSError:
+            pass
+
+    def _on_setpoint_sample(self, sample) -> None:  # Zenoh's thread: queue and wake, nothing else
+        self._inbox.append(sample.payload.to_bytes())
+        self._wake()
+
+    def _next_deadline(self, now: float) -> float:
+        deadlines = [self._next_state_at, self._next_counters_at, self._next_own_heartbeat_at]
+        if self._link_up:
+            deadlines.append(self._last_heartbeat_at + HEARTBEAT_TIMEOUT_S)
+        if self._setpoint_to_stream(now) is not None:
+            deadlines.append(self._next_stream_at)
+        if self._pending is not None:
+            deadlines.append(self._pending.deadline)
+        elif not self._offboard_done and self._link_up:
+            deadlines.append(self._round_not_before)
+        return min(deadlines)
+
+    def _on_timers(self, now: float) -> None:
+        if self._link_up and now - self._last_heartbeat_at > HEARTBEAT_TIMEOUT_S:
+            self._on_link_down(now)
+        if not self._offboard_done:
+            self._drive_offboard(now)
+        if now >= self._next_stream_at:
+            self._stream(now)
+        if now >= self._next_state_at:
+            self._publish_state()
+        if now >= self._next_counters_at:
+            self._next_counters_at = now + COUNTERS_PERIOD_S
+            self._publish_counters()
+        if now >= self._next_own_heartbeat_at:
+            self._next_own_heartbeat_at = now + OWN_HEARTBEAT_PERIOD_S
+            self._link.send(self._link.codec.heartbeat_encode(
+                dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, dialect.MAV_STATE_ACTIVE
+            ))  # fmt: skip
+
+    # -- from the vehicle ----------------------------------------------------------------------
+    def _handle_message(self, m, now: float) -> None:
+        kind = m.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            self._publish_telemetry(m, now)
+        elif kind == "HEARTBEAT":
+            self._on_heartbeat(m, now)
+        elif kind == "ATTITUDE":
+            attitude = (m.roll, m.pitch, m.yaw)
+            if all(math.isfinite(a) and abs(a) <= 10.0 for a in attitude):
+                self._attitude = attitude
+            else:
+                self._counters["telemetry_rejected"] += 1
+        elif kind == "GLOBAL_POSITION_INT":
+            self._global = (m.lat, m.lon, m.alt)
+        elif kind == "SYS_STATUS":
+            self._battery_pct = m.battery_remaining
+        elif kind == "EXTENDED_SYS_STATE":
+            self._landed_state = m.landed_state
+        elif kind == "COMMAND_ACK":
+            self._on_command_ack(m, now)
+        elif kind == "STATUSTEXT" and m.severity <= dialect.MAV_SEVERITY_WARNING:
+            self._log(f"vehicle says: {m.text}")
+
+    def _on_heartbeat(self, m, now: float) -> None:
+        if m.autopilot == dialect.MAV_AUTOPILOT_INVALID or m.type == dialect.MAV_TYPE_GCS:
+            return  # a camera, gimbal or GCS sharing the system id: not the autopilot's state
+        if self._first_heartbeat_at is None:
+            self._first_heartbeat_at = now
+            self._next_stream_at = now  # priming setpoints (arm_and_offboard) start now
+        self._last_heartbeat_at = now
+        was_offboard = is_offboard(self._custom_mode)
+        self._armed = bool(m.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
+        self._custom_mode = m.custom_mode
+        if self.arm_and_offboard and self._offboard_done and was_offboard and not is_offboard(self._custom_mode):
+            self._log(f"vehicle left OFFBOARD (custom_mode {self._custom_mode}); not re-entering it: "
+                      f"a pilot or failsafe has control")  # fmt: skip
+        if not self._link_up:
+            self._on_link_up(now)
+        self._publish_state_if_changed()
+
+    def _on_link_up(self, now: float) -> None:
+        self._link_up = True
+        self._log(f"link up (HEARTBEAT from system {self.vehicle})")
+        self._round_not_before = now + OFFBOARD_PRESTREAM_S
+        try:
+            self._token = self._session.liveliness().declare_token(self.alive_key)
+        except Exception as exc:
+            self._log(f"cannot declare liveliness token {self.alive_key}: {exc}")
+
+    def _on_link_down(self, now: float) -> None:
+        self._link_up = False
+        self._counters["heartbeat_losses"] += 1
+        self._log(f"link down: no HEARTBEAT for {HEARTBEAT_TIMEOUT_S:g} s")
+        self._drop_token()
+        if self._pending is not None or self._round is not None:
+            self._log("arm/offboard interrupted by the link loss; will retry when the link is back")
+        self._pending = None
+        self._round = None
+        self._publish_state_if_changed()
+
+    def _drop_token(self) -> None:
+        token, self._token = self._token, None
+        if token is not None:
+            token.undeclare()
+
+    def _publish_telemetry(self, m, now: float) -> None:
+        position = local_ned_to_world_position((m.x, m.y, m.z), self.origin_ned)
+        velocity = ned_to_world((m.vx, m.vy, m.vz))
+        lat, lon, alt = self._global
+        record = wire.Telemetry(
+            vehicle=self.vehicle, seq=self._telemetry_seq, t_wall_ns=time.time_ns(), t_boot_ms=m.time_boot_ms,
+            position=tuple(float(x) for x in position), velocity=tuple(float(x) for x in velocity),
+            attitude_rpy=self._attitude, armed=self._armed, landed_state=self._landed_state,
+            custom_mode=self._custom_mode, battery_pct=self._battery_pct, lat_e7=lat, lon_e7=lon, alt_mm=alt,
+        )  # fmt: skip
+        try:
+            payload = wire.encode_telemetry(record)
+            wire.decode_telemetry(payload)  # the receiver's own limits: what it would reject is never sent
+        except (wire.WireError, struct.error, OverflowError) as exc:
+            self._counters["telemetry_rejected"] += 1
+            self._warn_throttled("telemetry", f"LOCAL_POSITION_NED rejected: {exc}", now)
+            return
+        self._telemetry_pub.put(payload)
+        self._telemetry_seq += 1
+        self._counters["telemetry_published"] += 1
+
+    # -- setpoints -----------------------------------------------------------------------------
+    def _handle_setpoints(self, now: float) -> None:
+        while self._inbox:
+            payload = self._inbox.popleft()
+            try:
+                setpoint = wire.decode_setpoint(payload)
+                if setpoint.vehicle != self.vehicle:
+                    raise wire.WireError(f"setpoint for vehicle {setpoint.vehicle} on vehicle {self.vehicle}'s key")
+            except wire.WireError as exc:
+                self._counters["setpoints_rejected"] += 1
+                self._warn_throttled("setpoint", f"setpoint rejected: {exc}", now)
+                continue
+            self._counters["setpoints_received"] += 1
+            self._latest_setpoint, self._latest_setpoint_at = setpoint, now
+            if self._holding_for_silence and self.arm_and_offboard:
+                # the runtime is back: stream its setpoints for PX4's entry window, then OFFBOARD again
+                self._holding_for_silence = False
+                self._offboard_done, self._round, self._pending = False, None, None
+                self._round_not_before = now + OFFBOARD_PRESTREAM_S
+                self._log("setpoints again after a HOLD: re-entering OFFBOARD")
+            if not self._streaming_fresh:
+                self._streaming_fresh = True
+                self._log("setpoints arriving: streaming them to the vehicle")
+            self._send_setpoint(setpoint)
+            self._next_stream_at = now + self.setpoint_period_s
+
+    def _setpoint_to_stream(self, now: float) -> wire.Setpoint | None:
+        if now - self._latest_setpoint_at <= SETPOINT_MAX_AGE_S:
+            return self._latest_setpoint
+        if not self._offboard_done and self._first_heartbeat_at is not None:
+            return self._zero_setpoint  # priming: PX4 accepts OFFBOARD only after a steady stream
+        return None
+
+    def _stream(self, now: float) -> None:
+        self._next_stream_at += self.setpoint_period_s
+        if self._next_stream_at < now:  # we were late (a burst, a loaded machine): no catch-up burst
+            self._next_stream_at = now + self.setpoint_period_s
+        silent = now - self._latest_setpoint_at
+        if (self._streaming_fresh and self.arm_and_offboard and self._offboard_done and silent > RUNTIME_SILENCE_S
+                and is_offboard(self._custom_mode)):  # fmt: skip
+            # The runtime went quiet mid-flight: stop replaying its last acceleration and put the vehicle in
+            # HOLD now, rather than let it fly on for PX4's offboard-loss timeout.
+            self._streaming_fresh = False
+            self._latest_setpoint_at = -math.inf
+            self._holding_for_silence = True
+            self._counters["holds_commanded"] += 1
+            self._log(f"no setpoint for {RUNTIME_SILENCE_S:g} s in OFFBOARD: commanding HOLD")
+            self._round, self._pending, self._offboard_done = [_hold_command()], None, False  # retried like the others
+            self._send_command(self._round[0], attempt=0, now=now)
+        elif self._streaming_fresh and silent > SETPOINT_MAX_AGE_S:
+            self._streaming_fresh = False
+            self._log(f"no setpoint for {SETPOINT_MAX_AGE_S:g} s: stopped streaming (the vehicle's failsafe takes over)")
+        setpoint = self._setpoint_to_stream(now)
+        if setpoint is not None:
+            self._send_setpoint(setpoint)
+
+    def _send_setpoint(self, setpoint: wire.Setpoint) -> None:
+        afx, afy, afz = (float(a) for a in world_to_ned(setpoint.acceleration))
+        message = self._link.codec.set_position_target_local_ned_encode(
+            setpoint.t_boot_ms, self.vehicle, AUTOPILOT_COMPONENT_ID, dialect.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCELERATION,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, afx, afy, afz, 0.0, 0.0,
+        )  # fmt: skip
+        if self._link.send(message):
+            self._counters["setpoints_sent"] += 1
+
+    # -- arm and offboard ----------------------------------------------------------------------
+    def _drive_offboard(self, now: float) -> None:
+        """Arm, then OFFBOARD, each until ACCEPTED: 3 retries 0.5 s apart, then again every 2 s."""
+        if not self._link_up:
+            return
+        if self._pending is not None:
+            if now >= self._pending.deadline:
+                self._command_attempt_failed(f"no COMMAND_ACK within {COMMAND_ACK_TIMEOUT_S:g} s", now)
+            return
+        if self._round is None:
+            if now < self._round_not_before:
+                return
+            self._round = [] if self._armed else [_arm_command()]
+            if not is_offboard(self._custom_mode):
+                self._round.append(_offboard_command())
+        if not self._round:
+            self._round = None
+            self._offboard_done = True
+            if not self._holding_for_silence:
+                self._log("armed and in OFFBOARD")
+            return
+        self._send_command(self._round[0], attempt=0, now=now)
+
+    def _send_command(self, command: _Command, attempt: int, now: float) -> None:
+        command.attempt, command.deadline = attempt, now + COMMAND_ACK_TIMEOUT_S
+        self._pending = command
+        self._link.send(self._link.codec.command_long_encode(
+            self.vehicle, AUTOPILOT_COMPONENT_ID, command.command, min(attempt, 255), *command.params
+        ))  # fmt: skip
+
+    def _on_command_ack(self, m, now: float) -> None:
+        pending = self._pending
+        if pending is None or m.command != pending.command:
+            return
+        if m.target_system not in (0, self._link.codec.srcSystem) or m.target_component not in (0, self._link.codec.srcComponent):
+            return  # the answer to another GCS's command
+        if m.result == dialect.MAV_RESULT_ACCEPTED:
+            self._counters["commands_acked"] += 1
+            self._log(f"{pending.name} accepted")
+            self._pending = None
+            self._round.pop(0)
+            self._drive_offboard(now)
+        elif m.result == dialect.MAV_RESULT_IN_PROGRESS:
+            pending.deadline = now + COMMAND_ACK_TIMEOUT_S
+        else:
+            result = dialect.enums["MAV_RESULT"].get(m.result)
+            self._command_attempt_failed(result.name if result else f"result {m.result}", now)
+
+    def _command_attempt_failed(self, reason: str, now: float) -> None:
+        pending = self._pending
+        self._counters["commands_failed"] += 1
+        attempts = COMMAND_RETRIES + 1
+        if pending.attempt + 1 < attempts:
+            self._log(f"{pending.name} (MAV_CMD {pending.command}) attempt {pending.attempt + 1}/{attempts}: {reason}; retrying")
+            self._send_command(pending, pending.attempt + 1, now)
+            return
+        self._log(f"{pending.name} (MAV_CMD {pending.command}) failed {attempts} times, last: {reason}; "
+                  f"trying again in {COMMAND_ROUND_PAUSE_S:g} s")  # fmt: skip
+        self._pending = None
+        self._round = None
+        self._round_not_before = now + COMMAND_ROUND_PAUSE_S
+
+    # -- to Zenoh ------------------------------------------------------------------------------
+    def _publish_state(self, link_up: bool | None = None) -> None:
+        state = self.state()
+        if link_up is not None:
+            state = wire.LinkState(state.vehicle, state.t_wall_ns, link_up, state.armed, state.custom_mode,
+                                   state.heartbeat_age_ms, state.offboard)  # fmt: skip
+        self._state_pub.put(wire.encode_state(state))
+        self._published_state = (state.link_up, state.armed, state.custom_mode)
+        self._next_state_at = time.monotonic() + STATE_PERIOD_S
+
+    def _publish_state_if_changed(self) -> None:
+        if (self._link_up, self._armed, self._custom_mode) != self._published_state:
+            self._publish_state()
+
+    def _publish_counters(self) -> None:
+        self._counters_pub.put(json.dumps(self.counters).encode())
+
+
+def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zenoh_port, setpoint_rate_hz: float,
+               origin_ned: tuple, arm_and_offboard: bool, duration_s: float | None) -> int:  # fmt: skip
+    """`swarmnav bridge`: run one vehicle's bridge until SIGINT/SIGTERM or ``duration_s``; print the counters."""
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise SwarmnavError(f"--duration {duration_s}: give a positive number of seconds (or leave it out)")
+    bridge = MavlinkBridge(
+        vehicle, mavlink=mavlink, swarm=swarm, zenoh_config=zenoh_config, zenoh_port=zenoh_port,
+        setpoint_rate_hz=setpoint_rate_hz, origin_ned=origin_ned, arm_and_offboard=arm_and_offboard,
+    )  # fmt: skip
+    mode = "arm + offboard" if arm_and_offboard else "monitor only (no arming)"
+    _print_to_stderr(f"bridge {vehicle}: MAVLink {bridge.connection} <-> Zenoh {wire.key(swarm, vehicle, '*')}, {mode}")
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: bridge.stop())
+    try:
+        counters = bridge.run(duration_s)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(f"bridge {vehicle} counters: {json.dumps(counters)}", flush=True)
+    return 0
