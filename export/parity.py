@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,13 @@ def open_loop_parity(policy_path: str | Path, onnx_path: str | Path, observation
 
     diff_rec, diff_edge = compare(recorded), compare(edges)
     both = np.concatenate([diff_rec.reshape(-1), diff_edge.reshape(-1)])
+    # The float32 noise floor: how far torch's own float32 result is from the same network in float64.
+    actor64 = copy.deepcopy(actor).double()
+    with torch.no_grad():
+        inputs64 = [torch.from_numpy(recorded[n]) for n in INPUT_NAMES]
+        inputs64 = [x if x.dtype == torch.bool else x.double() for x in inputs64]
+        exact = torch.tanh(actor64(*inputs64)).numpy() * a_max
+        single = (torch.tanh(actor(*(torch.from_numpy(recorded[n]) for n in INPUT_NAMES))) * a_max).numpy()
     return {
         "observations": int(recorded["mask"].shape[0] + edges["mask"].shape[0]),
         "recorded_observations": int(recorded["mask"].shape[0]),
@@ -104,6 +112,8 @@ def open_loop_parity(policy_path: str | Path, onnx_path: str | Path, observation
         "mean_abs_diff": float(both.mean()),
         "edge_case_max_abs_diff": float(diff_edge.max()),
         "units": "m/s^2",
+        "max_abs_diff_normalised_action": float(both.max() / a_max),
+        "torch_float32_vs_float64_max_abs_diff": float(np.abs(single - exact).max()),
     }
 
 

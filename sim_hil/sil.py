@@ -102,6 +102,8 @@ class SilHarness:
         work_dir: str | Path | None = None,
         progress: bool = True,
         geofence: bool = True,
+        trigger: str | None = None,
+        position_rate_hz: float = 50.0,
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -119,6 +121,9 @@ class SilHarness:
         self.episodes, self.seed, self.clock, self.deployment = episodes, seed, clock, deployment
         self.progress = progress
         self.geofence = geofence
+        self.trigger = trigger or ("telemetry" if clock == "lockstep" else "timer")
+        self.position_rate_hz = position_rate_hz
+        self.cpu_s: dict[str, float] = {}
         self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="swarmnav-sil-"))
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.swarm = f"sil{os.getpid()}"
@@ -149,6 +154,19 @@ class SilHarness:
                 child.proc.kill()
                 child.proc.wait()
 
+    def _cpu_times(self) -> dict[str, float]:
+        """CPU seconds (user + system) each child has used so far."""
+        import psutil
+
+        out = {}
+        for child in self.children:
+            try:
+                t = psutil.Process(child.proc.pid).cpu_times()
+                out[child.name] = t.user + t.system
+            except psutil.Error:
+                pass
+        return out
+
     def _died(self) -> Child | None:
         for child in self.children:
             if child.proc.poll() is not None and child.name != "vehicles":
@@ -167,7 +185,7 @@ class SilHarness:
                                    obstacle_radius_m=self.config.obstacle_radius_m,
                                    sensor_range_m=self.config.sensor_range_m,
                                    scenario={"name": self.config.scenario, "seed": self.seed}), mission_path)  # fmt: skip
-        trigger = "telemetry" if self.clock == "lockstep" else "timer"
+        trigger = self.trigger
         fly = ["-m", "swarmnav.cli", "fly", "--onnx", str(self.policy), "--mission", str(mission_path),
                "--trigger", trigger, "--zenoh-port", str(zenoh_port)] + ([] if self.geofence else ["--no-geofence"])  # fmt: skip
         if self.deployment == "swarm":
@@ -188,8 +206,9 @@ class SilHarness:
             "--obstacles", str(self.config.n_obstacles), "--seed", str(self.seed), "--episodes", str(self.episodes),
             "--clock", self.clock, "--swarm", self.swarm, "--runtimes", *runtimes, "--zenoh-port", str(zenoh_port),
             "--vehicle-port-base", str(vehicle_base), "--gcs-port-base", str(gcs_base),
-            "--trajectories", str(trajectories),
+            "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz),
         ], stdout=subprocess.PIPE)  # fmt: skip
+        cpu_start = self._cpu_times()
         t0 = time.monotonic()
         results: list[EpisodeResult] = []
         done: dict | None = None
@@ -231,8 +250,10 @@ class SilHarness:
         finally:
             if bar is not None:
                 bar.close()
+            cpu_end = self._cpu_times()
             self._shutdown()
         wall = time.monotonic() - t0
+        self.cpu_s = {name: cpu_end[name] - cpu_start.get(name, 0.0) for name in cpu_end}
         counters = {child.name: _last_counters(child) for child in self.children if child.name != "vehicles"}
         counters["vehicles"] = {"lockstep_timeouts": done["lockstep_timeouts"], "late_steps": done["late_steps"],
                                 "per_vehicle": done["vehicles"]}  # fmt: skip

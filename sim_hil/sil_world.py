@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gcs-port-base", type=int, default=14540)
     p.add_argument("--connect-timeout", type=float, default=60.0, help="s for every vehicle to be armed in OFFBOARD")
     p.add_argument("--trajectories", required=True, help="where to save every episode's trajectory (.npz)")
+    p.add_argument("--position-rate", type=float, default=50.0, help="LOCAL_POSITION_NED rate, Hz (realtime)")
     args = p.parse_args(argv)
 
     stop = threading.Event()
@@ -108,8 +109,8 @@ def main(argv: list[str] | None = None) -> int:
 
     swarm = SimulatedSwarm(
         scenario_config(args.scenario, args.uavs, args.obstacles), seed=args.seed, clock=args.clock,
-        episodes=args.episodes, vehicle_port_base=args.vehicle_port_base, gcs_port_base=args.gcs_port_base,
-        swarm=args.swarm, on_episode_start=announcer.announce, on_episode_end=on_end,
+        episodes=args.episodes, position_rate_hz=args.position_rate, vehicle_port_base=args.vehicle_port_base,
+        gcs_port_base=args.gcs_port_base, swarm=args.swarm, on_episode_start=announcer.announce, on_episode_end=on_end,
     )  # fmt: skip
     code = 0
     try:

@@ -149,6 +149,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
         rows = [{"mode": m, **figures[m]} for m in ("swarm", "one_vehicle")]
         print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + safety, one thread)", rows,
                     ["mode", "median_us", "p90_us", "p99_us", "samples"])  # fmt: skip
+    elif args.target == "e2e":
+        from swarmnav.sim_hil.bench_e2e import bench_e2e
+
+        rows = []
+        figures = {"runs": []}
+        for uavs, rate, obstacles in ((5, 50.0, None), (50, 20.0, 0)):
+            run = bench_e2e(args.onnx[0] if args.onnx else None, uavs=uavs, rate_hz=rate, obstacles=obstacles)
+            figures["runs"].append(run)
+            rows.append({"uavs": uavs, "rate_hz": rate, "median_ms": run["latency"]["median_us"] / 1000,
+                         "p99_ms": run["latency"]["p99_us"] / 1000, "samples": run["latency"]["samples"],
+                         "runtime_cpu_pct": run["cpu_pct_of_one_core"]["runtime"],
+                         "bridge_cpu_pct": run["cpu_pct_of_one_core"]["bridge_mean"],
+                         "vehicles_cpu_pct": run["cpu_pct_of_one_core"]["vehicles_process"]})  # fmt: skip
+        print_table("end to end: vehicle sends LOCAL_POSITION_NED -> bridge -> Zenoh -> runtime -> Zenoh -> bridge -> "
+                    "setpoint at the vehicle", rows, list(rows[0]))  # fmt: skip
     elif args.target == "actor":
         from swarmnav.export.bench import bench_actor
 
@@ -245,7 +260,8 @@ def cmd_parity(args: argparse.Namespace) -> int:
 
     report = parity_report(args.policy, args.onnx, episodes=args.episodes, observations=args.observations)
     print(f"open loop: {report['observations']:,} observations, max |diff| {report['max_abs_diff']:.2e}, "
-          f"mean |diff| {report['mean_abs_diff']:.2e} m/s^2")  # fmt: skip
+          f"mean |diff| {report['mean_abs_diff']:.2e} m/s^2 (max {report['max_abs_diff_normalised_action']:.2e} in "
+          f"action units; torch float32 vs float64: {report['torch_float32_vs_float64_max_abs_diff']:.2e} m/s^2)")  # fmt: skip
     for scenario, r in report["closed_loop"].items():
         print(f"closed loop {scenario}: torch {r['torch_success_rate']:.1f}% onnx {r['onnx_success_rate']:.1f}% "
               f"success, {r['differing_episodes']} of {r['episodes']} episodes differ")  # fmt: skip
@@ -316,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")
-    p.add_argument("target", choices=("world", "train", "actor", "runtime", "report"))
+    p.add_argument("target", choices=("world", "train", "actor", "runtime", "e2e", "report"))
     p.add_argument("--folder", default="docs/bench", help="bench report: folder of benchmark JSONs")
     p.add_argument("--out", default="docs/BENCHMARKS.md", help="bench report: markdown to write")
     p.add_argument("--note", default="", help="a note stored with the figures (e.g. what else was running)")
