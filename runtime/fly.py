@@ -193,7 +193,9 @@ def run_fly(
 ) -> int:
     proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, zenoh_config=zenoh_config,
                       zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence))  # fmt: skip
+    # SIGINT and SIGTERM both end the loop where it stands, so the counters are always printed
     signal.signal(signal.SIGTERM, lambda *_: proc.stop())
+    signal.signal(signal.SIGINT, lambda *_: proc.stop())
     what = "all vehicles" if vehicle is None else f"vehicle {vehicle}"
     print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger)", flush=True)
     try:

@@ -303,8 +303,8 @@ def run_sil(
     print(f"  wall time           {report.wall_s:.1f} s")
     if json_path:
         payload = {
-            "policy": str(harness.policy), "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment,
-            "geofence": geofence,
+            "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({harness.policy.name})",
+            "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
             "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles, **s, "wall_s": report.wall_s,
             "setpoint_latency": report.latency, "counters": report.counters,
             "per_episode": [e.to_json() for e in report.episodes],
