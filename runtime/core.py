@@ -65,6 +65,7 @@ class RuntimeCore:
             raise SwarmnavError(f"the new mission lacks vehicle(s) {missing} that this runtime flies")
         self.mission = mission
         self._targets = {vid: mission.targets[i] for i, vid in enumerate(mission.vehicle_ids)}
+        self._layout_cache: dict = {}
         arena = np.asarray(mission.arena_size_m, dtype=np.float64)
         margin = mission.uav_radius_m + self.safety.geofence_margin_m
         self._fence_low, self._fence_high = np.full(3, margin), arena - margin
@@ -115,33 +116,42 @@ class RuntimeCore:
             tel = [self._latest[v].telemetry for v in order]
             p = np.array([t.position for t in tel], dtype=np.float64)
             v = np.array([t.velocity for t in tel], dtype=np.float64)
-            targets = np.array([self._targets[vid] for vid in order])
-            ego_idx = [order.index(vid) for vid in flying]
+            targets, ego_idx = self._layout(tuple(order), tuple(flying))
             graph = build_neighbour_graph(
                 p, v, targets, self.mission.obstacles, self.mission.arena_size_m,
                 k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx,
             )  # fmt: skip
             accel = self.actor.accelerations(graph).astype(np.float64)
-            bad = ~np.isfinite(accel).all(axis=-1)
             flags = np.zeros(len(flying), dtype=np.int64)
-            if bad.any():
+            # The common tick takes none of these branches: each check is one whole-array test first.
+            if not np.isfinite(accel).all():
+                bad = ~np.isfinite(accel).all(axis=-1)
                 c.hold_bad_output += int(bad.sum())
                 accel[bad] = brake(v[ego_idx][bad], a_max, cfg.hold_time_constant_s)
                 flags[bad] |= FLAG_HOLD_BAD_OUTPUT
-            accel, clamped = clamp(accel, a_max)
-            c.clamped += int(clamped.sum())
-            flags[clamped] |= FLAG_CLAMPED
+            if np.abs(accel).max() > a_max:
+                accel, clamped = clamp(accel, a_max)
+                c.clamped += int(clamped.sum())
+                flags[clamped] |= FLAG_CLAMPED
             if cfg.geofence:
                 accel, fenced = geofence(p[ego_idx], v[ego_idx], accel, self._fence_low, self._fence_high, a_max)
-                c.geofence += int(fenced.sum())
-                flags[fenced] |= FLAG_GEOFENCE
-            for row, vid in enumerate(flying):
-                setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, accel[row],
-                                                int(flags[row]) or FLAG_POLICY, wall_ns))  # fmt: skip
+                if fenced.any():
+                    c.geofence += int(fenced.sum())
+                    flags[fenced] |= FLAG_GEOFENCE
+            for vid, row, flag in zip(flying, accel.tolist(), flags.tolist()):
+                setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, row, flag or FLAG_POLICY, wall_ns))
         c.setpoints += len(setpoints)
         return setpoints
 
     def _setpoint(self, vid: int, source: Telemetry, accel, flags: int, wall_ns: int) -> Setpoint:
         self._seq += 1
         return Setpoint(vehicle=vid, seq=self._seq, t_wall_ns=wall_ns, t_boot_ms=source.t_boot_ms,
-                        acceleration=tuple(float(x) for x in accel), flags=flags)  # fmt: skip
+                        acceleration=tuple(accel), flags=flags)  # fmt: skip
+
+    def _layout(self, order: tuple[int, ...], flying: tuple[int, ...]) -> tuple[np.ndarray, list[int]]:
+        """Targets in `order` and the egos' rows, cached: the set of live vehicles rarely changes."""
+        key = (order, flying)
+        if self._layout_cache.get("key") != key:
+            self._layout_cache = {"key": key, "targets": np.array([self._targets[vid] for vid in order]),
+                                  "ego_idx": [order.index(vid) for vid in flying]}  # fmt: skip
+        return self._layout_cache["targets"], self._layout_cache["ego_idx"]

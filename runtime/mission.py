@@ -1,7 +1,7 @@
 """Mission files: the swarm, each vehicle's target and the obstacle map, as JSON.
 
 Format ``swarmnav.mission/1``; positions are in the world frame (x, y, z up, metres, the
-arena's corner at the origin; docs/CONTRACTS.md gives the conversion to MAVLink NED)::
+arena's corner at the origin; bridge/frames.py converts to MAVLink NED)::
 
     {"format": "swarmnav.mission/1", "swarm": "swarm0",
      "arena_size_m": [6, 6, 2], "uav_radius_m": 0.2, "sensor_range_m": 2.0,
