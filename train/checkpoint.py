@@ -73,7 +73,7 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
     """The actor of an actor file or training checkpoint, in eval mode, with its metadata."""
     payload = load_checkpoint(path)
     if payload["kind"] == TRAINING_KIND:
-        cfg = MAPPOConfig(**payload["config"])
+        cfg = MAPPOConfig.from_dict(payload["config"])
         stages = payload["curriculum"]
         stage = min(payload["progress"]["stage"], len(stages) - 1)
         from swarmnav.sim_hil.scenario import scenario_config

@@ -38,12 +38,17 @@ class MAPPOConfig:
     value_norm: bool = True
     value_clip: float = 0.2
     advantage_norm: bool = True
-    anneal_lr: bool = True  # linear decay over each curriculum stage; stabilises the end of training
+    # Learning-rate schedule: "curriculum" decays linearly to 5 % over the whole curriculum; "stage" restarts the
+    # decay in every stage (the first shipped run: it starved the short easy stage, docs/TRAINING.md);
+    # "constant" is MAPPO's default.
+    lr_schedule: str = "curriculum"
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 2
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
 
     def __post_init__(self) -> None:
+        if self.lr_schedule not in ("curriculum", "stage", "constant"):
+            raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
         if self.algo not in GRAPH_ALGORITHMS:
             raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 
@@ -56,6 +61,14 @@ class MAPPOConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MAPPOConfig:
+        """Read a saved config, including those written before lr_schedule existed."""
+        data = dict(data)
+        if "anneal_lr" in data:
+            data["lr_schedule"] = "stage" if data.pop("anneal_lr") else "constant"
+        return cls(**data)
 
 
 @dataclass(frozen=True)

@@ -283,8 +283,10 @@ class MAPPOTrainer:
                 buf = self._rollout()
                 env_steps = buf["rewards"].shape[0] * self.world.n_worlds
                 lr_fraction = 1.0
-                if self.config.anneal_lr:
+                if self.config.lr_schedule == "stage":
                     lr_fraction = max(0.05, 1.0 - self.progress.stage_env_steps / stage.env_steps)
+                elif self.config.lr_schedule == "curriculum":
+                    lr_fraction = max(0.05, 1.0 - self.progress.env_steps / self.curriculum.total_env_steps)
                 stats = self._update(buf, lr_fraction)
                 elapsed = time.perf_counter() - t0
                 self.progress.env_steps += env_steps
@@ -376,7 +378,7 @@ class MAPPOTrainer:
     def resume(cls, out_dir: str | Path, **overrides) -> MAPPOTrainer:
         """Continue the run in ``out_dir`` from its checkpoint, exactly where it stopped."""
         ckpt = load_checkpoint(Path(out_dir) / "checkpoint.pt", kind="swarmnav.training_checkpoint")
-        config = replace(MAPPOConfig(**ckpt["config"]), **overrides)
+        config = replace(MAPPOConfig.from_dict(ckpt["config"]), **overrides)
         from swarmnav.train.config import Stage
 
         curriculum = Curriculum(ckpt["curriculum_name"], tuple(Stage(s, n) for s, n in ckpt["curriculum"]))
