@@ -8,30 +8,19 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from conftest import make_fresh_actor
 
 from swarmnav.cli import main
-from swarmnav.export.onnx_export import export_onnx
 from swarmnav.export.parity import closed_loop_parity, open_loop_parity
 from swarmnav.runtime.actor import OnnxActor, OnnxPolicy
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
-from swarmnav.sim_hil.scenario import WorldConfig
-from swarmnav.train.checkpoint import actor_payload, save_atomic
-from swarmnav.train.config import MAPPOConfig
-from swarmnav.train.networks import GraphActor
 
 
 @pytest.fixture(scope="module")
 def fresh_actor(tmp_path_factory):
     """A freshly initialised actor (with a non-trivial mean, so parity is not trivially zero)."""
-    d = tmp_path_factory.mktemp("fresh")
-    torch.manual_seed(0)
-    actor = GraphActor()
-    with torch.no_grad():
-        actor.head[-1].weight.normal_(0, 0.3)
-    pt = d / "fresh.pt"
-    save_atomic(actor_payload(actor, MAPPOConfig(), WorldConfig(), trained_env_steps=0), pt)
-    return pt, export_onnx(pt, d / "fresh.onnx", {"success_rate": 1.5})
+    return make_fresh_actor(tmp_path_factory.mktemp("fresh"), seed=0, evaluation={"success_rate": 1.5})
 
 
 def test_export_is_a_checked_self_contained_model_with_its_contract(fresh_actor):

@@ -10,9 +10,8 @@ import time
 
 import numpy as np
 import pytest
-import torch
+from conftest import make_fresh_actor
 
-from swarmnav.export.onnx_export import export_onnx
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.core import RuntimeCore
 from swarmnav.runtime.errors import SwarmnavError
@@ -30,22 +29,12 @@ from swarmnav.runtime.wire import (
     encode_telemetry,
     key,
 )
-from swarmnav.sim_hil.scenario import WorldConfig, generate_scenario, scenario_config
-from swarmnav.train.checkpoint import actor_payload, save_atomic
-from swarmnav.train.config import MAPPOConfig
-from swarmnav.train.networks import GraphActor
+from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    d = tmp_path_factory.mktemp("rt")
-    torch.manual_seed(0)
-    actor = GraphActor()
-    with torch.no_grad():
-        actor.head[-1].weight.normal_(0, 0.5)
-    pt = d / "a.pt"
-    save_atomic(actor_payload(actor, MAPPOConfig(), WorldConfig(), trained_env_steps=0), pt)
-    return export_onnx(pt, d / "a.onnx")
+    return make_fresh_actor(tmp_path_factory.mktemp("rt"), seed=0, output_scale=0.5)[1]
 
 
 @pytest.fixture(scope="module")

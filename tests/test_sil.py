@@ -7,29 +7,18 @@ import time
 
 import numpy as np
 import pytest
-import torch
+from conftest import make_fresh_actor
 
-from swarmnav.export.onnx_export import export_onnx
 from swarmnav.runtime.actor import OnnxPolicy
 from swarmnav.sim_hil.evaluate import evaluate
 from swarmnav.sim_hil.metrics import outcome_signature
-from swarmnav.sim_hil.scenario import WorldConfig, scenario_config
+from swarmnav.sim_hil.scenario import scenario_config
 from swarmnav.sim_hil.sil import DEFAULT_POLICY, SilHarness
-from swarmnav.train.checkpoint import actor_payload, save_atomic
-from swarmnav.train.config import MAPPOConfig
-from swarmnav.train.networks import GraphActor
 
 
 @pytest.fixture(scope="module")
 def fresh_onnx(tmp_path_factory):
-    d = tmp_path_factory.mktemp("sil")
-    torch.manual_seed(3)
-    actor = GraphActor()
-    with torch.no_grad():
-        actor.head[-1].weight.normal_(0, 0.3)
-    pt = d / "fresh.pt"
-    save_atomic(actor_payload(actor, MAPPOConfig(), WorldConfig(), trained_env_steps=0), pt)
-    return export_onnx(pt, d / "fresh.onnx")
+    return make_fresh_actor(tmp_path_factory.mktemp("sil"), seed=3)[1]
 
 
 def in_process(onnx, scenario, episodes, seed, uavs=None):
