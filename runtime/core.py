@@ -87,6 +87,12 @@ class RuntimeCore:
     def latest_boot_ms(self) -> dict[int, int]:
         return {vid: item.telemetry.t_boot_ms for vid, item in self._latest.items()}
 
+    def live_vehicles(self, now_s: float | None = None) -> set[int]:
+        """Vehicles whose latest telemetry is fresh enough to be in the graph."""
+        now_s = time.monotonic() if now_s is None else now_s
+        limit = self.safety.stale_neighbour_s
+        return {vid for vid, item in self._latest.items() if now_s - item.received_s <= limit}
+
     # -- the tick ------------------------------------------------------------------------------
     def tick(self, now_s: float | None = None) -> list[Setpoint]:
         """Setpoints for every ego vehicle that has telemetry (a brake-and-hold for stale ones)."""

@@ -6,8 +6,8 @@ Subscribes to every vehicle's telemetry of the swarm on Zenoh, ticks (default 10
 vehicles in one process, batched into one onnxruntime call per tick.
 
 Triggers: ``timer`` ticks on the wall clock (flight, realtime SIL); ``telemetry`` ticks as
-soon as every live vehicle has reported the same newest time_boot_ms (one round of
-lockstep SIL), with the timer period as a fallback.
+soon as every live vehicle has reported since the last tick (one round of lockstep SIL,
+or every vehicle's newest state in real time), with the timer period as a fallback.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ class FlyProcess:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self._last_ticked_boot_ms = -1
+        self._reported: set[int] = set()  # vehicles heard from since the last tick
         self.session = open_session(zenoh_config, zenoh_port)
         import zenoh
 
@@ -93,6 +93,7 @@ class FlyProcess:
             return
         with self._lock:
             self.core.accept(telemetry)
+            self._reported.add(telemetry.vehicle)
         self._wake.set()
 
     def _on_mission(self, sample) -> None:
@@ -109,22 +110,14 @@ class FlyProcess:
         self._mission_ack.put(json.dumps(mission.scenario))
 
     def _round_complete(self) -> bool:
-        """Telemetry trigger: every live vehicle reported the same newest time_boot_ms, not ticked yet."""
-        boot = self.core.latest_boot_ms()
-        if not boot:
-            return False
-        newest = max(boot.values())
-        # a vehicle clock that went backwards (reboot) starts a new count
-        if newest < self._last_ticked_boot_ms:
-            self._last_ticked_boot_ms = -1
-        return newest > self._last_ticked_boot_ms and all(b == newest for b in boot.values())
+        """Telemetry trigger: every live vehicle has reported since the last tick (in lockstep: one world step)."""
+        live = self.core.live_vehicles()
+        return bool(live) and live <= self._reported
 
     def tick_once(self) -> int:
         with self._lock:
             setpoints = self.core.tick()
-            boot = self.core.latest_boot_ms()
-        if boot:
-            self._last_ticked_boot_ms = max(boot.values())
+            self._reported.clear()
         for sp in setpoints:
             self._publishers[sp.vehicle].put(encode_setpoint(sp))
         return len(setpoints)
