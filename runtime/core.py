@@ -84,9 +84,6 @@ class RuntimeCore:
     def reject(self) -> None:
         self.counters.telemetry_rejected += 1
 
-    def latest_boot_ms(self) -> dict[int, int]:
-        return {vid: item.telemetry.t_boot_ms for vid, item in self._latest.items()}
-
     def live_vehicles(self, now_s: float | None = None) -> set[int]:
         """Vehicles whose latest telemetry is fresh enough to be in the graph."""
         now_s = time.monotonic() if now_s is None else now_s
@@ -100,7 +97,7 @@ class RuntimeCore:
         cfg, c = self.safety, self.counters
         c.ticks += 1
         a_max = self.actor.a_max_mps2
-        fresh = [vid for vid, item in self._latest.items() if now_s - item.received_s <= cfg.stale_neighbour_s]
+        fresh = self.live_vehicles(now_s)
         stale = len(self._latest) - len(fresh)
         c.neighbours_dropped_stale += stale
         setpoints: list[Setpoint] = []
