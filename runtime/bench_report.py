@@ -39,10 +39,21 @@ def render_benchmarks(folder: str | Path) -> str:
         lines += [f"## {path.stem} (`swarmnav bench {name}`)", ""]
         lines.append(f"Machine: {machine.get('cpu', '?')}, {machine.get('logical_cores', '?')} logical cores, "
                      f"Python {machine.get('python', '?')}; {data.pop('note', '')}".rstrip("; "))  # fmt: skip
-        lines += ["", "| figure | value |", "|---|---|"]
+        tables = {k: v for k, v in data.items() if isinstance(v, list) and v and all(isinstance(r, dict) for r in v)}
         flat: dict = {}
-        _flatten("", data, flat)
-        lines += [f"| {k} | {_fmt(v)} |" for k, v in flat.items()]
+        _flatten("", {k: v for k, v in data.items() if k not in tables}, flat)
+        if flat:
+            lines += ["", "| figure | value |", "|---|---|"]
+            lines += [f"| {k} | {_fmt(v)} |" for k, v in flat.items()]
+        for name, rows in tables.items():  # lists of rows (one per model, per configuration) as real tables
+            flat_rows = []
+            for row in rows:
+                f: dict = {}
+                _flatten("", row, f)
+                flat_rows.append(f)
+            columns = list(dict.fromkeys(c for r in flat_rows for c in r))
+            lines += ["", f"{name}:", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |" for r in flat_rows]
         lines.append("")
     return "\n".join(lines)
 
