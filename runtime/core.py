@@ -137,7 +137,8 @@ class RuntimeCore:
                 c.clamped += int(clamped.sum())
                 flags[clamped] |= FLAG_CLAMPED
             if cfg.geofence:
-                accel, fenced = geofence(p[ego_idx], v[ego_idx], accel, self._fence_low, self._fence_high, a_max)
+                p_ego, v_ego = (p, v) if len(ego_idx) == len(order) else (p[ego_idx], v[ego_idx])  # swarm: all rows
+                accel, fenced = geofence(p_ego, v_ego, accel, self._fence_low, self._fence_high, a_max)
                 if fenced.any():
                     c.geofence += int(fenced.sum())
                     flags[fenced] |= FLAG_GEOFENCE

@@ -162,7 +162,7 @@ def build_neighbour_graph(
     if kk < k:  # fewer entities than slots: pad with empty slots
         node = np.concatenate([node, np.zeros(node.shape[:-2] + (k - kk, NODE_DIM), dtype=np.float32)], axis=-2)
         mask = np.concatenate([mask, np.zeros(mask.shape[:-1] + (k - kk,), dtype=bool)], axis=-1)
-    edge = node[..., _EDGE_COLUMNS]
+    edge = np.ascontiguousarray(node[..., _EDGE_COLUMNS])  # onnxruntime would copy a strided input anyway
     self_feat = np.empty(lead + (a, SELF_DIM), dtype=np.float32)
     self_feat[..., 0:3] = t_i - p_i
     self_feat[..., 3:6] = v_i

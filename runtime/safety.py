@@ -69,8 +69,9 @@ def geofence(
     """
     stop = velocity * np.abs(velocity) / (2.0 * a_max)  # signed stopping distance at full braking
     ahead = position + stop
-    if (ahead >= low).all() and (ahead <= high).all() and (position >= low).all() and (position <= high).all():
-        return acceleration, np.zeros(len(acceleration), dtype=bool)  # the common case: nowhere near a wall
+    # the common case, nowhere near a wall: position and stopping point both inside the fence
+    if (np.minimum(ahead, position) >= low).all() and (np.maximum(ahead, position) <= high).all():
+        return acceleration, np.zeros(len(acceleration), dtype=bool)
     out_low = (ahead < low) & (velocity < 0)
     out_high = (ahead > high) & (velocity > 0)
     # already beyond the fence: never accelerate further out
