@@ -194,7 +194,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
-        config = MAPPOConfig(algo=args.algo, n_worlds=args.worlds, attention_heads=args.heads)
+        config = MAPPOConfig(algo=args.algo, n_worlds=args.worlds, attention_heads=args.heads, torch_threads=args.threads)
         curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
         trainer = MAPPOTrainer(config, curriculum, args.seed, out, n_uavs=args.uavs)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
@@ -354,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uavs", type=int, default=None)
     p.add_argument("--worlds", type=int, default=64, help="worlds stepped in parallel")
     p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip
     p.add_argument("--out", required=True, help="run folder: logs, checkpoints, the final actor.pt")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--quiet", action="store_true")

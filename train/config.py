@@ -43,7 +43,7 @@ class MAPPOConfig:
     # "constant" is MAPPO's default.
     lr_schedule: str = "curriculum"
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
-    torch_threads: int = 2
+    torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
 
     def __post_init__(self) -> None:
