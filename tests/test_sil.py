@@ -36,7 +36,9 @@ def test_lockstep_sil_reproduces_the_in_process_evaluation(fresh_onnx, tmp_path,
     for sil, ref in zip(report.episodes, reference.episodes, strict=True):
         assert outcome_signature(sil) == outcome_signature(ref)
         assert sil.steps == ref.steps
-        np.testing.assert_allclose(sil.returns, ref.returns, atol=1e-2)
+        # MAVLink carries float32 state: ~1e-7 relative per step, summed over a few hundred rewards of up to
+        # |100| (one differing step would be off by far more than this)
+        np.testing.assert_allclose(sil.returns, ref.returns, rtol=1e-4, atol=1e-2)
     assert report.summary["success_rate"] == reference.summary["success_rate"]
     assert report.latency["samples"] > 0 and report.latency["median_us"] > 0
     assert report.counters["vehicles"]["lockstep_timeouts"] == 0
