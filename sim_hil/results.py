@@ -64,6 +64,11 @@ def collect_evaluations(roots: list[str | Path] | str | Path) -> list[dict]:
     return found
 
 
+def paper_row(label: str) -> dict:
+    """The paper's row for a label: exact, or its name before a parenthesised variant ("EC-InforMAPPO-CL (20M)")."""
+    return PAPER_TABLE_2.get(label) or PAPER_TABLE_2.get(label.split(" (", 1)[0], {})
+
+
 def render_table(evaluations: list[dict]) -> str:
     rows: dict[str, dict[str, dict]] = {}
     for e in evaluations:
@@ -80,7 +85,7 @@ def render_table(evaluations: list[dict]) -> str:
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "---|" * len(header))
     for label, by_scenario in rows.items():
-        paper = PAPER_TABLE_2.get(label, {})
+        paper = paper_row(label)
         any_eval = next(iter(by_scenario.values()))
         budget = any_eval.get("trained_env_steps")
         budget_text = f"{budget / 1e6:.2f}M steps" if budget else "-"

@@ -1,0 +1,40 @@
+"""The results table is built from evaluation JSONs, with the paper's Table 2 beside matching rows."""
+
+import json
+
+import pytest
+
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.sim_hil.results import render_table, write_results_table
+
+
+def evaluation(label, scenario, success, steps=5_000_000):
+    return {"label": label, "scenario": scenario, "episodes": 1000, "seed": 1_000_000, "success_rate": success,
+            "average_return": 1.0, "collision_rate": 2.0, "collision_frequency": 0.03, "trained_env_steps": steps}  # fmt: skip
+
+
+def row(table, label):
+    return next(line for line in table.splitlines() if line.startswith(f"| {label} |")).split(" | ")
+
+
+def test_rows_carry_our_figures_and_the_papers_beside_them():
+    evaluations = [evaluation("EC-InforMAPPO-CL", "hard", 41.25), evaluation("EC-InforMAPPO-CL (20M)", "hard", 60.0, 20_000_000)]
+    table = render_table(evaluations + [evaluation("my-controller", "easy", 12.0)])
+    shipped, longer, mine = row(table, "EC-InforMAPPO-CL"), row(table, "EC-InforMAPPO-CL (20M)"), row(table, "my-controller")
+    assert shipped[1] == "5.00M steps" and longer[1] == "20.00M steps"
+    hard_success = 2 + 2 * 4 + 1  # label, budget, then four metrics for easy and for medium
+    assert shipped[hard_success] == "41.2 (97.0)"
+    assert longer[hard_success] == "60.0 (97.0)"  # a variant of a paper row is compared with that row
+    assert mine[3] == "12.0" and "(" not in " ".join(mine)
+
+
+def test_the_table_is_written_from_a_folder_of_jsons_and_ignores_other_json(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps(evaluation("RMAPPO", "medium", 50.0)))
+    (tmp_path / "parity.json").write_text(json.dumps({"max_abs_diff": 1e-6}))
+    out = write_results_table([tmp_path], tmp_path / "docs" / "RESULTS.md")
+    assert "| RMAPPO | 5.00M steps |" in out.read_text() and "50.0 (81.4)" in out.read_text()
+
+
+def test_a_folder_without_evaluations_is_a_clear_error(tmp_path):
+    with pytest.raises(SwarmnavError, match="no evaluation JSONs"):
+        write_results_table([tmp_path], tmp_path / "out.md")
