@@ -302,8 +302,9 @@ def run_sil(
               f"p99 {report.latency['p99_us'] / 1000:.2f} ms ({report.latency['samples']} setpoints)")  # fmt: skip
     print(f"  wall time           {report.wall_s:.1f} s")
     if json_path:
+        shown = f"{harness.policy.parent.name}/{harness.policy.name}"
         payload = {
-            "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({harness.policy.name})",
+            "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({shown})",
             "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
             "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles, **s, "wall_s": report.wall_s,
             "setpoint_latency": report.latency, "counters": report.counters,
