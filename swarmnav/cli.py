@@ -210,7 +210,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_curves(args: argparse.Namespace) -> int:
     from swarmnav.train.curves import plot_training_curves
 
-    print(f"wrote {plot_training_curves(args.runs, args.out)}")
+    print(f"wrote {plot_training_curves(args.runs, args.out, by_scenario=args.by_scenario)}")
     return 0
 
 
@@ -441,6 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("curves", help="plot training curves (return, success vs env steps) of runs")
     p.add_argument("runs", nargs="+", help="run folders (each with progress.csv)")
+    p.add_argument("--by-scenario", action="store_true", help="one row of plots per scenario trained on")
     p.add_argument("--out", required=True, metavar="PNG")
     p.set_defaults(func=cmd_curves)
 

@@ -38,3 +38,23 @@ def test_the_table_is_written_from_a_folder_of_jsons_and_ignores_other_json(tmp_
 def test_a_folder_without_evaluations_is_a_clear_error(tmp_path):
     with pytest.raises(SwarmnavError, match="no evaluation JSONs"):
         write_results_table([tmp_path], tmp_path / "out.md")
+
+
+def write_progress(run, rows):
+    run.mkdir(parents=True)
+    lines = ["env_steps,stage,scenario,mean_return,success_rate"] + [",".join(map(str, r)) for r in rows]
+    (run / "progress.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_learning_curves_get_one_row_of_plots_per_scenario_trained_on(tmp_path):
+    matplotlib_image = pytest.importorskip("matplotlib.image")
+    from swarmnav.train.curves import plot_training_curves
+
+    write_progress(tmp_path / "cl", [(6400 * i, i // 3, ("easy", "medium", "hard")[i // 3], i, 10 * i) for i in range(9)])
+    write_progress(tmp_path / "none", [(6400 * i, 0, "hard", -i, 0) for i in range(9)])
+    runs = [tmp_path / "cl", tmp_path / "none"]
+    flat = matplotlib_image.imread(plot_training_curves(runs, tmp_path / "flat.png"))
+    rows = matplotlib_image.imread(plot_training_curves(runs, tmp_path / "rows.png", by_scenario=True))
+    assert rows.shape[0] == pytest.approx(3 * flat.shape[0], rel=0.1) and rows.shape[1] == flat.shape[1]
+    with pytest.raises(SwarmnavError, match="no progress.csv"):
+        plot_training_curves([tmp_path / "missing"], tmp_path / "x.png")

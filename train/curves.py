@@ -1,4 +1,9 @@
-"""Training curves: mean return and success rate against env steps, one line per run."""
+"""Training curves: mean return and success rate against env steps, one line per run.
+
+With ``by_scenario`` the figure has one row per scenario (easy, medium, hard) and a run draws
+only the updates it trained on that scenario, so the algorithms trained on each scenario
+(and the curriculum stages) can be compared side by side.
+"""
 
 from __future__ import annotations
 
@@ -32,25 +37,37 @@ def _smooth(values: list[float], window: int = 5) -> list[float]:
     return out
 
 
-def plot_training_curves(runs: list[str | Path], out: str | Path) -> Path:
+SCENARIO_ORDER = ("easy", "medium", "hard")
+
+
+def plot_training_curves(runs: list[str | Path], out: str | Path, by_scenario: bool = False) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_r, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5))
-    for run in runs:
-        data = read_progress(run)
-        label = Path(run).name
-        ax_r.plot(data["env_steps"], _smooth(data["mean_return"]), label=label)
-        ax_s.plot(data["env_steps"], _smooth(data["success_rate"]), label=label)
-    ax_r.set_xlabel("env steps")
-    ax_r.set_ylabel("mean return per agent (training episodes)")
-    ax_s.set_xlabel("env steps")
-    ax_s.set_ylabel("success rate % (training episodes, stochastic)")
-    for ax in (ax_r, ax_s):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+    data = {Path(run).name: read_progress(run) for run in runs}
+    if by_scenario:
+        seen = {s for d in data.values() for s in d["scenario"]}
+        groups = [s for s in SCENARIO_ORDER if s in seen] + sorted(seen - set(SCENARIO_ORDER))
+    else:
+        groups = [None]
+    fig, axes = plt.subplots(len(groups), 2, figsize=(12, 4.2 * len(groups)), squeeze=False)
+    for (ax_r, ax_s), scenario in zip(axes, groups, strict=True):
+        for label, d in data.items():
+            keep = [i for i, s in enumerate(d["scenario"]) if scenario is None or s == scenario]
+            if not keep:
+                continue
+            steps = [d["env_steps"][i] for i in keep]
+            ax_r.plot(steps, _smooth([d["mean_return"][i] for i in keep]), label=label)
+            ax_s.plot(steps, _smooth([d["success_rate"][i] for i in keep]), label=label)
+        title = f"{scenario}: " if scenario else ""
+        ax_r.set_title(f"{title}mean return per agent (training episodes)", fontsize=10)
+        ax_s.set_title(f"{title}success rate % (training episodes, stochastic)", fontsize=10)
+        for ax in (ax_r, ax_s):
+            ax.set_xlabel("env steps (of the whole run)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
