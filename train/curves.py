@@ -53,14 +53,15 @@ def plot_training_curves(runs: list[str | Path], out: str | Path, by_scenario: b
     else:
         groups = [None]
     fig, axes = plt.subplots(len(groups), 2, figsize=(12, 4.2 * len(groups)), squeeze=False)
+    colours = {label: f"C{i % 10}" for i, label in enumerate(data)}  # a run keeps its colour in every row
     for (ax_r, ax_s), scenario in zip(axes, groups, strict=True):
         for label, d in data.items():
             keep = [i for i, s in enumerate(d["scenario"]) if scenario is None or s == scenario]
             if not keep:
                 continue
             steps = [d["env_steps"][i] for i in keep]
-            ax_r.plot(steps, _smooth([d["mean_return"][i] for i in keep]), label=label)
-            ax_s.plot(steps, _smooth([d["success_rate"][i] for i in keep]), label=label)
+            ax_r.plot(steps, _smooth([d["mean_return"][i] for i in keep]), label=label, color=colours[label])
+            ax_s.plot(steps, _smooth([d["success_rate"][i] for i in keep]), label=label, color=colours[label])
         title = f"{scenario}: " if scenario else ""
         ax_r.set_title(f"{title}mean return per agent (training episodes)", fontsize=10)
         ax_s.set_title(f"{title}success rate % (training episodes, stochastic)", fontsize=10)
