@@ -63,12 +63,19 @@ def evaluate(
 
         bar = tqdm(total=episodes, unit="ep", desc=f"eval {config.scenario}")
     results: list[EpisodeResult] = []
+    # A policy with memory (a recurrent actor) has reset(worlds): called for the worlds whose episode
+    # just ended, and with None for all of them before the first step.
+    reset = getattr(policy, "reset", None)
     try:
         graph = world.reset([seed + w for w in range(n_worlds)])
+        if reset is not None:
+            reset(None)
         while world.active.any():
             step = world.step(policy.act(graph))
             graph = step.graph
             results.extend(r for _, r in step.finished)
+            if reset is not None and step.finished:
+                reset([w for w, _ in step.finished])
             if bar is not None and step.finished:
                 bar.update(len(step.finished))
                 bar.set_postfix(success=f"{summarise(results)['success_rate']:.1f}%")

@@ -72,6 +72,10 @@ def load_policy(spec: str, config):
         from swarmnav.runtime.actor import OnnxPolicy
 
         return OnnxPolicy(path)
+    from swarmnav.train.recurrent_policy import RecurrentPolicy, is_recurrent_checkpoint
+
+    if is_recurrent_checkpoint(path):  # RMAPPO, RMADDPG, RMATD3: a GRU actor with a memory per world
+        return RecurrentPolicy(path)
     from swarmnav.train.policy import TorchPolicy
 
     return TorchPolicy(path)
@@ -132,11 +136,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.target == "train":
         from swarmnav.train.bench import bench_train
 
-        figures = bench_train(args.algo, seconds=args.seconds)
-        cost = figures["actor_cost"]
-        cost_rows = [{"form": form, **cost[form]} for form in ("factorised", "literal")]
-        print_table(f"actor cost per agent (torch, {cost['torch_threads']} threads, batch {cost['batch']}, K={cost['k']})",
-                    cost_rows, ["form", "forward_us_per_agent", "forward_backward_us_per_agent"])  # fmt: skip
+        figures = bench_train(args.algo, seconds=args.seconds, scenario=args.scenario)
+        cost = figures.get("actor_cost")  # the graph actor's; the baselines have none
+        if cost:
+            cost_rows = [{"form": form, **cost[form]} for form in ("factorised", "literal")]
+            print_table(f"actor cost per agent (torch, {cost['torch_threads']} threads, batch {cost['batch']}, K={cost['k']})",
+                        cost_rows, ["form", "forward_us_per_agent", "forward_backward_us_per_agent"])  # fmt: skip
         rows = [figures]
         print_table("training throughput (rollouts and updates together)", rows,
                     ["algo", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
@@ -181,22 +186,43 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 # -- train ---------------------------------------------------------------------------------------
-def cmd_train(args: argparse.Namespace) -> int:
-    from swarmnav.train.config import MAPPOConfig, curriculum_preset
+def _trainer_class(algo: str | None):
+    if algo in ("rmaddpg", "rmatd3"):
+        from swarmnav.train.offpolicy import OffPolicyTrainer
+
+        return OffPolicyTrainer
+    if algo == "rmappo":
+        from swarmnav.train.rmappo import RMAPPOTrainer
+
+        return RMAPPOTrainer
     from swarmnav.train.mappo import MAPPOTrainer
+
+    return MAPPOTrainer
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig, curriculum_preset
 
     out = Path(args.out)
     if args.resume:
         if not (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out}: nothing to resume (no checkpoint.pt); drop --resume to start a run")
-        trainer = MAPPOTrainer.resume(out)
+        from swarmnav.train.runner import checkpoint_algo
+
+        trainer = _trainer_class(checkpoint_algo(out / "checkpoint.pt")).resume(out)
         print(f"resuming {out} at {trainer.progress.env_steps:,} env steps")
     else:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
-        config = MAPPOConfig(algo=args.algo, n_worlds=args.worlds, attention_heads=args.heads, torch_threads=args.threads)
+        worlds = {} if args.worlds is None else {"n_worlds": args.worlds}
+        if args.algo in BASELINE_ALGORITHMS:
+            from swarmnav.train.baseline_config import baseline_config
+
+            config = baseline_config(args.algo, torch_threads=args.threads, **worlds)
+        else:
+            config = MAPPOConfig(algo=args.algo, attention_heads=args.heads, torch_threads=args.threads, **worlds)
         curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
-        trainer = MAPPOTrainer(config, curriculum, args.seed, out, n_uavs=args.uavs)
+        trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
         print(f"training {args.algo} curriculum {args.curriculum} ({stages}) seed {args.seed} -> {out}")
     try:
@@ -345,14 +371,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("train", help="train EC-InforMAPPO / InforMAPPO over a curriculum")
-    p.add_argument("--algo", choices=("ec-informappo", "informappo"), default="ec-informappo")
+    p = sub.add_parser("train", help="train EC-InforMAPPO / InforMAPPO (or a baseline) over a curriculum")
+    p.add_argument("--algo", choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"), default="ec-informappo",
+                   help="the paper's method, or a baseline of docs/BASELINES.md")  # fmt: skip
     p.add_argument("--curriculum", choices=("cl", "cl-3m-2m", "none"), default="cl")
     p.add_argument("--scenario", choices=SCENARIOS, default="hard", help="the scenario of --curriculum none")
     p.add_argument("--steps", type=int, default=5_000_000, help="env steps over the whole curriculum")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--uavs", type=int, default=None)
-    p.add_argument("--worlds", type=int, default=64, help="worlds stepped in parallel")
+    p.add_argument("--worlds", type=int, default=None, help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")
     p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip

@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 import tempfile
 import time
+from dataclasses import replace
 
 import torch
 
-from swarmnav.train.config import MAPPOConfig, curriculum_preset
+from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig, curriculum_preset
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
 
@@ -72,8 +73,10 @@ def actor_cost_per_agent(batch: int = 1024, k: int = 24, repeats: int = 30, thre
 def bench_train(algo: str = "ec-informappo", seconds: float = 60.0, scenario: str = "hard") -> dict:
     """Run whole updates (rollout + PPO epochs) on `scenario` for about `seconds` and time them.
 
-    The first update is a warm-up and is not counted.
+    The first update is a warm-up and is not counted. The baselines are timed by bench_baseline_train.
     """
+    if algo in BASELINE_ALGORITHMS:
+        return bench_baseline_train(algo, seconds, scenario)
     config = MAPPOConfig(algo=algo)
     with tempfile.TemporaryDirectory() as tmp:
         trainer = MAPPOTrainer(config, curriculum_preset("none", scenario, 10**9), seed=0, out_dir=tmp)
@@ -115,3 +118,54 @@ def bench_train(algo: str = "ec-informappo", seconds: float = 60.0, scenario: st
         "ppo_epochs": config.ppo_epochs,
         "actor_cost": cost,
     }
+
+
+def bench_baseline_train(algo: str, seconds: float = 60.0, scenario: str = "hard") -> dict:
+    """End-to-end env steps/s of RMAPPO (rollout + PPO epochs) or RMADDPG / RMATD3 (collection interleaved
+    with gradient steps at the default update-to-data ratio), with the default configuration.
+
+    The first iteration is not counted: for RMAPPO a warm-up, for the off-policy algorithms the random
+    warm-up that fills the replay (shortened to that one iteration here)."""
+    from swarmnav.train.baseline_config import baseline_config
+    from swarmnav.train.offpolicy import OffPolicyTrainer
+    from swarmnav.train.rmappo import RMAPPOTrainer
+
+    off_policy = algo != "rmappo"
+    config = baseline_config(algo)
+    if off_policy:
+        config = replace(config, random_warmup_env_steps=config.steps_per_iteration * config.n_worlds)
+    trainer_class = OffPolicyTrainer if off_policy else RMAPPOTrainer
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = trainer_class(config, curriculum_preset("none", scenario, 10**9), seed=0, out_dir=tmp)
+        try:
+            trainer.iterate()  # warm-up
+            elapsed, env_steps, iterations = 0.0, 0, 0
+            gradient_steps_before = trainer.counters["critic_updates"] if off_policy else 0
+            while elapsed < seconds:
+                t0 = time.perf_counter()
+                steps, _ = trainer.iterate()
+                elapsed += time.perf_counter() - t0
+                trainer.progress.env_steps += steps
+                env_steps += steps
+                iterations += 1
+            figures = {"algo": algo, "scenario": scenario, "iterations": iterations, "env_steps": env_steps,
+                       "env_steps_per_s": env_steps / elapsed, "projected_5m_min": 5_000_000 / (env_steps / elapsed) / 60,
+                       "torch_threads": config.torch_threads, "n_worlds": config.n_worlds,
+                       "uavs": trainer.n_agents}  # fmt: skip
+            if off_policy:
+                gradient_steps = trainer.counters["critic_updates"] - gradient_steps_before
+                t0 = time.perf_counter()
+                for _ in range(20):
+                    trainer.gradient_step()
+                figures.update({
+                    "gradient_steps": gradient_steps,
+                    "env_steps_per_gradient_step": config.env_steps_per_gradient_step,
+                    "agent_transitions_per_gradient_step": config.sequences_per_batch(trainer.n_agents) * config.chunk_length
+                    * trainer.n_agents,
+                    "gradient_step_ms": (time.perf_counter() - t0) / 20 * 1000,
+                })  # fmt: skip
+            else:
+                figures["ppo_epochs"] = config.ppo_epochs
+        finally:
+            trainer.close()
+    return figures

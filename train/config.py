@@ -12,6 +12,9 @@ from dataclasses import asdict, dataclass, field
 from swarmnav.runtime.errors import SwarmnavError
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
+# The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
+BASELINE_ALGORITHMS = ("rmappo", "rmaddpg", "rmatd3")
+ALGORITHMS = GRAPH_ALGORITHMS + BASELINE_ALGORITHMS
 
 
 @dataclass

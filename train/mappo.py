@@ -78,6 +78,33 @@ def compute_gae(
     return advantages, advantages + values[:T]
 
 
+def ppo_policy_loss(
+    log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_ratio: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """PPO's clipped surrogate loss; returns (loss, ratio, log_ratio) for the statistics."""
+    log_ratio = log_prob - old_log_prob
+    ratio = log_ratio.exp()
+    loss = -torch.min(ratio * advantages, ratio.clamp(1 - clip_ratio, 1 + clip_ratio) * advantages).mean()
+    return loss, ratio, log_ratio
+
+
+def clipped_value_loss(
+    values: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor, value_clip: float, huber_delta: float
+) -> torch.Tensor:
+    """MAPPO's value loss: the larger of the Huber losses of the value and of its clipped change (normalised units)."""
+    clipped = old_values + (values - old_values).clamp(-value_clip, value_clip)
+    huber = nn.functional.huber_loss
+    return torch.max(
+        huber(values, targets, reduction="none", delta=huber_delta),
+        huber(clipped, targets, reduction="none", delta=huber_delta),
+    ).mean()
+
+
+def gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
+    """Entropy of the diagonal Gaussian over u (before the tanh), summed over action dimensions."""
+    return (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum()
+
+
 @dataclass
 class Progress:
     env_steps: int = 0  # over the whole curriculum
@@ -86,7 +113,16 @@ class Progress:
     updates: int = 0
 
 
-def _device(name: str) -> torch.device:
+def scheduled_lr_fraction(schedule: str, progress: Progress, curriculum: Curriculum) -> float:
+    """The learning-rate multiplier of MAPPOConfig.lr_schedule at this point of the run."""
+    if schedule == "stage":
+        return max(0.05, 1.0 - progress.stage_env_steps / curriculum.stages[progress.stage].env_steps)
+    if schedule == "curriculum":
+        return max(0.05, 1.0 - progress.env_steps / curriculum.total_env_steps)
+    return 1.0
+
+
+def torch_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
@@ -113,7 +149,7 @@ class MAPPOTrainer:
         self.checkpoint_every_updates = checkpoint_every_updates
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(seed)
-        self.device = _device(config.device)
+        self.device = torch_device(config.device)
         heads = config.attention_heads
         self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
         self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
@@ -229,20 +265,13 @@ class MAPPOTrainer:
                 mu = self.actor(*obs)
                 std = self.actor.std()
                 log_prob = squashed_gaussian_log_prob(flat("u"), mu, std)
-                log_ratio = log_prob - flat("log_prob")
-                ratio = log_ratio.exp()
-                a = flat("advantages")
-                policy_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio) * a).mean()
-                entropy = (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum()
+                policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, flat("log_prob"), flat("advantages"), cfg.clip_ratio)
+                entropy = gaussian_entropy(std)
 
                 values = self.critic(*obs, n_agents=N)
-                old, target = flat("norm_old_values"), flat("norm_returns")
-                clipped = old + (values - old).clamp(-cfg.value_clip, cfg.value_clip)
-                huber = nn.functional.huber_loss
-                value_loss = torch.max(
-                    huber(values, target, reduction="none", delta=cfg.huber_delta),
-                    huber(clipped, target, reduction="none", delta=cfg.huber_delta),
-                ).mean()
+                value_loss = clipped_value_loss(
+                    values, flat("norm_old_values"), flat("norm_returns"), cfg.value_clip, cfg.huber_delta
+                )
 
                 loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_loss_coef * value_loss
                 self.actor_opt.zero_grad(set_to_none=True)
@@ -268,7 +297,7 @@ class MAPPOTrainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         stop_at = self.curriculum.total_env_steps if max_env_steps is None else max_env_steps
         log_path = self.out_dir / "progress.csv"
-        writer = _tensorboard(self.out_dir)
+        writer = open_tensorboard(self.out_dir)
         bar = None
         if progress_bar:
             from tqdm import tqdm
@@ -282,18 +311,13 @@ class MAPPOTrainer:
                 t0 = time.perf_counter()
                 buf = self._rollout()
                 env_steps = buf["rewards"].shape[0] * self.world.n_worlds
-                lr_fraction = 1.0
-                if self.config.lr_schedule == "stage":
-                    lr_fraction = max(0.05, 1.0 - self.progress.stage_env_steps / stage.env_steps)
-                elif self.config.lr_schedule == "curriculum":
-                    lr_fraction = max(0.05, 1.0 - self.progress.env_steps / self.curriculum.total_env_steps)
-                stats = self._update(buf, lr_fraction)
+                stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
                 elapsed = time.perf_counter() - t0
                 self.progress.env_steps += env_steps
                 self.progress.stage_env_steps += env_steps
                 self.progress.updates += 1
                 row = self._log_row(stage.scenario, stats, env_steps / elapsed)
-                _append_csv(log_path, row)
+                append_csv_row(log_path, row)
                 if writer is not None:
                     for key, value in row.items():
                         if isinstance(value, (int, float)) and key != "env_steps":
@@ -406,7 +430,7 @@ class MAPPOTrainer:
             self.world.close()
 
 
-def _append_csv(path: Path, row: dict) -> None:
+def append_csv_row(path: Path, row: dict) -> None:
     new = not path.exists()
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(row))
@@ -415,7 +439,7 @@ def _append_csv(path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
-def _tensorboard(out_dir: Path):
+def open_tensorboard(out_dir: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:  # tensorboard is optional; the CSV log always exists

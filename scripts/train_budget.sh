@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Issue 7's common-budget comparison: train every algorithm of Table 2 from scratch on one scenario for
+# the same number of env steps (seed 0), then evaluate each final actor over the paper's protocol.
+#
+#   BUDGET=300000 SCENARIO=easy scripts/train_budget.sh [ALGO ...]
+#
+# Runs go to runs/budget-<scenario>-<budget>/<algo>-s0 and are resumed when a checkpoint is there;
+# evaluations go to results/budget-<scenario>-<budget>/<algo>_<scenario>.json, where `swarmnav table`
+# finds them. EPISODES (default 1000) and SEED (default 1000000) are the paper's evaluation protocol.
+set -euo pipefail
+budget=${BUDGET:-300000}; scenario=${SCENARIO:-easy}
+episodes=${EPISODES:-1000}; seed=${SEED:-1000000}
+algos=("$@"); [ ${#algos[@]} -gt 0 ] || algos=(ec-informappo informappo rmappo rmaddpg rmatd3)
+export OMP_WAIT_POLICY=PASSIVE
+tag="budget-$scenario-$budget"
+mkdir -p "runs/$tag" "results/$tag"
+declare -A label=([ec-informappo]=EC-InforMAPPO [informappo]=InforMAPPO [rmappo]=RMAPPO [rmaddpg]=RMADDPG
+                  [rmatd3]=RMATD3)
+for algo in "${algos[@]}"; do
+  out="runs/$tag/$algo-s0"
+  if [ ! -f "$out/actor.pt" ]; then
+    if [ -f "$out/checkpoint.pt" ]; then
+      swarmnav train --out "$out" --resume
+    else
+      swarmnav train --algo "$algo" --curriculum none --scenario "$scenario" --steps "$budget" --seed 0 --out "$out"
+    fi
+  fi
+  swarmnav eval --policy "$out/actor.pt" --scenario "$scenario" --episodes "$episodes" --seed "$seed" --quiet \
+    --label "${label[$algo]} ($((budget / 1000))k, $scenario only)" --json "results/$tag/${algo}_$scenario.json"
+done

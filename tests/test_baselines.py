@@ -1,0 +1,377 @@
+"""The paper's baselines (RMAPPO, RMADDPG, RMATD3): their own math, sequences and memory, files, learning."""
+
+import copy
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from swarmnav.cli import main
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import build_neighbour_graph
+from swarmnav.sim_hil.evaluate import evaluate
+from swarmnav.sim_hil.scenario import scenario_config
+from swarmnav.train import offpolicy as offpolicy_module
+from swarmnav.train import rmappo as rmappo_module
+from swarmnav.train.baseline_config import RMADDPGConfig, RMAPPOConfig, RMATD3Config
+from swarmnav.train.checkpoint import load_actor
+from swarmnav.train.config import Curriculum, MAPPOConfig, Stage
+from swarmnav.train.mappo import MAPPOTrainer
+from swarmnav.train.networks import squashed_gaussian_log_prob
+from swarmnav.train.offpolicy import OffPolicyTrainer, SequenceReplay, smoothed_target_actions, td_targets
+from swarmnav.train.recurrent import RecurrentCore, centralised, flat_observation, flat_observation_dim
+from swarmnav.train.recurrent_policy import RecurrentPolicy
+from swarmnav.train.rmappo import RMAPPOTrainer
+from swarmnav.train.runner import PROGRESS_COLUMNS
+
+torch.set_num_threads(1)
+
+
+def params(module):
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+@pytest.fixture
+def short_episodes(monkeypatch):
+    """Make the trainers' worlds end episodes every few steps (resumed trainers too), so resets fall inside
+    chunks and windows."""
+
+    def apply(max_steps=7, obstacles=None):
+        def config(scenario, uavs=None, n_obstacles=None):
+            c = dataclasses.replace(scenario_config(scenario, uavs, n_obstacles), max_steps=max_steps)
+            return c if obstacles is None else dataclasses.replace(c, n_obstacles=obstacles)
+
+        monkeypatch.setattr(rmappo_module, "scenario_config", config)
+        monkeypatch.setattr(offpolicy_module, "scenario_config", config)
+
+    return apply
+
+
+# -- the observation and the recurrent core -------------------------------------------------------
+def test_flat_observation_layout_and_size():
+    k = 12
+    positions = np.array([[1.0, 1.0, 1.0], [1.5, 1.0, 1.0]])
+    graph = build_neighbour_graph(positions, np.zeros((2, 3)), positions + [2.0, 0.0, 0.0], np.array([[1.0, 2.0, 1.0]]),
+                                  (6.0, 6.0, 2.0), k=k)  # fmt: skip
+    flat = flat_observation(graph)
+    assert flat.shape == (2, 6 + k * 22) == (2, flat_observation_dim(k)) and flat.dtype == np.float32
+    assert flat_observation_dim(24) == 534
+    for i in range(2):
+        np.testing.assert_array_equal(flat[i, :6], graph.self_features[i])
+        for j in range(k):
+            slot = flat[i, 6 + 22 * j : 6 + 22 * (j + 1)]
+            np.testing.assert_array_equal(slot[:14], graph.node_features[i, j])
+            np.testing.assert_array_equal(slot[14:21], graph.edge_features[i, j])
+            assert slot[21] == graph.mask[i, j]
+    slots = flat[:, 6:].reshape(2, k, 22)
+    assert (~graph.mask).any() and not slots[~graph.mask].any()  # empty slots: all zeros, mask 0 included
+    # the centralised input: every agent's vector, own first, then the others in cyclic order
+    x = torch.arange(3 * 2, dtype=torch.float32).reshape(3, 2)
+    torch.testing.assert_close(centralised(x), torch.tensor([[0, 1, 2, 3, 4, 5], [2, 3, 4, 5, 0, 1], [4, 5, 0, 1, 2, 3.0]]))
+
+
+def test_gru_hidden_resets_at_an_episode_start():
+    torch.manual_seed(0)
+    core = RecurrentCore(5, 8)
+    x, h0 = torch.randn(2, 6, 5), torch.randn(2, 8)
+    first = torch.zeros(2, 6)
+    first[0, 3] = 1.0  # series 0: a new episode starts at step 3
+    out, _ = core.sequence(x, h0, first)
+    fresh, _ = core.sequence(x[:, 3:], torch.zeros(2, 8), torch.zeros(2, 3))
+    torch.testing.assert_close(out[0, 3:], fresh[0])  # from the reset on, nothing of the old episode remains
+    assert not torch.allclose(out[1, 3:], fresh[1], atol=1e-3)  # series 1 carries its memory on
+    # step by step is the same computation
+    h, steps = h0, []
+    for t in range(6):
+        y, h = core.step(x[:, t], h, first[:, t])
+        steps.append(y)
+    torch.testing.assert_close(torch.stack(steps, 1), out, rtol=1e-5, atol=1e-6)
+
+
+# -- RMAPPO ---------------------------------------------------------------------------------------
+def small_rmappo(out, steps=3 * 4 * 30, seed=0):
+    config = RMAPPOConfig(n_worlds=4, buffer_size=4 * 30 * 2, minibatch_size=40, ppo_epochs=2, k=8)
+    return RMAPPOTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=2)
+
+
+def test_rmappo_chunks_replay_the_rollout_exactly(tmp_path, short_episodes):
+    """Chunked BPTT from the stored hidden states reproduces the rollout's log-probabilities and values,
+    episode starts inside chunks included; without the resets it would not."""
+    short_episodes(max_steps=7)
+    t = small_rmappo(tmp_path)
+    t._open_stage(0)
+    t._rollout()  # the second rollout starts with hidden states carried over
+    buf = t._rollout()
+    assert buf["first"].shape == (30, 4) and buf["first"][1:].sum() >= 4 * 3
+    before = copy.deepcopy(t.value_norm)
+    data = t._chunk_tensors(buf)
+    chunks = torch.arange(3 * 4 * 2)
+    with torch.no_grad():
+        out = t._chunk_forward(data, chunks)
+        torch.testing.assert_close(squashed_gaussian_log_prob(out["u"], out["mu"], t.actor.std()), out["log_prob"],
+                                   rtol=0, atol=1e-4)  # fmt: skip
+        rollout_values = t.value_norm.denormalize(out["norm_old_values"])
+        torch.testing.assert_close(before.denormalize(out["values"]), rollout_values, rtol=1e-4, atol=1e-3)
+        data["first"] = torch.zeros_like(data["first"])  # forget the episode starts: the replay goes wrong
+        wrong = t._chunk_forward(data, chunks)
+        assert (squashed_gaussian_log_prob(wrong["u"], wrong["mu"], t.actor.std()) - out["log_prob"]).abs().max() > 1e-3
+    t.close()
+
+
+def test_rmappo_resume_continues_exactly(tmp_path, short_episodes):
+    short_episodes(max_steps=7)
+    per_update = 4 * 30
+    straight = small_rmappo(tmp_path / "straight")
+    straight.train(max_env_steps=3 * per_update, progress_bar=False)
+    interrupted = small_rmappo(tmp_path / "resumed")
+    interrupted.train(max_env_steps=per_update, progress_bar=False)
+    interrupted.close()
+    resumed = RMAPPOTrainer.resume(tmp_path / "resumed")
+    assert resumed.progress.env_steps == per_update
+    resumed.train(max_env_steps=3 * per_update, progress_bar=False)
+    assert_same(params(resumed.actor), params(straight.actor))
+    assert_same(params(resumed.critic), params(straight.critic))
+    straight.close()
+    resumed.close()
+
+
+# -- RMADDPG / RMATD3: the update's pieces ------------------------------------------------------
+def test_td_targets_match_a_hand_computation():
+    gamma = 0.9
+    rewards = torch.tensor([1.0, 2.0, -3.0])
+    dones = torch.tensor([0.0, 1.0, 0.0])  # the episode ended at the second transition: no bootstrap there
+    q1, q2 = torch.tensor([10.0, 20.0, 4.0]), torch.tensor([5.0, 30.0, 6.0])
+    torch.testing.assert_close(td_targets(rewards, dones, q1, None, gamma), torch.tensor([1 + 9.0, 2.0, -3 + 3.6]))
+    # twin critics: the smaller target value of the two
+    torch.testing.assert_close(td_targets(rewards, dones, q1, q2, gamma), torch.tensor([1 + 4.5, 2.0, -3 + 3.6]))
+
+
+def test_target_policy_smoothing_noise_is_clipped():
+    g = torch.Generator().manual_seed(0)
+    zeros = torch.zeros(20_000, 3)
+    wide = smoothed_target_actions(zeros, noise_std=10.0, noise_clip=0.5, generator=g)
+    assert wide.max() == 0.5 and wide.min() == -0.5  # the clip bounds are reached and never passed
+    narrow = smoothed_target_actions(zeros, noise_std=0.2, noise_clip=0.5, generator=g)
+    assert 0.18 < float(narrow.std()) < 0.2 and narrow.abs().max() <= 0.5
+    edge = smoothed_target_actions(torch.full((1000, 3), 0.9), noise_std=10.0, noise_clip=0.5, generator=g)
+    assert edge.max() == 1.0 and edge.min() == pytest.approx(0.4)  # kept in the action space
+
+
+def small_off_policy(out, algo="rmatd3", steps=2 * 2 * 30, seed=0, **kw):
+    cls = RMATD3Config if algo == "rmatd3" else RMADDPGConfig
+    config = cls(**{"n_worlds": 2, "k": 8, "replay_size": 2 * 200, "random_warmup_env_steps": 40, "steps_per_iteration": 30,
+                    "env_steps_per_gradient_step": 4, "minibatch_size": 80, "burn_in": 3, "chunk_length": 4, **kw})  # fmt: skip
+    return OffPolicyTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=2)
+
+
+@pytest.mark.parametrize("algo, delay", [("rmatd3", 2), ("rmaddpg", 1)])
+def test_actor_and_targets_update_every_policy_delay_critic_updates(tmp_path, algo, delay):
+    t = small_off_policy(tmp_path, algo, replay_size=2 * 20)
+    t._open_stage(0)
+    for _ in range(12):
+        t._collect_step(explore_randomly=True)
+    actor, target = params(t.actor), params(t.critics_target)
+    for n in range(1, 6):
+        t.gradient_step()
+        changed = any(not torch.equal(actor[k], v) for k, v in t.actor.state_dict().items())
+        assert changed == (n >= delay)
+        assert t.counters["critic_updates"] == n and t.counters["actor_updates"] == n // delay
+        targets_moved = any(not torch.equal(target[k], v) for k, v in t.critics_target.state_dict().items())
+        assert targets_moved == (n >= delay)
+    assert len(t.critics) == (2 if algo == "rmatd3" else 1)
+    t.close()
+
+
+def fill_synthetic(replay, steps, episode_lengths):
+    """obs[..., 0] and hidden[..., 0] hold the absolute step, so a sample shows where it came from."""
+    W, N = replay.n_worlds, replay.obs.shape[2]
+    next_id, episode, age = W, np.arange(W), np.zeros(W, int)
+    for a in range(steps):
+        length = np.array([episode_lengths[w][(episode[w] // W) % len(episode_lengths[w])] for w in range(W)])
+        first = age == 0
+        done = age == length - 1
+        done[1] &= a != 20  # world 1's episode is cut at step 20 without an end (as at a stage switch)
+        cut = (a == 20) & np.array([False, True])
+        obs = np.zeros((W, N, replay.obs.shape[3]), np.float32)
+        obs[..., 0] = a
+        obs[:, :, 1] = np.arange(W)[:, None]
+        hidden = np.zeros((W, N, replay.hidden.shape[3]), np.float32)
+        hidden[..., 0] = np.where(first, 0.0, a)[:, None]
+        replay.add(obs, hidden, first, episode, np.zeros((W, N, 3)), np.zeros((W, N)), done)
+        ended = done | cut
+        age = np.where(ended, 0, age + 1)
+        for w in np.flatnonzero(ended):
+            episode[w], next_id = next_id, next_id + 1
+    return replay
+
+
+def test_sequence_sampling_gives_contiguous_windows_with_their_hidden_state_and_resets():
+    replay = fill_synthetic(SequenceReplay(2 * 40, 2, 2, 4, 3), steps=70, episode_lengths=[[5, 9, 3], [12, 7]])
+    assert replay.oldest == 30 and replay.env_steps == 80
+    burn, chunk = 3, 4
+    s = replay.sample(np.random.default_rng(0), 400, burn, chunk)
+    assert s["obs"].shape == (400, burn + chunk + 1, 2, 4) and s["hidden"].shape == (400, 2, 3)
+    assert s["action"].shape == (400, chunk, 2, 3) and s["mask"].shape == (400, chunk)
+    steps = s["obs"][:, :, 0, 0]
+    np.testing.assert_array_equal(steps, (s["start"] - burn)[:, None] + np.arange(burn + chunk + 1))  # contiguous
+    assert steps.min() >= replay.oldest and steps.max() <= replay.written - 1  # never older than the ring holds
+    np.testing.assert_array_equal(s["obs"][:, :, :, 1], np.broadcast_to(s["world"][:, None, None], (400, 8, 2)))
+    # the hidden state entering the window is the one stored at its first step (zero at an episode start)
+    np.testing.assert_array_equal(s["hidden"][:, :, 0], np.where(s["first"][:, :1], 0.0, steps[:, :1]).repeat(2, 1))
+    episode = s["episode"]
+    np.testing.assert_array_equal(s["first"][:, 1:], episode[:, 1:] != episode[:, :-1])  # resets where episodes start
+    in_chunk = episode[:, burn : burn + chunk]
+    mask = s["mask"]
+    assert (in_chunk[mask] == np.broadcast_to(in_chunk[:, :1], mask.shape)[mask]).all()  # one episode per chunk
+    assert (np.diff(mask.astype(int), axis=1) <= 0).all()  # kept steps are a prefix: contiguous from the start
+    assert mask[:, 0].mean() > 0.5 and (~mask).any()
+    # world 1's episode cut at step 20 has no target for its last step; with the ring at 30..69 it is gone,
+    # so check the rule on a ring that still holds it
+    young = fill_synthetic(SequenceReplay(2 * 40, 2, 2, 4, 3), steps=30, episode_lengths=[[5, 9, 3], [12, 7]])
+    s = young.sample(np.random.default_rng(1), 2000, 0, 1)
+    last_of_cut = (s["world"] == 1) & (s["start"] == 20)
+    assert last_of_cut.any() and not s["mask"][last_of_cut].any()
+    ended = s["done"][:, 0]
+    assert s["mask"][ended, 0].all()  # an episode's end is kept: its target needs no next step
+
+
+def test_off_policy_resume_continues_exactly(tmp_path, short_episodes):
+    short_episodes(max_steps=9, obstacles=3)
+    per_iteration = 2 * 30
+    straight = small_off_policy(tmp_path / "straight", steps=4 * per_iteration)
+    straight.train(max_env_steps=4 * per_iteration, progress_bar=False)
+    interrupted = small_off_policy(tmp_path / "resumed", steps=4 * per_iteration)
+    interrupted.train(max_env_steps=2 * per_iteration, progress_bar=False)
+    interrupted.close()
+    resumed = OffPolicyTrainer.resume(tmp_path / "resumed")
+    assert resumed.progress.env_steps == 2 * per_iteration and resumed.replay.written == 60
+    resumed.train(max_env_steps=4 * per_iteration, progress_bar=False)
+    assert straight.counters["actor_updates"] > 0
+    for name in ("actor", "actor_target", "critics", "critics_target"):
+        assert_same(params(getattr(resumed, name)), params(getattr(straight, name)))
+    straight.close()
+    resumed.close()
+
+
+# -- evaluation and the command line --------------------------------------------------------------
+def widened_actor_file(tmp_path, algo):
+    """A fresh baseline actor file whose output layer is widened, so that the actor steers and its memory matters."""
+    config = RMAPPOConfig(k=24) if algo == "rmappo" else RMATD3Config()
+    cls = RMAPPOTrainer if algo == "rmappo" else OffPolicyTrainer
+    config = dataclasses.replace(config, n_worlds=1, **({} if algo == "rmappo" else {"replay_size": 100}))
+    trainer = cls(config, Curriculum("t", (Stage("easy", 1),)), 0, tmp_path, n_uavs=2)
+    with torch.no_grad():
+        trainer.actor.head.weight.normal_(0, 1.0)
+        trainer.actor.core.gru.weight_hh.mul_(3.0)
+    return trainer.save_actor(tmp_path / f"{algo}.pt")
+
+
+@pytest.mark.parametrize("algo", ["rmappo", "rmatd3"])
+def test_recurrent_policy_resets_its_memory_per_world(tmp_path, algo):
+    """The result does not depend on how many worlds run at once: every episode starts from a zero state."""
+    path = widened_actor_file(tmp_path, algo)
+    config = scenario_config("easy", uavs=2)
+    one = evaluate(RecurrentPolicy(path), config, 4, seed=1_000_000, n_worlds=1).episodes
+    three = evaluate(RecurrentPolicy(path), config, 4, seed=1_000_000, n_worlds=3).episodes
+    for a, b in zip(one, three, strict=True):
+        assert (a.seed, a.steps, list(a.collisions), list(a.arrived)) == (b.seed, b.steps, list(b.collisions), list(b.arrived))
+        np.testing.assert_allclose(a.returns, b.returns, rtol=1e-4, atol=1e-3)
+    forgetful = RecurrentPolicy(path)
+    forgetful.reset = lambda worlds=None: None  # no reset: episode 2 of a world starts with episode 1's memory
+    stale = evaluate(forgetful, config, 4, seed=1_000_000, n_worlds=1).episodes
+    assert any(not np.allclose(a.returns, b.returns, atol=1e-3) for a, b in zip(one, stale))
+    policy = RecurrentPolicy(path)
+    graph = build_neighbour_graph(np.random.default_rng(0).uniform(0.5, 1.5, (3, 2, 3)), np.zeros((3, 2, 3)),
+                                  np.full((3, 2, 3), 1.0), np.zeros((3, 0, 3)), (6.0, 6.0, 2.0))  # fmt: skip
+    policy.act(graph)
+    before = policy.hidden.clone()
+    policy.reset([1])
+    assert not policy.hidden[1].any() and torch.equal(policy.hidden[0], before[0]) and before[1].any()
+
+
+def test_mappo_and_the_baselines_write_the_same_progress_columns(tmp_path):
+    config = MAPPOConfig(n_worlds=2, buffer_size=2 * 10 * 5, minibatch_size=50, ppo_epochs=1)
+    trainer = MAPPOTrainer(config, Curriculum("t", (Stage("easy", 20),)), 0, tmp_path)
+    trainer.train(progress_bar=False)
+    trainer.close()
+    with (tmp_path / "progress.csv").open() as f:
+        assert tuple(next(csv.reader(f))) == PROGRESS_COLUMNS
+
+
+def test_cli_trains_resumes_and_evaluates_a_baseline(tmp_path):
+    run = tmp_path / "run"
+    common = ["train", "--algo", "rmatd3", "--curriculum", "none", "--scenario", "easy", "--uavs", "1", "--worlds", "2",
+              "--seed", "0", "--out", str(run), "--quiet"]  # fmt: skip
+    assert main(common + ["--steps", "200"]) == 0
+    assert main(common + ["--steps", "200"]) == 2  # the folder already holds a run
+    assert main(common + ["--resume"]) == 0  # nothing left to do: the run is complete, and says so by finishing
+    with (run / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0])[: len(PROGRESS_COLUMNS)] == PROGRESS_COLUMNS and rows[-1]["env_steps"] == "200"
+    with pytest.raises(SwarmnavError, match="not a swarmnav actor"):
+        load_actor(run / "actor.pt")  # the graph-actor tools (export, distil) refuse a recurrent actor
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--policy", str(run / "actor.pt"), "--scenario", "easy", "--uavs", "1", "--episodes", "3",
+                 "--json", str(out), "--quiet"]) == 0  # fmt: skip
+    data = json.loads(out.read_text())
+    assert {"success_rate", "collision_rate", "average_return", "episodes", "per_episode", "policy"} <= data.keys()
+    assert data["episodes"] == 3 and data["trained_env_steps"] == 200
+    # an RMAPPO actor file is evaluated by the same command, with its own network class
+    rmappo = widened_actor_file(tmp_path, "rmappo")
+    assert main(["eval", "--policy", str(rmappo), "--scenario", "easy", "--uavs", "2", "--episodes", "2", "--quiet",
+                 "--json", str(tmp_path / "rmappo.json")]) == 0  # fmt: skip
+
+
+# -- learning ----------------------------------------------------------------------------------
+class RandomPolicy:
+    name = "random"
+
+    def __init__(self, seed=0):
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, graph):
+        return self.rng.uniform(-1, 1, graph.self_features.shape[:-1] + (3,))
+
+
+# One UAV in the easy arena with no obstacle spheres: the walls are what it must avoid (a random policy
+# hits them in every episode, the untrained actor's constant drift in about half).
+LEARN_K = 8
+LEARN_CONFIGS = {
+    "rmappo": (RMAPPOConfig(n_worlds=16, buffer_size=16 * 50, minibatch_size=200, k=LEARN_K), 100_000),
+    **{
+        algo: (cls(n_worlds=8, k=LEARN_K, random_warmup_env_steps=2000, steps_per_iteration=50, replay_size=50_000,
+                   env_steps_per_gradient_step=4, burn_in=2, chunk_length=5, minibatch_size=256), 30_000)
+        for algo, cls in (("rmaddpg", RMADDPGConfig), ("rmatd3", RMATD3Config))
+    },
+}  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["rmappo", "rmaddpg", "rmatd3"])
+def test_short_training_clearly_beats_random_and_the_untrained_actor(tmp_path, short_episodes, algo):
+    """A real learning check per baseline (about a minute each on one loaded core): the trained actor must
+    beat a random policy by a wide margin and its own initialisation by a clear one, crashing less."""
+    short_episodes(max_steps=100, obstacles=0)
+    config, env_steps = LEARN_CONFIGS[algo]
+    cls = RMAPPOTrainer if algo == "rmappo" else OffPolicyTrainer
+    trainer = cls(config, Curriculum("learn", (Stage("easy", env_steps),)), 0, tmp_path, n_uavs=1)
+    untrained_path = trainer.save_actor(tmp_path / "untrained.pt")
+    actor_path = trainer.train(progress_bar=False)
+    trainer.close()
+    world = dataclasses.replace(scenario_config("easy", uavs=1), n_obstacles=0)
+    trained, untrained = (evaluate(RecurrentPolicy(p), world, 40, seed=1_000_000, k=LEARN_K).summary
+                          for p in (actor_path, untrained_path))  # fmt: skip
+    random = evaluate(RandomPolicy(), world, 40, seed=1_000_000, k=LEARN_K).summary
+    margin = 60 if algo == "rmappo" else 30  # PPO learns to reach the target here; DDPG first learns to stay clear
+    assert trained["average_return"] > random["average_return"] + 300, (trained, random)
+    assert trained["average_return"] > untrained["average_return"] + margin, (trained, untrained)
+    assert trained["collision_rate"] < untrained["collision_rate"] - 20, (trained, untrained)

@@ -1,0 +1,423 @@
+"""RMADDPG and RMATD3: recurrent multi-agent deterministic policy gradients, the paper's off-policy baselines.
+
+One deterministic GRU actor shared by all agents, a = tanh(.) in [-1, 1]^3, explores with Gaussian
+noise (exploration_noise) after a warm-up of uniform random actions. Centralised Q critics, shared
+too, score agent i from every agent's flat observation and action in i's own-first order
+(train/recurrent.py). Targets: y = r + gamma (1 - done) Q'(s', a'), a' from the target actor.
+Target networks follow by soft updates (tau). Only arrival is terminal (done = 1, no bootstrap):
+the 100-step limit is a truncation, as in TD3's reference code, so the critic, which cannot see the
+step count, does not have to guess when time runs out; the last step before a truncation has no
+stored next observation (the world resets) and is left out of the loss.
+
+RMATD3 (`td3`): twin critics and the smaller of the two target values, clipped Gaussian noise on
+the target actions (target policy smoothing), and an actor (and target) update only every
+`policy_delay` critic updates. RMADDPG updates the actor and targets after every critic update.
+
+Sequences: the replay buffer keeps each world's steps in order, with the hidden state the actor
+entered each step with (zero at an episode start). A sample is a window of `burn_in + chunk_length
++ 1` consecutive steps of one world: it starts from the stored hidden state, replays the burn-in
+without loss to refresh it (the stored state was made by an older actor), trains on the chunk, and
+reads the step after the chunk for the last target. The GRU resets wherever an episode starts in
+the window; the loss keeps only the chunk's steps of the episode the chunk starts in.
+
+Actor loss for agent i: -Q_1(s, [mu(o_i), a_-i from the buffer]) (MADDPG's form), averaged over
+agents and chunk steps. Update-to-data: one gradient step per `env_steps_per_gradient_step` env steps.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import NeighbourGraph
+from swarmnav.sim_hil.metrics import EpisodeResult
+from swarmnav.sim_hil.scenario import WorldConfig, scenario_config
+from swarmnav.sim_hil.world import BatchedWorld
+from swarmnav.train.baseline_config import RMADDPGConfig, RMATD3Config
+from swarmnav.train.checkpoint import save_atomic
+from swarmnav.train.config import Curriculum
+from swarmnav.train.mappo import Progress, torch_device
+from swarmnav.train.recurrent import (
+    ACTION_DIM,
+    DeterministicRecurrentActor,
+    QCritic,
+    centralised,
+    flat_observation,
+    flat_observation_dim,
+)
+from swarmnav.train.runner import (
+    RECURRENT_TRAINING_KIND,
+    common_checkpoint,
+    curriculum_of,
+    load_run_file,
+    open_training_world,
+    restore_common,
+    save_actor_file,
+    train_over_curriculum,
+)
+
+
+# -- the pieces of the update, tested on their own ------------------------------------------------
+def td_targets(
+    rewards: torch.Tensor, dones: torch.Tensor, next_q: torch.Tensor, next_q2: torch.Tensor | None, gamma: float
+) -> torch.Tensor:
+    """y = r + gamma (1 - done) Q'(s', a'); with a second target critic (TD3) Q' is the smaller of the two."""
+    if next_q2 is not None:
+        next_q = torch.min(next_q, next_q2)
+    return rewards + gamma * (1.0 - dones) * next_q
+
+
+def smoothed_target_actions(
+    actions: torch.Tensor, noise_std: float, noise_clip: float, generator: torch.Generator
+) -> torch.Tensor:
+    """TD3's target policy smoothing: a' + clip(N(0, noise_std), -noise_clip, noise_clip), kept in [-1, 1]."""
+    noise = (torch.randn(actions.shape, generator=generator) * noise_std).clamp(-noise_clip, noise_clip)
+    return (actions + noise.to(actions.device)).clamp(-1.0, 1.0)
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters(), strict=True):
+            t.lerp_(s, tau)
+
+
+class SequenceReplay:
+    """A ring of time steps per world: step a of every world lives in slot a % slots.
+
+    Stored per world and step: every agent's flat observation, the hidden state the actor entered
+    the step with, whether the step starts an episode, the episode's id, the actions, rewards and
+    whether the episode ended there terminally (`done`: no bootstrap). A step that is not terminal
+    and whose next step belongs to another episode (a truncation) has no target and is never trained on.
+    """
+
+    FIELDS = ("obs", "hidden", "first", "episode", "action", "reward", "done")
+
+    def __init__(self, capacity_env_steps: int, n_worlds: int, n_agents: int, obs_dim: int, hidden_dim: int) -> None:
+        self.slots = capacity_env_steps // n_worlds
+        s, w, n = self.slots, n_worlds, n_agents
+        self.n_worlds = n_worlds
+        self.obs = np.zeros((s, w, n, obs_dim), np.float32)
+        self.hidden = np.zeros((s, w, n, hidden_dim), np.float32)
+        self.first = np.zeros((s, w), bool)
+        self.episode = np.full((s, w), -1, np.int64)
+        self.action = np.zeros((s, w, n, ACTION_DIM), np.float32)
+        self.reward = np.zeros((s, w, n), np.float32)
+        self.done = np.zeros((s, w), bool)
+        self.written = 0  # steps written so far (all worlds step together)
+
+    @property
+    def oldest(self) -> int:
+        return max(0, self.written - self.slots)
+
+    @property
+    def env_steps(self) -> int:
+        return (self.written - self.oldest) * self.n_worlds
+
+    def add(self, obs, hidden, first, episode, action, reward, done) -> None:
+        """One step of every world: obs (W, N, D), hidden (W, N, H), first (W,), episode (W,), action (W, N, 3),
+        reward (W, N), done (W,) terminal."""
+        slot = self.written % self.slots
+        for name, value in zip(self.FIELDS, (obs, hidden, first, episode, action, reward, done), strict=True):
+            getattr(self, name)[slot] = value
+        self.written += 1
+
+    def can_sample(self, burn_in: int, chunk: int) -> bool:
+        return self.written - 1 - chunk >= self.oldest + burn_in
+
+    def sample(self, rng: np.random.Generator, n: int, burn_in: int, chunk: int) -> dict[str, np.ndarray]:
+        """n windows of burn_in + chunk + 1 consecutive steps, each of one world.
+
+        obs (n, W, N, D) and first (n, W) over the window; hidden (n, N, H) entering its first step;
+        action, reward (n, chunk, N, ...), done, mask (n, chunk) for the chunk. mask keeps the steps of the
+        episode the chunk starts in whose target is defined (the episode ended there, or its next step
+        is stored); episode (n, W) and start (n,) are returned for inspection."""
+        if not self.can_sample(burn_in, chunk):
+            raise ValueError(f"the replay holds {self.written} steps per world: too few for a window of {burn_in + chunk + 1}")
+        start = rng.integers(self.oldest + burn_in, self.written - chunk, size=n)  # first chunk step
+        world = rng.integers(0, self.n_worlds, size=n)
+        times = (start - burn_in)[:, None] + np.arange(burn_in + chunk + 1)[None, :]
+        slots, w = times % self.slots, world[:, None]
+        train = slots[:, burn_in : burn_in + chunk]
+        episode = self.episode[slots, w]
+        in_chunk, after = episode[:, burn_in : burn_in + chunk], episode[:, burn_in + 1 :]
+        done = self.done[train, w]
+        mask = (in_chunk == in_chunk[:, :1]) & (done | (after == in_chunk))
+        return {
+            "obs": self.obs[slots, w],
+            "first": self.first[slots, w],
+            "hidden": self.hidden[slots[:, 0], world],
+            "action": self.action[train, w],
+            "reward": self.reward[train, w],
+            "done": done,
+            "mask": mask,
+            "episode": episode,
+            "start": start,
+            "world": world,
+        }
+
+    def state_dict(self) -> dict:
+        """The slots written so far, as torch tensors (shared memory), so a checkpoint can be memory-mapped."""
+        used = min(self.written, self.slots)
+        return {"written": self.written, **{name: torch.from_numpy(getattr(self, name)[:used]) for name in self.FIELDS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        used = min(int(state["written"]), self.slots)
+        for name in self.FIELDS:
+            current, value = getattr(self, name), state[name].numpy()
+            if value.shape != (used,) + current.shape[1:]:
+                raise SwarmnavError(f"replay {name} has shape {value.shape}, this run expects {(used,) + current.shape[1:]}")
+            current[:used] = value
+        self.written = int(state["written"])
+
+
+class OffPolicyTrainer:
+    """Trains RMADDPG or RMATD3 (config.algo) over a curriculum; ``out_dir`` holds logs and checkpoints."""
+
+    def __init__(
+        self,
+        config: RMADDPGConfig,
+        curriculum: Curriculum,
+        seed: int,
+        out_dir: str | Path,
+        *,
+        n_uavs: int | None = None,
+        checkpoint_every_updates: int = 25,
+    ) -> None:
+        self.config = config
+        self.curriculum = curriculum
+        self.seed = seed
+        self.out_dir = Path(out_dir)
+        self.n_uavs = n_uavs
+        self.checkpoint_every_updates = checkpoint_every_updates
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(seed)
+        self.device = torch_device(config.device)
+        self.td3 = config.td3
+        self.policy_delay = config.policy_delay if isinstance(config, RMATD3Config) else 1
+        N = self.n_agents = self.world_config(0).n_uavs
+        self.obs_dim = flat_observation_dim(config.k)
+        self.actor = DeterministicRecurrentActor(self.obs_dim, config.hidden_dim).to(self.device)
+        self.critics = nn.ModuleList(QCritic(self.obs_dim, N, config.hidden_dim) for _ in range(2 if self.td3 else 1)).to(
+            self.device
+        )
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critics_target = copy.deepcopy(self.critics).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr)
+        self.replay = SequenceReplay(config.replay_size, config.n_worlds, N, self.obs_dim, config.hidden_dim)
+        self.progress = Progress()
+        self.seed_rng = np.random.default_rng(seed)
+        self.action_rng = torch.Generator().manual_seed(seed + 1)
+        self.replay_rng = np.random.default_rng(seed + 2)
+        self.world: BatchedWorld | None = None
+        self.graph: NeighbourGraph | None = None
+        self.recent: list[EpisodeResult] = []
+        self.counters = {"critic_updates": 0, "actor_updates": 0, "next_episode": 0, "update_credit": 0}
+        self._reset_memory()
+
+    # -- worlds ---------------------------------------------------------------------------------
+    def world_config(self, stage: int) -> WorldConfig:
+        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs)
+
+    def _new_episode_ids(self, count: int) -> np.ndarray:
+        first = self.counters["next_episode"]
+        self.counters["next_episode"] += count
+        return np.arange(first, first + count, dtype=np.int64)
+
+    def _reset_memory(self) -> None:
+        W = self.config.n_worlds
+        self.actor_h = torch.zeros(W * self.n_agents, self.config.hidden_dim, device=self.device)
+        self.first = np.ones(W, np.float32)
+        self.episode_ids = self._new_episode_ids(W)
+
+    def _open_stage(self, stage: int) -> None:
+        if self.world is not None:
+            self.world.close()
+        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seed_rng)
+        self._reset_memory()
+
+    def end_stage(self) -> None:
+        if self.world is not None:
+            self.world.close()
+        self.world, self.graph = None, None
+
+    # -- collecting ------------------------------------------------------------------------------
+    def _collect_step(self, explore_randomly: bool) -> None:
+        cfg, world = self.config, self.world
+        W, N, D, H = cfg.n_worlds, self.n_agents, self.obs_dim, cfg.hidden_dim
+        obs = flat_observation(self.graph).reshape(W, N, D)
+        first = torch.from_numpy(np.repeat(self.first, N)).to(self.device)
+        hidden_in = self.actor_h * (1.0 - first)[:, None]
+        with torch.no_grad():
+            action, self.actor_h = self.actor.step(torch.from_numpy(obs).to(self.device).reshape(W * N, D), self.actor_h, first)
+        if explore_randomly:  # the actor still runs, so its hidden state is the one a later step needs
+            action = torch.rand(action.shape, generator=self.action_rng) * 2.0 - 1.0
+        else:
+            noise = torch.randn(action.shape, generator=self.action_rng).to(self.device)
+            action = (action + cfg.exploration_noise * noise).clamp(-1.0, 1.0)
+        action = action.cpu().numpy().reshape(W, N, ACTION_DIM)
+        step = world.step(action)
+        # Only arrival ends an episode for the value: the step limit is a truncation (TD3's convention), and
+        # the last step before it, whose next observation is gone with the reset, is left out of the loss.
+        arrived = np.zeros(W, bool)
+        for w, result in step.finished:
+            arrived[w] = result.arrived.all()
+        self.replay.add(obs, hidden_in.cpu().numpy().reshape(W, N, H), self.first > 0, self.episode_ids, action,
+                        step.rewards, arrived)  # fmt: skip
+        self.first = step.done.astype(np.float32)
+        ended = np.flatnonzero(step.done)
+        self.episode_ids[ended] = self._new_episode_ids(len(ended))
+        self.recent.extend(r for _, r in step.finished)
+        self.graph = step.graph
+
+    # -- one gradient step -----------------------------------------------------------------------
+    def _batch(self) -> dict[str, torch.Tensor]:
+        cfg = self.config
+        sample = self.replay.sample(self.replay_rng, cfg.sequences_per_batch(self.n_agents), cfg.burn_in, cfg.chunk_length)
+        return {
+            name: torch.from_numpy(sample[name]).to(self.device).float()
+            for name in ("obs", "first", "hidden", "action", "reward", "done", "mask")
+        }
+
+    def gradient_step(self) -> dict[str, float]:
+        """One critic update and, every policy_delay of them, one actor update and soft target update."""
+        cfg = self.config
+        batch = self._batch()
+        S, window, N, D = batch["obs"].shape
+        burn, L = cfg.burn_in, cfg.chunk_length
+        # Every (sequence, agent) pair is one GRU series.
+        series_obs = batch["obs"].transpose(1, 2).reshape(S * N, window, D)
+        series_first = batch["first"][:, None, :].expand(S, N, window).reshape(S * N, window)
+        h0 = batch["hidden"].reshape(S * N, -1)
+
+        def per_step(x: torch.Tensor) -> torch.Tensor:  # (S * N, T, 3) -> (S, T, N, 3)
+            return x.reshape(S, N, x.shape[1], ACTION_DIM).transpose(1, 2)
+
+        mask = batch["mask"][:, :, None].expand(S, L, N)
+        count = mask.sum().clamp(min=1.0)
+        central_obs = centralised(batch["obs"][:, burn : burn + L])  # (S, L, N, N * D)
+        with torch.no_grad():
+            next_actions, _ = self.actor_target.sequence(series_obs, h0, series_first)
+            next_actions = per_step(next_actions)[:, burn + 1 :]
+            if self.td3:
+                next_actions = smoothed_target_actions(next_actions, cfg.policy_noise, cfg.noise_clip, self.action_rng)
+            next_obs, next_joint = centralised(batch["obs"][:, burn + 1 :]), centralised(next_actions)
+            next_q = [critic(next_obs, next_joint) for critic in self.critics_target]
+            target = td_targets(batch["reward"], batch["done"][:, :, None], next_q[0], next_q[1] if self.td3 else None,
+                                cfg.gamma)  # fmt: skip
+        joint = centralised(batch["action"])
+        q = [critic(central_obs, joint) for critic in self.critics]
+        critic_loss = sum((((qi - target) ** 2) * mask).sum() / count for qi in q)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critics.parameters(), cfg.max_grad_norm)
+        self.critic_opt.step()
+        self.counters["critic_updates"] += 1
+        stats = {"value_loss": float(critic_loss.detach()) / len(q), "q_mean": float((q[0].detach() * mask).sum() / count)}
+
+        if self.counters["critic_updates"] % self.policy_delay == 0:
+            h = h0
+            if burn > 0:
+                with torch.no_grad():  # burn-in: refresh the stored hidden state, no gradient
+                    _, h = self.actor.sequence(series_obs[:, :burn], h0, series_first[:, :burn])
+            mu, _ = self.actor.sequence(series_obs[:, burn : burn + L], h, series_first[:, burn : burn + L])
+            own_first = joint.reshape(S, L, N, N, ACTION_DIM)
+            joint_with_policy = torch.cat([per_step(mu)[:, :, :, None, :], own_first[:, :, :, 1:, :]], dim=3).flatten(-2)
+            self.critics[0].requires_grad_(False)
+            actor_loss = -(self.critics[0](central_obs, joint_with_policy) * mask).sum() / count
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.critics[0].requires_grad_(True)
+            nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+            self.actor_opt.step()
+            soft_update(self.actor_target, self.actor, cfg.tau)
+            soft_update(self.critics_target, self.critics, cfg.tau)
+            self.counters["actor_updates"] += 1
+            stats["policy_loss"] = float(actor_loss.detach())
+        return stats
+
+    # -- the loop ------------------------------------------------------------------------------
+    def iterate(self) -> tuple[int, dict[str, float]]:
+        """steps_per_iteration steps of every world, with a gradient step per env_steps_per_gradient_step env steps."""
+        cfg = self.config
+        if self.world is None:
+            self._open_stage(self.progress.stage)
+        totals: dict[str, list[float]] = {"value_loss": [], "q_mean": [], "policy_loss": []}
+        for t in range(cfg.steps_per_iteration):
+            env_steps = self.progress.env_steps + t * cfg.n_worlds
+            warm = env_steps < cfg.random_warmup_env_steps
+            self._collect_step(explore_randomly=warm)
+            if warm or not self.replay.can_sample(cfg.burn_in, cfg.chunk_length):
+                continue
+            self.counters["update_credit"] += cfg.n_worlds
+            while self.counters["update_credit"] >= cfg.env_steps_per_gradient_step:
+                self.counters["update_credit"] -= cfg.env_steps_per_gradient_step
+                for key, value in self.gradient_step().items():
+                    totals[key].append(value)
+        stats = {k: float(np.mean(v)) if v else float("nan") for k, v in totals.items()}
+        stats["action_std"] = cfg.exploration_noise
+        stats["critic_updates"] = self.counters["critic_updates"]
+        stats["actor_updates"] = self.counters["actor_updates"]
+        stats["replay_env_steps"] = self.replay.env_steps
+        return cfg.steps_per_iteration * cfg.n_worlds, stats
+
+    def train(self, max_env_steps: int | None = None, progress_bar: bool = True) -> Path:
+        """Train until the curriculum ends (or until ``max_env_steps`` in total); returns the actor path."""
+        return train_over_curriculum(self, max_env_steps, progress_bar)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save_actor(self, path: Path) -> Path:
+        stage = min(self.progress.stage, len(self.curriculum.stages) - 1)
+        return save_actor_file(
+            self.actor, self.config, self.world_config(stage), self.obs_dim, path,
+            trained_env_steps=self.progress.env_steps, curriculum=self.curriculum.name, seed=self.seed,
+        )  # fmt: skip
+
+    def save_checkpoint(self, path: Path | None = None) -> Path:
+        """Everything, the replay buffer included (about replay_size x 12 KB with 5 UAVs)."""
+        path = path or self.out_dir / "checkpoint.pt"
+        payload = {
+            **common_checkpoint(self, self.config),
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critics": self.critics.state_dict(),
+            "critics_target": self.critics_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "replay": self.replay.state_dict(),
+            "replay_rng": self.replay_rng.bit_generator.state,
+            "counters": dict(self.counters),
+            "memory": {"actor_h": self.actor_h.cpu(), "first": self.first.copy(), "episode_ids": self.episode_ids.copy()},
+        }
+        save_atomic(payload, path)
+        return path
+
+    @classmethod
+    def resume(cls, out_dir: str | Path, **overrides) -> OffPolicyTrainer:
+        """Continue the run in ``out_dir`` from its checkpoint, exactly where it stopped."""
+        ckpt = load_run_file(Path(out_dir) / "checkpoint.pt", kind=RECURRENT_TRAINING_KIND)
+        if ckpt["algo"] not in ("rmaddpg", "rmatd3"):
+            raise SwarmnavError(f"{out_dir}: holds a {ckpt['algo']} run, not rmaddpg or rmatd3")
+        config = replace(RMADDPGConfig.from_dict(ckpt["config"]), **overrides)
+        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"])
+        for name in ("actor", "actor_target", "critics", "critics_target", "actor_opt", "critic_opt", "replay"):
+            getattr(trainer, name).load_state_dict(ckpt[name])
+        trainer.replay_rng.bit_generator.state = ckpt["replay_rng"]
+        trainer.counters = dict(ckpt["counters"])
+        restore_common(trainer, ckpt)
+        if trainer.world is not None:
+            memory = ckpt["memory"]
+            trainer.actor_h = memory["actor_h"].to(trainer.device)
+            trainer.first = np.array(memory["first"], np.float32)
+            trainer.episode_ids = np.array(memory["episode_ids"], np.int64)
+        return trainer
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()

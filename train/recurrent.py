@@ -1,0 +1,181 @@
+"""The baselines' observation and networks: the graph flattened to a vector, GRU actors and critics.
+
+The flat observation of agent i is its self features followed by the K slots of the graph in
+order (nearest first), each slot its node features, its edge features and its mask bit:
+
+    [self (6) | slot 0: node (14), edge (7), mask (1) | slot 1 | ... | slot K-1]    D = 6 + 22 K
+
+(534 for K = 24). Empty slots are zeros with mask 0, as in the graph. No GNN: the layout fixes
+which slot holds which neighbour, so the network must learn the nearest-first order itself.
+
+A centralised input (the critics') is the concatenation of every agent's vector in the agent's
+own frame of reference: row i is [x_i, x_(i+1), ..., x_(i-1)] (own first, the others in cyclic
+order), so one shared critic gives each agent its own value from the whole world.
+
+The recurrent base is MAPPO's (marlbenchmark/on-policy, use_recurrent_policy): LayerNorm on the
+input, two ReLU layers each followed by LayerNorm, a GRU cell, LayerNorm. A step marked `first`
+(an episode starts there) starts from a zero hidden state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM, NeighbourGraph
+from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN
+
+SLOT_DIM = NODE_DIM + EDGE_DIM + 1
+ACTION_DIM = 3
+
+
+def flat_observation_dim(k: int) -> int:
+    return SELF_DIM + k * SLOT_DIM
+
+
+def flat_observation(graph: NeighbourGraph) -> np.ndarray:
+    """The graph as one vector per agent, (..., A, 6 + 22 K) float32 (layout in the module docstring)."""
+    mask = graph.mask[..., None].astype(np.float32)
+    slots = np.concatenate([graph.node_features, graph.edge_features, mask], axis=-1)
+    return np.concatenate([graph.self_features, slots.reshape(slots.shape[:-2] + (-1,))], axis=-1)
+
+
+def own_first_order(n_agents: int) -> torch.Tensor:
+    """(N, N) indices: row i lists the agents i, i+1, ..., i-1."""
+    return (torch.arange(n_agents)[:, None] + torch.arange(n_agents)[None, :]) % n_agents
+
+
+def centralised(x: torch.Tensor) -> torch.Tensor:
+    """Per-agent features (..., N, F) -> each agent's view of all of them, (..., N, N * F), own first."""
+    return x[..., own_first_order(x.shape[-2]).to(x.device), :].flatten(-2)
+
+
+def _linear(in_dim: int, out_dim: int, gain: float) -> nn.Linear:
+    layer = nn.Linear(in_dim, out_dim)
+    nn.init.orthogonal_(layer.weight, gain=gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class RecurrentCore(nn.Module):
+    """LayerNorm(input) -> 2 x (Linear, ReLU, LayerNorm) -> GRU cell -> LayerNorm; hidden (B, H)."""
+
+    def __init__(self, in_dim: int, hidden_dim: int = 64):
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        relu = math.sqrt(2)
+        self.input_norm = nn.LayerNorm(in_dim)
+        self.mlp = nn.Sequential(
+            _linear(in_dim, hidden_dim, relu), nn.ReLU(), nn.LayerNorm(hidden_dim),
+            _linear(hidden_dim, hidden_dim, relu), nn.ReLU(), nn.LayerNorm(hidden_dim),
+        )  # fmt: skip
+        self.gru = nn.GRUCell(hidden_dim, hidden_dim)
+        for name, param in self.gru.named_parameters():
+            if "weight" in name:
+                nn.init.orthogonal_(param)
+            else:
+                nn.init.zeros_(param)
+        self.output_norm = nn.LayerNorm(hidden_dim)
+
+    def step(self, x: torch.Tensor, h: torch.Tensor, first: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step: x (B, D), h (B, H), first (B,) 1.0 where an episode starts -> (features, new hidden)."""
+        h = self.gru(self.mlp(self.input_norm(x)), h * (1.0 - first)[:, None])
+        return self.output_norm(h), h
+
+    def sequence(self, x: torch.Tensor, h: torch.Tensor, first: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """T steps: x (B, T, D), h (B, H) entering step 0, first (B, T) -> (features (B, T, H), hidden after T)."""
+        features = self.mlp(self.input_norm(x))
+        out = []
+        for t in range(x.shape[1]):
+            h = self.gru(features[:, t], h * (1.0 - first[:, t])[:, None])
+            out.append(h)
+        return self.output_norm(torch.stack(out, dim=1)), h
+
+
+class RecurrentGaussianActor(nn.Module):
+    """RMAPPO's actor: a = tanh(u), u ~ N(mu, exp(log_std)), mu from the recurrent core (as GraphActor's head)."""
+
+    def __init__(self, obs_dim: int, hidden_dim: int = 64):
+        super().__init__()
+        self.core = RecurrentCore(obs_dim, hidden_dim)
+        self.head = _linear(hidden_dim, ACTION_DIM, 0.01)
+        self.log_std = nn.Parameter(torch.full((ACTION_DIM,), -0.5))
+
+    def step(self, x, h, first):
+        out, h = self.core.step(x, h, first)
+        return self.head(out), h
+
+    def sequence(self, x, h, first):
+        out, h = self.core.sequence(x, h, first)
+        return self.head(out), h
+
+    def std(self) -> torch.Tensor:
+        return self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+
+    def deterministic_step(self, x, h, first):
+        """The evaluation action: the mean, squashed, tanh(mu)."""
+        mu, h = self.step(x, h, first)
+        return torch.tanh(mu), h
+
+
+class RecurrentValueCritic(nn.Module):
+    """RMAPPO's centralised critic: V_i from the recurrent core over agent i's centralised input."""
+
+    def __init__(self, in_dim: int, hidden_dim: int = 64):
+        super().__init__()
+        self.core = RecurrentCore(in_dim, hidden_dim)
+        self.head = _linear(hidden_dim, 1, 1.0)
+
+    def step(self, x, h, first):
+        out, h = self.core.step(x, h, first)
+        return self.head(out).squeeze(-1), h
+
+    def sequence(self, x, h, first):
+        out, h = self.core.sequence(x, h, first)
+        return self.head(out).squeeze(-1), h
+
+
+class DeterministicRecurrentActor(nn.Module):
+    """RMADDPG's and RMATD3's actor: a = tanh(head(core)) in [-1, 1]^3; exploration noise is added outside."""
+
+    def __init__(self, obs_dim: int, hidden_dim: int = 64):
+        super().__init__()
+        self.core = RecurrentCore(obs_dim, hidden_dim)
+        self.head = _linear(hidden_dim, ACTION_DIM, 0.01)
+
+    def step(self, x, h, first):
+        out, h = self.core.step(x, h, first)
+        return torch.tanh(self.head(out)), h
+
+    def sequence(self, x, h, first):
+        out, h = self.core.sequence(x, h, first)
+        return torch.tanh(self.head(out)), h
+
+    def deterministic_step(self, x, h, first):
+        return self.step(x, h, first)
+
+
+class QCritic(nn.Module):
+    """Q_i(all observations, all actions), both in agent i's own-first order: LayerNorm, 2 ReLU layers, linear.
+
+    Feed-forward: together the agents' observations describe the world's state (positions,
+    velocities, targets, nearby obstacles), so the centralised critic needs no memory; the
+    recurrence is where partial observability is, in the decentralised actor.
+    """
+
+    def __init__(self, obs_dim: int, n_agents: int, hidden_dim: int = 64):
+        super().__init__()
+        relu = math.sqrt(2)
+        self.obs_norm = nn.LayerNorm(n_agents * obs_dim)  # actions are already in [-1, 1]
+        self.net = nn.Sequential(
+            _linear(n_agents * (obs_dim + ACTION_DIM), hidden_dim, relu), nn.ReLU(),
+            _linear(hidden_dim, hidden_dim, relu), nn.ReLU(),
+            _linear(hidden_dim, 1, 1.0),
+        )  # fmt: skip
+
+    def forward(self, central_obs: torch.Tensor, central_actions: torch.Tensor) -> torch.Tensor:
+        """(..., N * D) and (..., N * 3) -> Q (...)."""
+        return self.net(torch.cat([self.obs_norm(central_obs), central_actions], dim=-1)).squeeze(-1)

@@ -1,0 +1,230 @@
+"""What the baseline trainers share: the loop over the curriculum, progress.csv rows, run files.
+
+`train_over_curriculum` is MAPPOTrainer.train's loop (train/mappo.py) for any trainer that can
+`iterate()` (collect env steps, update, return statistics): stages, the log row per iteration
+(MAPPOTrainer's columns, then the algorithm's own), TensorBoard, a checkpoint every few
+iterations and at each stage end, an actor file per stage and at the end.
+
+Run files of the recurrent baselines have their own kinds, so the graph-actor tools (export,
+distil, `MAPPOTrainer.resume`) refuse them with one line instead of misreading them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
+from swarmnav.sim_hil.metrics import EpisodeResult, summarise
+from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig
+from swarmnav.sim_hil.world import BatchedWorld
+from swarmnav.train.checkpoint import save_atomic
+from swarmnav.train.config import Curriculum, Stage
+from swarmnav.train.mappo import Progress, append_csv_row, open_tensorboard
+
+RECURRENT_ACTOR_KIND = "swarmnav.recurrent_actor"
+RECURRENT_TRAINING_KIND = "swarmnav.recurrent_training_checkpoint"
+# MAPPOTrainer._log_row's columns, in its order; an algorithm's own statistics follow them.
+PROGRESS_COLUMNS = (
+    "env_steps", "stage", "scenario", "episodes", "mean_return", "success_rate", "collision_rate", "env_steps_per_s",
+    "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "action_std",
+)  # fmt: skip
+
+
+class CurriculumTrainer(Protocol):
+    curriculum: Curriculum
+    progress: Progress
+    out_dir: Path
+    checkpoint_every_updates: int
+    recent: list[EpisodeResult]
+
+    def iterate(self) -> tuple[int, dict[str, float]]:
+        """Collect env steps in the current stage (opening its worlds if needed) and learn from them."""
+
+    def end_stage(self) -> None:
+        """Close the stage's worlds; the next iterate() opens the next stage's."""
+
+    def save_checkpoint(self, path: Path | None = None) -> Path: ...
+
+    def save_actor(self, path: Path) -> Path: ...
+
+
+def train_over_curriculum(trainer: CurriculumTrainer, max_env_steps: int | None = None, progress_bar: bool = True) -> Path:
+    """Train until the curriculum ends (or ``max_env_steps`` in total); returns the final actor file."""
+    out_dir, curriculum, progress = trainer.out_dir, trainer.curriculum, trainer.progress
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stop_at = curriculum.total_env_steps if max_env_steps is None else max_env_steps
+    log_path = out_dir / "progress.csv"
+    writer = open_tensorboard(out_dir)
+    bar = None
+    if progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=stop_at, initial=progress.env_steps, unit="step", dynamic_ncols=True)
+    try:
+        while progress.env_steps < stop_at and progress.stage < len(curriculum.stages):
+            stage = curriculum.stages[progress.stage]
+            t0 = time.perf_counter()
+            env_steps, stats = trainer.iterate()
+            elapsed = time.perf_counter() - t0
+            progress.env_steps += env_steps
+            progress.stage_env_steps += env_steps
+            progress.updates += 1
+            row = progress_row(trainer, stage.scenario, stats, env_steps / elapsed)
+            append_csv_row(log_path, row)
+            if writer is not None:
+                for key, value in row.items():
+                    if isinstance(value, (int, float)) and key != "env_steps":
+                        writer.add_scalar(key, value, row["env_steps"])
+            if bar is not None:
+                bar.update(env_steps)
+                bar.set_postfix(stage=stage.scenario, sps=f"{row['env_steps_per_s']:.0f}",
+                                ret=f"{row['mean_return']:.1f}", succ=f"{row['success_rate']:.1f}%")  # fmt: skip
+            if progress.stage_env_steps >= stage.env_steps:
+                trainer.save_actor(out_dir / f"actor_stage{progress.stage}_{stage.scenario}.pt")
+                progress.stage += 1
+                progress.stage_env_steps = 0
+                trainer.end_stage()
+                trainer.save_checkpoint()
+            elif progress.updates % trainer.checkpoint_every_updates == 0:
+                trainer.save_checkpoint()
+        trainer.save_checkpoint()
+        return trainer.save_actor(out_dir / "actor.pt")
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+
+
+def progress_row(trainer: CurriculumTrainer, scenario: str, stats: dict[str, float], env_steps_per_s: float) -> dict:
+    """One progress.csv row: MAPPOTrainer's columns (NaN where the algorithm has no such figure), then the rest."""
+    recent, trainer.recent = trainer.recent, []
+    metrics = summarise(recent) if recent else {}
+    stats = dict(stats)
+    row = {
+        "env_steps": trainer.progress.env_steps,
+        "stage": trainer.progress.stage,
+        "scenario": scenario,
+        "episodes": len(recent),
+        "mean_return": metrics.get("average_return", float("nan")),
+        "success_rate": metrics.get("success_rate", float("nan")),
+        "collision_rate": metrics.get("collision_rate", float("nan")),
+        "env_steps_per_s": env_steps_per_s,
+    }
+    row.update({name: stats.pop(name, float("nan")) for name in PROGRESS_COLUMNS[len(row) :]})
+    row.update(stats)
+    return row
+
+
+# -- worlds ------------------------------------------------------------------------------------
+def training_seed_source(seed_rng: np.random.Generator) -> Callable[[int], int]:
+    """Training scenario seeds, drawn below the evaluation seeds."""
+    return lambda _world: int(seed_rng.integers(0, EVALUATION_SEED_START))
+
+
+def open_training_world(
+    config: WorldConfig, n_worlds: int, k: int, seed_rng: np.random.Generator
+) -> tuple[BatchedWorld, NeighbourGraph]:
+    source = training_seed_source(seed_rng)
+    world = BatchedWorld(config, n_worlds, k=k, seed_source=source)
+    return world, world.reset([source(w) for w in range(n_worlds)])
+
+
+# -- run files ---------------------------------------------------------------------------------
+def recurrent_actor_payload(actor: torch.nn.Module, config, world: WorldConfig, obs_dim: int, **meta) -> dict:
+    return {
+        "kind": RECURRENT_ACTOR_KIND,
+        "schema": GRAPH_SCHEMA_VERSION,
+        "algo": config.algo,
+        "hidden_dim": config.hidden_dim,
+        "k": config.k,
+        "obs_dim": obs_dim,
+        "world": dataclasses.asdict(world),
+        "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
+        **meta,
+    }
+
+
+def save_actor_file(actor: torch.nn.Module, config, world: WorldConfig, obs_dim: int, path: Path, **meta) -> Path:
+    save_atomic(recurrent_actor_payload(actor, config, world, obs_dim, **meta), path)
+    return path
+
+
+def load_run_file(path: str | Path, kind: str | None = None) -> dict:
+    """A recurrent actor file or training checkpoint, refused with one line if it is anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise SwarmnavError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a bad file
+        raise SwarmnavError(f"{path}: not a readable torch checkpoint ({type(exc).__name__})") from None
+    kinds = (kind,) if kind else (RECURRENT_ACTOR_KIND, RECURRENT_TRAINING_KIND)
+    if not isinstance(payload, dict) or payload.get("kind") not in kinds:
+        raise SwarmnavError(f"{path}: not a {' or '.join(kinds)} file")
+    if payload.get("schema") != GRAPH_SCHEMA_VERSION:
+        raise SwarmnavError(
+            f"{path}: observation schema {payload.get('schema')!r} differs from this build's {GRAPH_SCHEMA_VERSION!r}"
+        )
+    return payload
+
+
+def checkpoint_algo(path: str | Path) -> str | None:
+    """The algorithm that wrote a swarmnav .pt file (actor or training checkpoint), None if it is not one.
+
+    Memory-mapped, so peeking at a large off-policy checkpoint reads little of it."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    except Exception:
+        return None
+    if not isinstance(payload, dict):
+        return None
+    if "algo" in payload:
+        return payload["algo"]
+    return (payload.get("config") or {}).get("algo")
+
+
+def common_checkpoint(trainer, config) -> dict:
+    """The fields every baseline checkpoint has (the trainer adds its networks and buffers)."""
+    return {
+        "kind": RECURRENT_TRAINING_KIND,
+        "schema": GRAPH_SCHEMA_VERSION,
+        "algo": config.algo,
+        "config": config.to_dict(),
+        "curriculum": [(s.scenario, s.env_steps) for s in trainer.curriculum.stages],
+        "curriculum_name": trainer.curriculum.name,
+        "seed": trainer.seed,
+        "n_uavs": trainer.n_uavs,
+        "progress": vars(trainer.progress).copy(),
+        "seed_rng": trainer.seed_rng.bit_generator.state,
+        "action_rng": trainer.action_rng.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "world": None if trainer.world is None else trainer.world.state_dict(),
+    }
+
+
+def curriculum_of(ckpt: dict) -> Curriculum:
+    return Curriculum(ckpt["curriculum_name"], tuple(Stage(s, n) for s, n in ckpt["curriculum"]))
+
+
+def restore_common(trainer, ckpt: dict) -> None:
+    """Progress, every RNG and the worlds mid-episode, from a checkpoint written by common_checkpoint."""
+    trainer.progress = Progress(**ckpt["progress"])
+    trainer.seed_rng.bit_generator.state = ckpt["seed_rng"]
+    trainer.action_rng.set_state(ckpt["action_rng"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    if ckpt["world"] is not None and trainer.progress.stage < len(trainer.curriculum.stages):
+        config = trainer.world_config(trainer.progress.stage)
+        trainer.world = BatchedWorld(
+            config, trainer.config.n_worlds, k=trainer.config.k, seed_source=training_seed_source(trainer.seed_rng)
+        )
+        trainer.world.load_state_dict(ckpt["world"])
+        trainer.graph = trainer.world.observe()
