@@ -17,6 +17,7 @@ from pathlib import Path
 from swarmnav.runtime.errors import SwarmnavError
 
 DEFAULT_PORT = 7447
+TX_QUEUE_BATCHES = 16  # per link, for the data priority (Zenoh default 2); allocated lazily
 
 
 def default_port() -> int:
@@ -38,6 +39,10 @@ def open_session(config_path: str | Path | None = None, port: int | None = None)
         config = zenoh.Config()
         config.insert_json5("mode", '"peer"')
         config.insert_json5("scouting/multicast/enabled", "false")
+        # Room for bursts: after a scheduling stall a bridge forwards every LOCAL_POSITION_NED that queued up
+        # in its socket at once, and Zenoh's default of 2 batches per priority drops DROP-publications 1 ms
+        # after the queue is full (measured here: 2 of a burst of 10 telemetry records lost on a loaded CPU).
+        config.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
         config.insert_json5("listen/endpoints", json.dumps([listen]))
         if connect:
             config.insert_json5("connect/endpoints", json.dumps([connect]))
