@@ -200,8 +200,24 @@ def _trainer_class(algo: str | None):
     return MAPPOTrainer
 
 
+def train_config(args: argparse.Namespace):
+    """The algorithm's config with the defaults of its dataclass, overridden only where the user said so."""
+    from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig
+
+    overrides = {} if args.worlds is None else {"n_worlds": args.worlds}
+    if args.lr_schedule is not None:
+        if args.algo in ("rmaddpg", "rmatd3"):
+            raise SwarmnavError(f"--lr-schedule is a PPO setting; {args.algo} keeps its learning rates constant")
+        overrides["lr_schedule"] = args.lr_schedule
+    if args.algo in BASELINE_ALGORITHMS:
+        from swarmnav.train.baseline_config import baseline_config
+
+        return baseline_config(args.algo, torch_threads=args.threads, **overrides)
+    return MAPPOConfig(algo=args.algo, attention_heads=args.heads, torch_threads=args.threads, **overrides)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig, curriculum_preset
+    from swarmnav.train.config import curriculum_preset
 
     out = Path(args.out)
     if args.resume:
@@ -214,13 +230,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
-        worlds = {} if args.worlds is None else {"n_worlds": args.worlds}
-        if args.algo in BASELINE_ALGORITHMS:
-            from swarmnav.train.baseline_config import baseline_config
-
-            config = baseline_config(args.algo, torch_threads=args.threads, **worlds)
-        else:
-            config = MAPPOConfig(algo=args.algo, attention_heads=args.heads, torch_threads=args.threads, **worlds)
+        config = train_config(args)
         curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
         trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
@@ -381,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uavs", type=int, default=None)
     p.add_argument("--worlds", type=int, default=None, help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")
     p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
+    p.add_argument("--lr-schedule", choices=("curriculum", "stage", "constant"), default=None,
+                   help="PPO learning-rate decay to 5%%: over the whole run (default), within each stage, or none")  # fmt: skip
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip
     p.add_argument("--out", required=True, help="run folder: logs, checkpoints, the final actor.pt")

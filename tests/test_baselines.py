@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from swarmnav.cli import main
+from swarmnav.cli import build_parser, main, train_config
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import build_neighbour_graph
 from swarmnav.sim_hil.evaluate import evaluate
@@ -329,6 +329,17 @@ def test_cli_trains_resumes_and_evaluates_a_baseline(tmp_path):
     rmappo = widened_actor_file(tmp_path, "rmappo")
     assert main(["eval", "--policy", str(rmappo), "--scenario", "easy", "--uavs", "2", "--episodes", "2", "--quiet",
                  "--json", str(tmp_path / "rmappo.json")]) == 0  # fmt: skip
+
+
+def test_cli_lr_schedule_reaches_the_ppo_configs_and_is_refused_for_off_policy(tmp_path, capsys):
+    parse = build_parser().parse_args
+    for algo in ("ec-informappo", "rmappo"):
+        assert train_config(parse(["train", "--algo", algo, "--out", "x"])).lr_schedule == "curriculum"  # the default
+        assert train_config(parse(["train", "--algo", algo, "--lr-schedule", "stage", "--out", "x"])).lr_schedule == "stage"
+    assert train_config(parse(["train", "--algo", "rmatd3", "--worlds", "4", "--out", "x"])).n_worlds == 4
+    assert main(["train", "--algo", "rmaddpg", "--lr-schedule", "stage", "--out", str(tmp_path / "off"), "--quiet"]) == 2
+    assert "--lr-schedule is a PPO setting" in capsys.readouterr().err
+    assert not (tmp_path / "off").exists()
 
 
 # -- learning ----------------------------------------------------------------------------------
