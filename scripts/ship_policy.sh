@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Turn a finished training run into a shipped policy folder: evaluate the teacher, distil a student,
+# Turn a training run (finished, or its latest checkpoint) into a shipped policy folder: evaluate the teacher, distil a student,
 # export both to ONNX, prove parity, evaluate the student (torch and ONNX), fly it in lockstep SIL.
 #
 #   scripts/ship_policy.sh RUN_DIR DEST_DIR LABEL
@@ -12,7 +12,12 @@ run=${1:?run folder}; dest=${2:?destination folder}; label=${3:?results-table la
 episodes=${EPISODES:-1000}; seed=${SEED:-1000000}
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p "$dest" results/sil
-cp "$run/actor.pt" "$dest/actor.pt"
+if [ -f "$run/actor.pt" ]; then
+  cp "$run/actor.pt" "$dest/actor.pt"
+else  # a run still training: ship the actor of its latest checkpoint
+  python -c "import sys; from swarmnav.train.checkpoint import actor_file_from_checkpoint as f; f(*sys.argv[1:])" \
+    "$run/checkpoint.pt" "$dest/actor.pt"
+fi
 cp "$run/progress.csv" "$dest/progress.csv"
 for s in easy medium hard; do
   swarmnav eval --policy "$dest/actor.pt" --scenario "$s" --episodes "$episodes" --seed "$seed" --quiet \

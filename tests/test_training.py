@@ -7,7 +7,7 @@ import torch
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.evaluate import evaluate
 from swarmnav.sim_hil.scenario import scenario_config
-from swarmnav.train.checkpoint import load_actor, load_checkpoint
+from swarmnav.train.checkpoint import actor_file_from_checkpoint, load_actor, load_checkpoint
 from swarmnav.train.config import Curriculum, MAPPOConfig, Stage, curriculum_preset
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.policy import TorchPolicy
@@ -51,6 +51,12 @@ def test_checkpoint_round_trip(tmp_path):
     # the training checkpoint holds the same actor
     actor2, _ = load_actor(tmp_path / "checkpoint.pt")
     assert_same(params(actor2), params(t.actor))
+    # and an actor file made from the checkpoint (a snapshot of a run still training) is the same actor file
+    snapshot, snapshot_meta = load_actor(actor_file_from_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "s.pt"))
+    assert_same(params(snapshot), params(t.actor))
+    assert {k: v for k, v in snapshot_meta.items() if k != "kind"} == {k: v for k, v in meta.items() if k != "kind"}
+    with pytest.raises(SwarmnavError, match="expected a swarmnav.training_checkpoint"):
+        actor_file_from_checkpoint(actor_path, tmp_path / "s2.pt")
     t.close()
 
 

@@ -98,3 +98,16 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
         raise SwarmnavError(f"{path}: actor weights do not match its own description ({exc})") from None
     actor.eval()
     return actor, meta
+
+
+def actor_file_from_checkpoint(checkpoint: str | Path, out: str | Path) -> Path:
+    """Write the actor of a training checkpoint (say, of a run still training) as an actor file.
+
+    The actor file holds what `swarmnav eval`, `distill` and `export` read, including the checkpoint's
+    env steps (`trained_env_steps`), so a snapshot of a long run is labelled with how far it had got."""
+    load_checkpoint(checkpoint, kind=TRAINING_KIND)  # refuses anything but a training checkpoint
+    actor, meta = load_actor(checkpoint)
+    out = Path(out)
+    save_atomic({"kind": ACTOR_KIND, "schema": GRAPH_SCHEMA_VERSION, **meta,
+                 "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()}}, out)  # fmt: skip
+    return out
