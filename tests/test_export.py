@@ -1,5 +1,6 @@
 """Export: one ONNX file that carries its contract, refuses bad input, and agrees with torch."""
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -15,6 +16,7 @@ from swarmnav.export.parity import closed_loop_parity, open_loop_parity
 from swarmnav.runtime.actor import OnnxActor, OnnxPolicy
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
+from swarmnav.sim_hil.sil import DEFAULT_POLICY
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +67,23 @@ def test_closed_loop_parity_on_a_fresh_actor(fresh_actor):
     for r in report.values():
         assert r["differing_episodes"] == 0
         assert r["torch_success_rate"] == r["onnx_success_rate"]
+
+
+SHIPPED_ONNX = DEFAULT_POLICY  # the student that `swarmnav sil` and the runtime fly by default
+SHIPPED_PT = DEFAULT_POLICY.with_suffix(".pt")
+
+
+@pytest.mark.skipif(not SHIPPED_ONNX.exists(), reason="no shipped policy yet")
+def test_the_shipped_onnx_is_the_export_of_the_shipped_student_and_agrees_with_it():
+    metadata = OnnxActor(SHIPPED_ONNX).metadata
+    assert metadata["source_sha256"] == hashlib.sha256(SHIPPED_PT.read_bytes()).hexdigest()
+    teacher = SHIPPED_PT.parent / "actor.pt"
+    assert metadata["distilled_from_sha256"] == hashlib.sha256(teacher.read_bytes()).hexdigest()
+    report = open_loop_parity(SHIPPED_PT, SHIPPED_ONNX, observations=1500)
+    # float32 floor: torch and onnxruntime each differ from the float64 result by about 1e-5 m/s^2 (docs/EXPORT.md)
+    assert report["max_abs_diff"] <= 3e-5 and report["mean_abs_diff"] <= 3e-6
+    for r in closed_loop_parity(SHIPPED_PT, SHIPPED_ONNX, episodes=4).values():
+        assert r["differing_episodes"] == 0
 
 
 def test_eval_of_the_onnx_file_equals_eval_of_the_checkpoint(fresh_actor, tmp_path):
