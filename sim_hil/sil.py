@@ -35,7 +35,8 @@ from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_POLICY = REPO_ROOT / "policies" / "ec-informappo-cl" / "student.onnx"
+# The best shipped student (docs/RESULTS.md); policies/ec-informappo-cl is the 5M-step run of the paper's budget.
+DEFAULT_POLICY = REPO_ROOT / "policies" / "ec-informappo-cl20m" / "student.onnx"
 _SHUTDOWN_S = 5.0
 
 
