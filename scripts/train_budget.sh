@@ -6,14 +6,15 @@
 #
 # Runs go to runs/budget-<scenario>-<budget>/<algo>-s0 and are resumed when a checkpoint is there;
 # evaluations go to results/budget-<scenario>-<budget>/<algo>_<scenario>.json, where `swarmnav table`
-# finds them. EPISODES (default 1000) and SEED (default 1000000) are the paper's evaluation protocol.
+# finds them; each final actor.pt and progress.csv is copied to policies/budget-<scenario>-<budget>/
+# <algo>-<scenario>-<budget/1000>k/ (small files, committed, read by `swarmnav curves`). EPISODES (default 1000) and SEED (default 1000000) are the paper's evaluation protocol.
 set -euo pipefail
 budget=${BUDGET:-300000}; scenario=${SCENARIO:-easy}
 episodes=${EPISODES:-1000}; seed=${SEED:-1000000}
 algos=("$@"); [ ${#algos[@]} -gt 0 ] || algos=(ec-informappo informappo rmappo rmaddpg rmatd3)
 export OMP_WAIT_POLICY=PASSIVE
 tag="budget-$scenario-$budget"
-mkdir -p "runs/$tag" "results/$tag"
+mkdir -p "runs/$tag" "results/$tag" "policies/$tag"
 declare -A label=([ec-informappo]=EC-InforMAPPO [informappo]=InforMAPPO [rmappo]=RMAPPO [rmaddpg]=RMADDPG
                   [rmatd3]=RMATD3)
 for algo in "${algos[@]}"; do
@@ -25,6 +26,8 @@ for algo in "${algos[@]}"; do
       swarmnav train --algo "$algo" --curriculum none --scenario "$scenario" --steps "$budget" --seed 0 --out "$out"
     fi
   fi
+  keep="policies/$tag/$algo-$scenario-$((budget / 1000))k"
+  mkdir -p "$keep" && cp "$out/actor.pt" "$out/progress.csv" "$keep/"
   swarmnav eval --policy "$out/actor.pt" --scenario "$scenario" --episodes "$episodes" --seed "$seed" --quiet \
     --label "${label[$algo]} ($((budget / 1000))k, $scenario only)" --json "results/$tag/${algo}_$scenario.json"
 done
