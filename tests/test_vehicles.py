@@ -151,13 +151,15 @@ def test_heartbeat_streams_and_positions_follow_px4_sitl():
             assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             assert hb.custom_mode == HOLD_MODE and hb.system_status == mavlink.MAV_STATE_STANDBY
-            msgs = gcs.collect(1.0)
+            # 1.5 s, not 1: the 1 Hz heartbeat just consumed above may be followed by the next one a little
+            # more than 1 s later on a loaded machine (CI once saw none in a 1.0 s window)
+            msgs = gcs.collect(1.5)
         finally:
             gcs.close()
         counts = {k: sum(m.get_type() == k for m in msgs) for k in
                   ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE", "HEARTBEAT", "SYS_STATUS")}  # fmt: skip
-        assert counts["LOCAL_POSITION_NED"] >= 35 and counts["GLOBAL_POSITION_INT"] >= 35 and counts["ATTITUDE"] >= 35
-        assert counts["LOCAL_POSITION_NED"] <= 60
+        assert counts["LOCAL_POSITION_NED"] >= 52 and counts["GLOBAL_POSITION_INT"] >= 52 and counts["ATTITUDE"] >= 52
+        assert counts["LOCAL_POSITION_NED"] <= 90  # 50 Hz: 75 expected
         assert 1 <= counts["HEARTBEAT"] <= 2 and counts["SYS_STATUS"] >= 1
         assert all(m.get_srcSystem() == 2 for m in msgs)
         sys_status = next(m for m in msgs if m.get_type() == "SYS_STATUS")
