@@ -49,8 +49,8 @@ def save_atomic(payload: dict, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
-    """Load a swarmnav checkpoint, failing with one clear line on anything else."""
+def read_payload(path: str | Path, kinds: tuple[str, ...], refusal: str) -> dict:
+    """A torch file whose "kind" is one of ``kinds`` and whose schema is this build's; one line otherwise."""
     path = Path(path)
     if not path.is_file():
         raise SwarmnavError(f"{path}: no such checkpoint file")
@@ -58,14 +58,20 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
         payload = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many types for a bad file
         raise SwarmnavError(f"{path}: not a readable torch checkpoint ({type(exc).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("kind") not in (ACTOR_KIND, TRAINING_KIND):
-        raise SwarmnavError(f"{path}: not a swarmnav actor checkpoint")
-    if kind is not None and payload["kind"] != kind:
-        raise SwarmnavError(f"{path}: is a {payload['kind']}, expected a {kind}")
+    if not isinstance(payload, dict) or payload.get("kind") not in kinds:
+        raise SwarmnavError(f"{path}: {refusal}")
     if payload.get("schema") != GRAPH_SCHEMA_VERSION:
         raise SwarmnavError(
             f"{path}: observation schema {payload.get('schema')!r} differs from this build's {GRAPH_SCHEMA_VERSION!r}"
         )
+    return payload
+
+
+def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
+    """Load a swarmnav checkpoint, failing with one clear line on anything else."""
+    payload = read_payload(path, (ACTOR_KIND, TRAINING_KIND), "not a swarmnav actor checkpoint")
+    if kind is not None and payload["kind"] != kind:
+        raise SwarmnavError(f"{path}: is a {payload['kind']}, expected a {kind}")
     return payload
 
 

@@ -20,12 +20,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig
 from swarmnav.sim_hil.world import BatchedWorld
-from swarmnav.train.checkpoint import save_atomic
+from swarmnav.train.checkpoint import read_payload, save_atomic
 from swarmnav.train.config import Curriculum, Stage
 from swarmnav.train.mappo import Progress, append_csv_row, open_tensorboard
 
@@ -160,21 +159,8 @@ def save_actor_file(actor: torch.nn.Module, config, world: WorldConfig, obs_dim:
 
 def load_run_file(path: str | Path, kind: str | None = None) -> dict:
     """A recurrent actor file or training checkpoint, refused with one line if it is anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise SwarmnavError(f"{path}: no such checkpoint file")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for a bad file
-        raise SwarmnavError(f"{path}: not a readable torch checkpoint ({type(exc).__name__})") from None
     kinds = (kind,) if kind else (RECURRENT_ACTOR_KIND, RECURRENT_TRAINING_KIND)
-    if not isinstance(payload, dict) or payload.get("kind") not in kinds:
-        raise SwarmnavError(f"{path}: not a {' or '.join(kinds)} file")
-    if payload.get("schema") != GRAPH_SCHEMA_VERSION:
-        raise SwarmnavError(
-            f"{path}: observation schema {payload.get('schema')!r} differs from this build's {GRAPH_SCHEMA_VERSION!r}"
-        )
-    return payload
+    return read_payload(path, kinds, f"not a {' or '.join(kinds)} file")
 
 
 def checkpoint_algo(path: str | Path) -> str | None:
