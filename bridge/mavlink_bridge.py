@@ -43,6 +43,12 @@ MIN_SETPOINT_RATE_HZ = 10.0
 HEARTBEAT_TIMEOUT_S = 3.0  # no HEARTBEAT for this long: link down
 SETPOINT_MAX_AGE_S = 1.0  # an older setpoint is not re-streamed: the vehicle's offboard-loss failsafe takes over
 RUNTIME_SILENCE_S = 0.3  # in OFFBOARD with no new setpoint this long (3 runtime ticks): command HOLD
+# Both ages above are the smaller of wall time and the vehicle's own clock (time_boot_ms of LOCAL_POSITION_NED)
+# since the setpoint arrived, as PX4 measures COM_OF_LOSS_T: in lockstep simulation the vehicle's clock stops
+# while the world waits for the runtime, and a slow runtime round is not a silent runtime. The vehicle's clock
+# counts only while its LOCAL_POSITION_NED keeps coming (a waiting lockstep vehicle re-sends its state every
+# 0.5 s): a vehicle whose telemetry stopped has no clock we can see, and wall time alone decides.
+VEHICLE_CLOCK_FRESH_S = 1.0
 PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3
 OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints at > 2 Hz for > 1 s before it accepts OFFBOARD
 # time_boot_ms of the zero-acceleration priming setpoints: they answer no telemetry, so they must not echo
@@ -153,6 +159,9 @@ class MavlinkBridge:
         self._inbox: collections.deque[bytes] = collections.deque(maxlen=1024)
         self._latest_setpoint: wire.Setpoint | None = None
         self._latest_setpoint_at = -math.inf
+        self._vehicle_ms: int | None = None  # the vehicle's clock: time_boot_ms of its latest LOCAL_POSITION_NED
+        self._vehicle_ms_at = -math.inf  # when that arrived (wall)
+        self._latest_setpoint_vehicle_ms: int | None = None  # that clock when the latest setpoint arrived
         self._streaming_fresh = False
         self._zero_setpoint = wire.Setpoint(vehicle, 0, 0, PRIMING_T_BOOT_MS, (0.0, 0.0, 0.0))
         # arm + offboard
@@ -432,6 +441,9 @@ class MavlinkBridge:
             token.undeclare()
 
     def _publish_telemetry(self, m, now: float) -> None:
+        if self._vehicle_ms is not None and m.time_boot_ms < self._vehicle_ms:  # the vehicle rebooted
+            self._latest_setpoint_vehicle_ms = None
+        self._vehicle_ms, self._vehicle_ms_at = m.time_boot_ms, now
         position = local_ned_to_world_position((m.x, m.y, m.z), self.origin_ned)
         velocity = ned_to_world((m.vx, m.vy, m.vz))
         lat, lon, alt = self._global
@@ -466,6 +478,7 @@ class MavlinkBridge:
                 continue
             self._counters["setpoints_received"] += 1
             self._latest_setpoint, self._latest_setpoint_at = setpoint, now
+            self._latest_setpoint_vehicle_ms = self._vehicle_ms
             if self._holding_for_silence and self.arm_and_offboard:
                 # the runtime is back: stream its setpoints for PX4's entry window, then OFFBOARD again
                 self._holding_for_silence = False
@@ -478,8 +491,15 @@ class MavlinkBridge:
             self._send_setpoint(setpoint)
             self._next_stream_at = now + self.setpoint_period_s
 
+    def _setpoint_age_s(self, now: float) -> float:
+        """Time since the latest setpoint arrived: the smaller of wall time and the vehicle's clock."""
+        wall = now - self._latest_setpoint_at
+        if self._latest_setpoint_vehicle_ms is None or now - self._vehicle_ms_at > VEHICLE_CLOCK_FRESH_S:
+            return wall
+        return min(wall, (self._vehicle_ms - self._latest_setpoint_vehicle_ms) / 1000.0)
+
     def _setpoint_to_stream(self, now: float) -> wire.Setpoint | None:
-        if now - self._latest_setpoint_at <= SETPOINT_MAX_AGE_S:
+        if self._setpoint_age_s(now) <= SETPOINT_MAX_AGE_S:
             return self._latest_setpoint
         if not self._offboard_done and self._first_heartbeat_at is not None:
             return self._zero_setpoint  # priming: PX4 accepts OFFBOARD only after a steady stream
@@ -489,13 +509,13 @@ class MavlinkBridge:
         self._next_stream_at += self.setpoint_period_s
         if self._next_stream_at < now:  # we were late (a burst, a loaded machine): no catch-up burst
             self._next_stream_at = now + self.setpoint_period_s
-        silent = now - self._latest_setpoint_at
+        silent = self._setpoint_age_s(now)
         if (self._streaming_fresh and self.arm_and_offboard and self._offboard_done and silent > RUNTIME_SILENCE_S
                 and is_offboard(self._custom_mode)):  # fmt: skip
             # The runtime went quiet mid-flight: stop replaying its last acceleration and put the vehicle in
             # HOLD now, rather than let it fly on for PX4's offboard-loss timeout.
             self._streaming_fresh = False
-            self._latest_setpoint_at = -math.inf
+            self._latest_setpoint_at, self._latest_setpoint_vehicle_ms = -math.inf, None
             self._holding_for_silence = True
             self._counters["holds_commanded"] += 1
             self._log(f"no setpoint for {RUNTIME_SILENCE_S:g} s in OFFBOARD: commanding HOLD")

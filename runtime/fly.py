@@ -7,7 +7,10 @@ vehicles in one process, batched into one onnxruntime call per tick.
 
 Triggers: ``timer`` ticks on the wall clock (flight, realtime SIL); ``telemetry`` ticks as
 soon as every live vehicle has reported since the last tick (one round of lockstep SIL,
-or every vehicle's newest state in real time), with the timer period as a fallback.
+or every vehicle's newest state in real time), or ``round_timeout_s`` after the round's first
+state when some vehicle has not (default: one tick period; lockstep SIL waits longer, see
+docs/FLIGHT.md), or ``round_timeout_s`` after the last tick when no state came at all.
+A tick on the timeout with an incomplete round counts in the ``partial_rounds`` counter.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from swarmnav.runtime.wire import (
 from swarmnav.runtime.zenoh_session import open_session
 
 MAX_RATE_HZ = 50.0
+MAX_ROUND_TIMEOUT_S = 0.45  # below SafetyConfig.stale_self_s (0.5 s): a waiting round never makes a vehicle stale
 
 
 class FlyProcess:
@@ -46,6 +50,7 @@ class FlyProcess:
         vehicle: int | None = None,
         rate_hz: float = 10.0,
         trigger: str = "timer",
+        round_timeout_s: float | None = None,
         zenoh_config: str | None = None,
         zenoh_port: int | None = None,
         safety: SafetyConfig | None = None,
@@ -60,6 +65,10 @@ class FlyProcess:
         egos = list(self.mission.vehicle_ids) if vehicle is None else [vehicle]
         self.core = RuntimeCore(self.actor, self.mission, egos, safety)
         self.period_s = 1.0 / rate_hz
+        self.round_timeout_s = self.period_s if round_timeout_s is None else float(round_timeout_s)
+        if not self.period_s <= self.round_timeout_s <= MAX_ROUND_TIMEOUT_S:
+            raise SwarmnavError(f"--round-timeout must be in [{self.period_s:g}, {MAX_ROUND_TIMEOUT_S:g}] s (one tick period "
+                                f"up to below the 0.5 s staleness limit), got {self.round_timeout_s:g}")  # fmt: skip
         self.trigger = trigger
         self.name = name or ("swarm" if vehicle is None else f"vehicle{vehicle}")
         self.swarm = self.mission.swarm
@@ -67,6 +76,7 @@ class FlyProcess:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._reported: set[int] = set()  # vehicles heard from since the last tick
+        self._round_started_at: float | None = None  # when the first of them was heard
         self.session = open_session(zenoh_config, zenoh_port)
         import zenoh
 
@@ -93,6 +103,8 @@ class FlyProcess:
             return
         with self._lock:
             self.core.accept(telemetry)
+            if not self._reported:
+                self._round_started_at = time.monotonic()
             self._reported.add(telemetry.vehicle)
         self._wake.set()
 
@@ -118,6 +130,7 @@ class FlyProcess:
         with self._lock:
             setpoints = self.core.tick()
             self._reported.clear()
+            self._round_started_at = None
         for sp in setpoints:
             self._publishers[sp.vehicle].put(encode_setpoint(sp))
         return len(setpoints)
@@ -141,9 +154,15 @@ class FlyProcess:
                 self._wake.clear()
                 with self._lock:
                     ready = self._round_complete()
-                if ready or time.monotonic() >= next_tick:
+                    started = self._round_started_at
+                deadline = next_tick if started is None else started + self.round_timeout_s
+                if ready or time.monotonic() >= deadline:
+                    if not ready and started is not None:
+                        with self._lock:
+                            extra = self.core.counters.extra
+                            extra["partial_rounds"] = extra.get("partial_rounds", 0) + 1
                     self.tick_once()
-                    next_tick = time.monotonic() + self.period_s
+                    next_tick = time.monotonic() + self.round_timeout_s
             if time.monotonic() >= next_counters:
                 self._counter_pub.put(json.dumps(self.counters()))
                 next_counters += 1.0
@@ -183,9 +202,10 @@ def run_fly(
     zenoh_port: int | None,
     duration_s: float | None,
     geofence: bool = True,
+    round_timeout_s: float | None = None,
 ) -> int:
-    proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, zenoh_config=zenoh_config,
-                      zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence))  # fmt: skip
+    proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, round_timeout_s=round_timeout_s,
+                      zenoh_config=zenoh_config, zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence))  # fmt: skip
     # SIGINT and SIGTERM both end the loop where it stands, so the counters are always printed
     signal.signal(signal.SIGTERM, lambda *_: proc.stop())
     signal.signal(signal.SIGINT, lambda *_: proc.stop())

@@ -38,6 +38,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 # The best shipped student (docs/RESULTS.md); policies/ec-informappo-cl is the 5M-step run of the paper's budget.
 DEFAULT_POLICY = REPO_ROOT / "policies" / "ec-informappo-cl20m" / "student.onnx"
 _SHUTDOWN_S = 5.0
+# Lockstep: the runtime waits this long for every vehicle's state of a world step before it ticks on what it
+# has (a partial round). The world stands still meanwhile, and the bridges' silence limit counts the
+# vehicles' clock, so waiting costs only wall time; a loaded machine can take more than one 0.1 s tick.
+LOCKSTEP_ROUND_TIMEOUT_S = 0.4
 
 
 def _free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -189,6 +193,8 @@ class SilHarness:
         trigger = self.trigger
         fly = ["-m", "swarmnav.cli", "fly", "--onnx", str(self.policy), "--mission", str(mission_path),
                "--trigger", trigger, "--zenoh-port", str(zenoh_port)] + ([] if self.geofence else ["--no-geofence"])  # fmt: skip
+        if trigger == "telemetry" and self.clock == "lockstep":
+            fly += ["--round-timeout", str(LOCKSTEP_ROUND_TIMEOUT_S)]
         if self.deployment == "swarm":
             runtimes = ["swarm"]
             self._spawn("runtime", fly + ["--swarm"])
@@ -301,6 +307,9 @@ def run_sil(
     if report.latency:
         print(f"  setpoint latency    median {report.latency['median_us'] / 1000:.2f} ms, "
               f"p99 {report.latency['p99_us'] / 1000:.2f} ms ({report.latency['samples']} setpoints)")  # fmt: skip
+    if clock == "lockstep":
+        partial = sum(c.get("partial_rounds", 0) for name, c in report.counters.items() if name.startswith("runtime"))
+        print(f"  partial rounds      {partial} (runtime ticks on a world step before every vehicle's state came)")
     print(f"  wall time           {report.wall_s:.1f} s")
     if json_path:
         shown = f"{harness.policy.parent.name}/{harness.policy.name}"

@@ -331,7 +331,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if (args.vehicle is None) == (not args.swarm):
         raise SwarmnavError("fly needs exactly one of --vehicle ID (onboard, one vehicle) or --swarm (all vehicles)")
     return run_fly(args.onnx, args.mission, args.vehicle, args.rate, args.trigger, args.zenoh_config, args.zenoh_port,
-                   args.duration, geofence=not args.no_geofence)  # fmt: skip
+                   args.duration, geofence=not args.no_geofence, round_timeout_s=args.round_timeout)  # fmt: skip
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
@@ -448,6 +448,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=10.0, help="tick rate, Hz (up to 50)")
     p.add_argument("--trigger", choices=("timer", "telemetry"), default="timer",
                    help="tick on the clock, or when every vehicle has reported a new step (lockstep SIL)")  # fmt: skip
+    p.add_argument("--round-timeout", type=float, default=None,
+                   help="telemetry trigger: tick anyway this long after the last tick if some vehicle has not "
+                        "reported (s; default one tick period)")  # fmt: skip
     p.add_argument("--zenoh-config", default=None)
     p.add_argument("--zenoh-port", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")

@@ -342,6 +342,37 @@ def test_arms_and_enters_offboard_with_retries(swarm):
         vehicle.close()
 
 
+def test_runtime_silence_counts_the_vehicles_clock_so_a_paused_lockstep_world_is_no_silence(swarm):
+    """In OFFBOARD the bridge commands HOLD after 0.3 s without setpoints, counted on the smaller of wall time
+    and the vehicle's own clock (as PX4 counts COM_OF_LOSS_T): a lockstep world that stands still while the
+    runtime is slow is not a silent runtime; a world that moves on without answers is."""
+    _, listener, make_bridge, logs = swarm
+    bridge = make_bridge(arm_and_offboard=True)
+    vehicle = FakeVehicle(bridge.mavlink_address)
+    try:
+        assert wait_until(lambda: listener.last_state() is not None and listener.last_state().offboard, 10.0), logs
+        vehicle.send(vehicle.local_position(5000))
+        assert wait_until(lambda: listener.telemetry, 5.0)
+        listener.publish_setpoint((0.0, 0.0, 0.0), t_boot_ms=5000)
+        assert wait_until(lambda: bridge.counters["setpoints_received"] == 1, 5.0)
+        for _ in range(8):  # 0.8 s of wall time, the world paused at 5000 ms (a lockstep state is re-sent)
+            time.sleep(0.1)
+            vehicle.send(vehicle.local_position(5000))
+        assert bridge.counters["holds_commanded"] == 0, logs
+        assert listener.last_state().offboard
+        t_boot_ms = 5000
+        for _ in range(5):  # the world steps on, 0.1 s a step, and no setpoint answers it
+            t_boot_ms += 100
+            vehicle.send(vehicle.local_position(t_boot_ms))
+            time.sleep(0.05)
+        assert wait_until(lambda: bridge.counters["holds_commanded"] == 1, 3.0), logs
+        assert wait_until(lambda: listener.last_state().custom_mode == HOLD, 3.0)
+        hold = [m for _, m in vehicle.messages("COMMAND_LONG") if m.command == dialect.MAV_CMD_DO_SET_MODE]
+        assert (hold[-1].param2, hold[-1].param3) == (4, 3)  # AUTO / LOITER
+    finally:
+        vehicle.close()
+
+
 # -- bad input ------------------------------------------------------------------------------------
 def _corrupted_datagrams(vehicle: FakeVehicle, intruder_mav, rng: random.Random, n: int):
     """n bad datagrams: (bytes, category). Corrupted frames carry t_boot_ms >= 5e6, other systems' >= 7e6,

@@ -179,6 +179,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_for(predicate, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return bool(predicate())
+
+
 def test_fly_process_over_real_zenoh(model, mission_file):
     """Telemetry in, setpoints out, over real Zenoh; garbage is counted and flying goes on."""
     import zenoh
@@ -221,6 +230,64 @@ def test_fly_process_over_real_zenoh(model, mission_file):
             time.sleep(0.05)
         assert any(sp.flags & FLAG_HOLD_STALE_SELF for sp in got[4])
         assert proc.counters()["neighbours_dropped_stale"] > 0
+    finally:
+        proc.stop()
+        runner.join(timeout=5)
+        proc.close()
+        sub.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+        peer.close()
+
+
+def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mission_file):
+    """Lockstep: one tick per world step, on every vehicle's state of that step; a missing vehicle delays the
+    tick by the round timeout at most, and that tick is counted as a partial round."""
+    import zenoh
+
+    from swarmnav.runtime.fly import FlyProcess
+    from swarmnav.runtime.zenoh_session import open_session
+
+    with pytest.raises(SwarmnavError, match="--round-timeout"):
+        FlyProcess(model, mission_file, trigger="telemetry", round_timeout_s=0.6, zenoh_port=free_port())
+    port = free_port()
+    proc = FlyProcess(model, mission_file, rate_hz=10, trigger="telemetry", round_timeout_s=0.4, zenoh_port=port)
+    runner = threading.Thread(target=proc.run, kwargs={"duration_s": 30}, daemon=True)
+    runner.start()
+    peer = open_session(port=port)
+    got: list[tuple[float, Setpoint]] = []
+    sub = peer.declare_subscriber(
+        key("t", "*", "setpoint"), lambda s: got.append((time.monotonic(), decode_setpoint(s.payload.to_bytes())))
+    )
+    m = load_mission(mission_file)
+    pubs = {vid: peer.declare_publisher(key("t", vid, "telemetry"), congestion_control=zenoh.CongestionControl.BLOCK)
+            for vid in m.vehicle_ids}  # fmt: skip
+
+    def report(t_boot_ms, vehicles):
+        for t in telemetry_for(m, t_boot_ms=t_boot_ms):
+            if t.vehicle in vehicles:
+                pubs[t.vehicle].put(encode_telemetry(t))
+
+    everyone = set(m.vehicle_ids)
+    try:
+        report(100, everyone)  # the first round: everyone is live from here on
+        assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 100} == everyone, 10.0)
+        # (with no state at all the runtime still ticks every 0.4 s, on what it has: t_boot_ms 100 here)
+        # the next step's states come in one by one, the last 0.25 s late (more than the 0.1 s tick period)
+        report(200, everyone - {5})
+        time.sleep(0.25)
+        assert not [sp for _, sp in got if sp.t_boot_ms == 200], "ticked before the round was whole"
+        report(200, {5})
+        assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 200} == everyone, 5.0)
+        assert len([sp for _, sp in got if sp.t_boot_ms == 200]) == len(everyone)  # one tick, on the whole round
+        assert proc.counters().get("partial_rounds", 0) == 0
+        # a vehicle that never reports: the tick comes anyway, on the round timeout, counted
+        t_sent = time.monotonic()
+        report(300, everyone - {5})
+        assert wait_for(lambda: any(sp.t_boot_ms == 300 for _, sp in got), 5.0)
+        first = min(t for t, sp in got if sp.t_boot_ms == 300)
+        assert first - t_sent >= 0.3  # waited for vehicle 5 (0.4 s after the round's first state)
+        assert proc.counters()["partial_rounds"] == 1
     finally:
         proc.stop()
         runner.join(timeout=5)
