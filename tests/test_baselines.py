@@ -14,8 +14,7 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import build_neighbour_graph
 from swarmnav.sim_hil.evaluate import evaluate
 from swarmnav.sim_hil.scenario import scenario_config
-from swarmnav.train import offpolicy as offpolicy_module
-from swarmnav.train import rmappo as rmappo_module
+from swarmnav.train import runner as runner_module
 from swarmnav.train.baseline_config import RMADDPGConfig, RMAPPOConfig, RMATD3Config
 from swarmnav.train.checkpoint import load_actor
 from swarmnav.train.config import Curriculum, MAPPOConfig, Stage
@@ -50,8 +49,7 @@ def short_episodes(monkeypatch):
             c = dataclasses.replace(scenario_config(scenario, uavs, n_obstacles), max_steps=max_steps)
             return c if obstacles is None else dataclasses.replace(c, n_obstacles=obstacles)
 
-        monkeypatch.setattr(rmappo_module, "scenario_config", config)
-        monkeypatch.setattr(offpolicy_module, "scenario_config", config)
+        monkeypatch.setattr(runner_module, "scenario_config", config)  # every trainer's world_config
 
     return apply
 

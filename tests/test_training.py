@@ -44,7 +44,7 @@ def test_curriculum_presets():
 def test_checkpoint_round_trip(tmp_path):
     t = small_trainer(tmp_path)
     t.train(max_env_steps=PER_UPDATE, progress_bar=False)
-    actor_path = t._save_actor(tmp_path / "a.pt")
+    actor_path = t.save_actor(tmp_path / "a.pt")
     actor, meta = load_actor(actor_path)
     assert_same(params(actor), params(t.actor))
     assert meta["algo"] == "ec-informappo" and meta["k"] == 24 and meta["trained_env_steps"] == PER_UPDATE
@@ -103,7 +103,7 @@ def test_bad_checkpoints_are_refused_with_one_line(tmp_path):
     with pytest.raises(SwarmnavError, match="not a readable"):
         load_checkpoint(tmp_path / "junk.pt")
     t = small_trainer(tmp_path / "r")
-    path = t._save_actor(tmp_path / "a.pt")
+    path = t.save_actor(tmp_path / "a.pt")
     payload = torch.load(path, weights_only=False)
     payload["schema"] = "swarmnav.graph/0"
     torch.save(payload, tmp_path / "old.pt")

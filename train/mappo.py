@@ -9,23 +9,27 @@ a resumed run continues exactly where it stopped.
 
 from __future__ import annotations
 
-import csv
 import math
-import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
-from swarmnav.sim_hil.metrics import EpisodeResult, summarise
-from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig, scenario_config
-from swarmnav.sim_hil.world import BatchedWorld
+from swarmnav.runtime.graph import NeighbourGraph
 from swarmnav.train.checkpoint import actor_payload, load_checkpoint, save_atomic
 from swarmnav.train.config import Curriculum, MAPPOConfig
 from swarmnav.train.networks import GraphActor, GraphCritic, squashed_gaussian_log_prob
+from swarmnav.train.runner import (
+    CurriculumTrainerBase,
+    Progress,
+    common_checkpoint,
+    curriculum_of,
+    restore_common,
+)
+
+TRAINING_KIND = "swarmnav.training_checkpoint"
 
 
 class ValueNorm(nn.Module):
@@ -105,14 +109,6 @@ def gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
     return (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum()
 
 
-@dataclass
-class Progress:
-    env_steps: int = 0  # over the whole curriculum
-    stage: int = 0
-    stage_env_steps: int = 0
-    updates: int = 0
-
-
 def scheduled_lr_fraction(schedule: str, progress: Progress, curriculum: Curriculum) -> float:
     """The learning-rate multiplier of MAPPOConfig.lr_schedule at this point of the run."""
     if schedule == "stage":
@@ -122,13 +118,7 @@ def scheduled_lr_fraction(schedule: str, progress: Progress, curriculum: Curricu
     return 1.0
 
 
-def torch_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
-class MAPPOTrainer:
+class MAPPOTrainer(CurriculumTrainerBase):
     """Trains one actor (and critic) over a curriculum; ``out_dir`` holds logs and checkpoints."""
 
     def __init__(
@@ -141,42 +131,13 @@ class MAPPOTrainer:
         n_uavs: int | None = None,
         checkpoint_every_updates: int = 10,
     ) -> None:
-        self.config = config
-        self.curriculum = curriculum
-        self.seed = seed
-        self.out_dir = Path(out_dir)
-        self.n_uavs = n_uavs
-        self.checkpoint_every_updates = checkpoint_every_updates
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(seed)
-        self.device = torch_device(config.device)
+        super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
         heads = config.attention_heads
         self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
         self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
-        self.progress = Progress()
-        self.seed_rng = np.random.default_rng(seed)
-        self.action_rng = torch.Generator().manual_seed(seed + 1)
-        self.world: BatchedWorld | None = None
-        self.graph: NeighbourGraph | None = None
-        self.recent: list[EpisodeResult] = []
-
-    # -- worlds ---------------------------------------------------------------------------------
-    def world_config(self, stage: int) -> WorldConfig:
-        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs)
-
-    def _training_seed(self, _world: int) -> int:
-        return int(self.seed_rng.integers(0, EVALUATION_SEED_START))
-
-    def _open_stage(self, stage: int) -> None:
-        if self.world is not None:
-            self.world.close()
-        self.world = BatchedWorld(
-            self.world_config(stage), self.config.n_worlds, k=self.config.k, seed_source=self._training_seed
-        )
-        self.graph = self.world.reset([self._training_seed(w) for w in range(self.config.n_worlds)])
 
     def _tensors(self, graph: NeighbourGraph) -> tuple[torch.Tensor, ...]:
         x = graph.as_inputs()
@@ -291,79 +252,18 @@ class MAPPOTrainer:
                 count += 1
         return {k: v / max(count, 1) for k, v in stats.items()}
 
-    # -- the loop ------------------------------------------------------------------------------
-    def train(self, max_env_steps: int | None = None, progress_bar: bool = True) -> Path:
-        """Train until the curriculum ends (or until ``max_env_steps`` in total); returns the actor path."""
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        stop_at = self.curriculum.total_env_steps if max_env_steps is None else max_env_steps
-        log_path = self.out_dir / "progress.csv"
-        writer = open_tensorboard(self.out_dir)
-        bar = None
-        if progress_bar:
-            from tqdm import tqdm
-
-            bar = tqdm(total=stop_at, initial=self.progress.env_steps, unit="step", dynamic_ncols=True)
-        try:
-            while self.progress.env_steps < stop_at and self.progress.stage < len(self.curriculum.stages):
-                stage = self.curriculum.stages[self.progress.stage]
-                if self.world is None:
-                    self._open_stage(self.progress.stage)
-                t0 = time.perf_counter()
-                buf = self._rollout()
-                env_steps = buf["rewards"].shape[0] * self.world.n_worlds
-                stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
-                elapsed = time.perf_counter() - t0
-                self.progress.env_steps += env_steps
-                self.progress.stage_env_steps += env_steps
-                self.progress.updates += 1
-                row = self._log_row(stage.scenario, stats, env_steps / elapsed)
-                append_csv_row(log_path, row)
-                if writer is not None:
-                    for key, value in row.items():
-                        if isinstance(value, (int, float)) and key != "env_steps":
-                            writer.add_scalar(key, value, row["env_steps"])
-                if bar is not None:
-                    bar.update(env_steps)
-                    bar.set_postfix(
-                        stage=stage.scenario, sps=f"{row['env_steps_per_s']:.0f}",
-                        ret=f"{row['mean_return']:.1f}", succ=f"{row['success_rate']:.1f}%",
-                    )  # fmt: skip
-                if self.progress.stage_env_steps >= stage.env_steps:
-                    self._save_actor(self.out_dir / f"actor_stage{self.progress.stage}_{stage.scenario}.pt")
-                    self.progress.stage += 1
-                    self.progress.stage_env_steps = 0
-                    if self.world is not None:
-                        self.world.close()
-                    self.world, self.graph = None, None
-                    self.save_checkpoint()
-                elif self.progress.updates % self.checkpoint_every_updates == 0:
-                    self.save_checkpoint()
-            self.save_checkpoint()
-            return self._save_actor(self.out_dir / "actor.pt")
-        finally:
-            if bar is not None:
-                bar.close()
-            if writer is not None:
-                writer.close()
-
-    def _log_row(self, scenario: str, stats: dict, env_steps_per_s: float) -> dict:
-        recent, self.recent = self.recent, []
-        metrics = summarise(recent) if recent else {}
-        return {
-            "env_steps": self.progress.env_steps,
-            "stage": self.progress.stage,
-            "scenario": scenario,
-            "episodes": len(recent),
-            "mean_return": metrics.get("average_return", float("nan")),
-            "success_rate": metrics.get("success_rate", float("nan")),
-            "collision_rate": metrics.get("collision_rate", float("nan")),
-            "env_steps_per_s": env_steps_per_s,
-            **stats,
-            "action_std": float(self.actor.std().mean().detach()),
-        }
+    # -- the loop (CurriculumTrainerBase.train) ----------------------------------------------------
+    def iterate(self) -> tuple[int, dict[str, float]]:
+        """One rollout of every world and the PPO epochs on it: (env steps, statistics)."""
+        if self.world is None:
+            self._open_stage(self.progress.stage)
+        buf = self._rollout()
+        stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
+        stats["action_std"] = float(self.actor.std().mean().detach())
+        return buf["rewards"].shape[0] * self.world.n_worlds, stats
 
     # -- checkpoints ---------------------------------------------------------------------------
-    def _save_actor(self, path: Path) -> Path:
+    def save_actor(self, path: Path) -> Path:
         stage = min(self.progress.stage, len(self.curriculum.stages) - 1)
         save_atomic(
             actor_payload(
@@ -377,23 +277,12 @@ class MAPPOTrainer:
     def save_checkpoint(self, path: Path | None = None) -> Path:
         path = path or self.out_dir / "checkpoint.pt"
         payload = {
-            "kind": "swarmnav.training_checkpoint",
-            "schema": GRAPH_SCHEMA_VERSION,
-            "config": self.config.to_dict(),
-            "curriculum": [(s.scenario, s.env_steps) for s in self.curriculum.stages],
-            "curriculum_name": self.curriculum.name,
-            "seed": self.seed,
-            "n_uavs": self.n_uavs,
-            "progress": vars(self.progress).copy(),
+            **common_checkpoint(self, TRAINING_KIND),
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "value_norm": self.value_norm.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
-            "seed_rng": self.seed_rng.bit_generator.state,
-            "action_rng": self.action_rng.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "world": None if self.world is None else self.world.state_dict(),
         }
         save_atomic(payload, path)
         return path
@@ -401,47 +290,10 @@ class MAPPOTrainer:
     @classmethod
     def resume(cls, out_dir: str | Path, **overrides) -> MAPPOTrainer:
         """Continue the run in ``out_dir`` from its checkpoint, exactly where it stopped."""
-        ckpt = load_checkpoint(Path(out_dir) / "checkpoint.pt", kind="swarmnav.training_checkpoint")
+        ckpt = load_checkpoint(Path(out_dir) / "checkpoint.pt", kind=TRAINING_KIND)
         config = replace(MAPPOConfig.from_dict(ckpt["config"]), **overrides)
-        from swarmnav.train.config import Stage
-
-        curriculum = Curriculum(ckpt["curriculum_name"], tuple(Stage(s, n) for s, n in ckpt["curriculum"]))
-        trainer = cls(config, curriculum, ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"])
-        trainer.actor.load_state_dict(ckpt["actor"])
-        trainer.critic.load_state_dict(ckpt["critic"])
-        trainer.value_norm.load_state_dict(ckpt["value_norm"])
-        trainer.actor_opt.load_state_dict(ckpt["actor_opt"])
-        trainer.critic_opt.load_state_dict(ckpt["critic_opt"])
-        trainer.progress = Progress(**ckpt["progress"])
-        trainer.seed_rng.bit_generator.state = ckpt["seed_rng"]
-        trainer.action_rng.set_state(ckpt["action_rng"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        if ckpt["world"] is not None and trainer.progress.stage < len(curriculum.stages):
-            trainer.world = BatchedWorld(
-                trainer.world_config(trainer.progress.stage), config.n_worlds, k=config.k,
-                seed_source=trainer._training_seed,
-            )  # fmt: skip
-            trainer.world.load_state_dict(ckpt["world"])
-            trainer.graph = trainer.world.observe()
+        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"])
+        for name in ("actor", "critic", "value_norm", "actor_opt", "critic_opt"):
+            getattr(trainer, name).load_state_dict(ckpt[name])
+        restore_common(trainer, ckpt)
         return trainer
-
-    def close(self) -> None:
-        if self.world is not None:
-            self.world.close()
-
-
-def append_csv_row(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
-def open_tensorboard(out_dir: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional; the CSV log always exists
-        return None
-    return SummaryWriter(str(out_dir / "tb"))

@@ -35,14 +35,9 @@ import torch
 from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import NeighbourGraph
-from swarmnav.sim_hil.metrics import EpisodeResult
-from swarmnav.sim_hil.scenario import WorldConfig, scenario_config
-from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.baseline_config import RMADDPGConfig, RMATD3Config
 from swarmnav.train.checkpoint import save_atomic
 from swarmnav.train.config import Curriculum
-from swarmnav.train.mappo import Progress, torch_device
 from swarmnav.train.recurrent import (
     ACTION_DIM,
     DeterministicRecurrentActor,
@@ -53,13 +48,11 @@ from swarmnav.train.recurrent import (
 )
 from swarmnav.train.runner import (
     RECURRENT_TRAINING_KIND,
+    RecurrentCurriculumTrainer,
     common_checkpoint,
     curriculum_of,
     load_run_file,
-    open_training_world,
     restore_common,
-    save_actor_file,
-    train_over_curriculum,
 )
 
 
@@ -176,7 +169,7 @@ class SequenceReplay:
         self.written = int(state["written"])
 
 
-class OffPolicyTrainer:
+class OffPolicyTrainer(RecurrentCurriculumTrainer):
     """Trains RMADDPG or RMATD3 (config.algo) over a curriculum; ``out_dir`` holds logs and checkpoints."""
 
     def __init__(
@@ -189,15 +182,7 @@ class OffPolicyTrainer:
         n_uavs: int | None = None,
         checkpoint_every_updates: int = 25,
     ) -> None:
-        self.config = config
-        self.curriculum = curriculum
-        self.seed = seed
-        self.out_dir = Path(out_dir)
-        self.n_uavs = n_uavs
-        self.checkpoint_every_updates = checkpoint_every_updates
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(seed)
-        self.device = torch_device(config.device)
+        super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
         self.td3 = config.td3
         self.policy_delay = config.policy_delay if isinstance(config, RMATD3Config) else 1
         N = self.n_agents = self.world_config(0).n_uavs
@@ -211,20 +196,11 @@ class OffPolicyTrainer:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr)
         self.replay = SequenceReplay(config.replay_size, config.n_worlds, N, self.obs_dim, config.hidden_dim)
-        self.progress = Progress()
-        self.seed_rng = np.random.default_rng(seed)
-        self.action_rng = torch.Generator().manual_seed(seed + 1)
         self.replay_rng = np.random.default_rng(seed + 2)
-        self.world: BatchedWorld | None = None
-        self.graph: NeighbourGraph | None = None
-        self.recent: list[EpisodeResult] = []
         self.counters = {"critic_updates": 0, "actor_updates": 0, "next_episode": 0, "update_credit": 0}
         self._reset_memory()
 
     # -- worlds ---------------------------------------------------------------------------------
-    def world_config(self, stage: int) -> WorldConfig:
-        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs)
-
     def _new_episode_ids(self, count: int) -> np.ndarray:
         first = self.counters["next_episode"]
         self.counters["next_episode"] += count
@@ -235,17 +211,6 @@ class OffPolicyTrainer:
         self.actor_h = torch.zeros(W * self.n_agents, self.config.hidden_dim, device=self.device)
         self.first = np.ones(W, np.float32)
         self.episode_ids = self._new_episode_ids(W)
-
-    def _open_stage(self, stage: int) -> None:
-        if self.world is not None:
-            self.world.close()
-        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seed_rng)
-        self._reset_memory()
-
-    def end_stage(self) -> None:
-        if self.world is not None:
-            self.world.close()
-        self.world, self.graph = None, None
 
     # -- collecting ------------------------------------------------------------------------------
     def _collect_step(self, explore_randomly: bool) -> None:
@@ -367,23 +332,12 @@ class OffPolicyTrainer:
         stats["replay_env_steps"] = self.replay.env_steps
         return cfg.steps_per_iteration * cfg.n_worlds, stats
 
-    def train(self, max_env_steps: int | None = None, progress_bar: bool = True) -> Path:
-        """Train until the curriculum ends (or until ``max_env_steps`` in total); returns the actor path."""
-        return train_over_curriculum(self, max_env_steps, progress_bar)
-
     # -- checkpoints ---------------------------------------------------------------------------
-    def save_actor(self, path: Path) -> Path:
-        stage = min(self.progress.stage, len(self.curriculum.stages) - 1)
-        return save_actor_file(
-            self.actor, self.config, self.world_config(stage), self.obs_dim, path,
-            trained_env_steps=self.progress.env_steps, curriculum=self.curriculum.name, seed=self.seed,
-        )  # fmt: skip
-
     def save_checkpoint(self, path: Path | None = None) -> Path:
         """Everything, the replay buffer included (about replay_size x 12 KB with 5 UAVs)."""
         path = path or self.out_dir / "checkpoint.pt"
         payload = {
-            **common_checkpoint(self, self.config),
+            **common_checkpoint(self),
             "actor": self.actor.state_dict(),
             "actor_target": self.actor_target.state_dict(),
             "critics": self.critics.state_dict(),
@@ -418,6 +372,3 @@ class OffPolicyTrainer:
             trainer.episode_ids = np.array(memory["episode_ids"], np.int64)
         return trainer
 
-    def close(self) -> None:
-        if self.world is not None:
-            self.world.close()

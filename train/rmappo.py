@@ -24,21 +24,16 @@ from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import NeighbourGraph
-from swarmnav.sim_hil.metrics import EpisodeResult
-from swarmnav.sim_hil.scenario import WorldConfig, scenario_config
-from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.baseline_config import RMAPPOConfig
 from swarmnav.train.checkpoint import save_atomic
 from swarmnav.train.config import Curriculum
 from swarmnav.train.mappo import (
-    Progress,
     ValueNorm,
     clipped_value_loss,
     compute_gae,
     gaussian_entropy,
     ppo_policy_loss,
     scheduled_lr_fraction,
-    torch_device,
 )
 from swarmnav.train.networks import squashed_gaussian_log_prob
 from swarmnav.train.recurrent import (
@@ -51,17 +46,15 @@ from swarmnav.train.recurrent import (
 )
 from swarmnav.train.runner import (
     RECURRENT_TRAINING_KIND,
+    RecurrentCurriculumTrainer,
     common_checkpoint,
     curriculum_of,
     load_run_file,
-    open_training_world,
     restore_common,
-    save_actor_file,
-    train_over_curriculum,
 )
 
 
-class RMAPPOTrainer:
+class RMAPPOTrainer(RecurrentCurriculumTrainer):
     """Trains the recurrent actor and critic over a curriculum; ``out_dir`` holds logs and checkpoints."""
 
     def __init__(
@@ -74,15 +67,7 @@ class RMAPPOTrainer:
         n_uavs: int | None = None,
         checkpoint_every_updates: int = 10,
     ) -> None:
-        self.config = config
-        self.curriculum = curriculum
-        self.seed = seed
-        self.out_dir = Path(out_dir)
-        self.n_uavs = n_uavs
-        self.checkpoint_every_updates = checkpoint_every_updates
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(seed)
-        self.device = torch_device(config.device)
+        super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
         self.n_agents = self.world_config(0).n_uavs  # the same in every stage
         self.obs_dim = flat_observation_dim(config.k)
         self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim).to(self.device)
@@ -90,35 +75,15 @@ class RMAPPOTrainer:
         self.value_norm = ValueNorm().to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
-        self.progress = Progress()
-        self.seed_rng = np.random.default_rng(seed)
-        self.action_rng = torch.Generator().manual_seed(seed + 1)
-        self.world: BatchedWorld | None = None
-        self.graph: NeighbourGraph | None = None
-        self.recent: list[EpisodeResult] = []
         self._reset_memory()
 
     # -- worlds ---------------------------------------------------------------------------------
-    def world_config(self, stage: int) -> WorldConfig:
-        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs)
-
     def _reset_memory(self) -> None:
         """Every world starts an episode at its next step: zero hidden states."""
         rows, h = self.config.n_worlds * self.n_agents, self.config.hidden_dim
         self.actor_h = torch.zeros(rows, h, device=self.device)
         self.critic_h = torch.zeros(rows, h, device=self.device)
         self.first = np.ones(self.config.n_worlds, np.float32)  # 1 where the next step starts an episode
-
-    def _open_stage(self, stage: int) -> None:
-        if self.world is not None:
-            self.world.close()
-        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seed_rng)
-        self._reset_memory()
-
-    def end_stage(self) -> None:
-        if self.world is not None:
-            self.world.close()
-        self.world, self.graph = None, None
 
     def _observe(self, graph: NeighbourGraph) -> tuple[torch.Tensor, torch.Tensor]:
         """Flat observations (B * N, D) and the critics' centralised inputs (B * N, N * D)."""
@@ -261,22 +226,11 @@ class RMAPPOTrainer:
         stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
         return buf["rewards"].shape[0] * self.config.n_worlds, stats
 
-    def train(self, max_env_steps: int | None = None, progress_bar: bool = True) -> Path:
-        """Train until the curriculum ends (or until ``max_env_steps`` in total); returns the actor path."""
-        return train_over_curriculum(self, max_env_steps, progress_bar)
-
     # -- checkpoints ---------------------------------------------------------------------------
-    def save_actor(self, path: Path) -> Path:
-        stage = min(self.progress.stage, len(self.curriculum.stages) - 1)
-        return save_actor_file(
-            self.actor, self.config, self.world_config(stage), self.obs_dim, path,
-            trained_env_steps=self.progress.env_steps, curriculum=self.curriculum.name, seed=self.seed,
-        )  # fmt: skip
-
     def save_checkpoint(self, path: Path | None = None) -> Path:
         path = path or self.out_dir / "checkpoint.pt"
         payload = {
-            **common_checkpoint(self, self.config),
+            **common_checkpoint(self),
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "value_norm": self.value_norm.state_dict(),
@@ -308,6 +262,3 @@ class RMAPPOTrainer:
             trainer.first = np.array(memory["first"], np.float32)
         return trainer
 
-    def close(self) -> None:
-        if self.world is not None:
-            self.world.close()

@@ -1,9 +1,11 @@
-"""What the baseline trainers share: the loop over the curriculum, progress.csv rows, run files.
+"""What every trainer shares: its set-up, the loop over the curriculum, progress.csv rows, run files.
 
-`train_over_curriculum` is MAPPOTrainer.train's loop (train/mappo.py) for any trainer that can
-`iterate()` (collect env steps, update, return statistics): stages, the log row per iteration
-(MAPPOTrainer's columns, then the algorithm's own), TensorBoard, a checkpoint every few
-iterations and at each stage end, an actor file per stage and at the end.
+`CurriculumTrainerBase` is the common part of MAPPOTrainer (train/mappo.py), RMAPPOTrainer and
+OffPolicyTrainer: config, seeds and RNGs, progress, the worlds of the current stage, and `train()`,
+which runs `train_over_curriculum` for any trainer that can `iterate()` (collect env steps, update,
+return statistics): stages, the log row per iteration (MAPPO's columns, then the algorithm's own),
+TensorBoard, a checkpoint every few iterations and at each stage end, an actor file per stage and
+at the end.
 
 Run files of the recurrent baselines have their own kinds, so the graph-actor tools (export,
 distil, `MAPPOTrainer.resume`) refuse them with one line instead of misreading them.
@@ -11,9 +13,11 @@ distil, `MAPPOTrainer.resume`) refuse them with one line instead of misreading t
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -22,19 +26,49 @@ import torch
 
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
-from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig
+from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import read_payload, save_atomic
 from swarmnav.train.config import Curriculum, Stage
-from swarmnav.train.mappo import Progress, append_csv_row, open_tensorboard
 
 RECURRENT_ACTOR_KIND = "swarmnav.recurrent_actor"
 RECURRENT_TRAINING_KIND = "swarmnav.recurrent_training_checkpoint"
-# MAPPOTrainer._log_row's columns, in its order; an algorithm's own statistics follow them.
+# MAPPOTrainer's progress columns, in its order; an algorithm's own statistics follow them.
 PROGRESS_COLUMNS = (
     "env_steps", "stage", "scenario", "episodes", "mean_return", "success_rate", "collision_rate", "env_steps_per_s",
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "action_std",
 )  # fmt: skip
+
+
+@dataclass
+class Progress:
+    env_steps: int = 0  # over the whole curriculum
+    stage: int = 0
+    stage_env_steps: int = 0
+    updates: int = 0
+
+
+def torch_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def append_csv_row(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def open_tensorboard(out_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional; the CSV log always exists
+        return None
+    return SummaryWriter(str(out_dir / "tb"))
 
 
 class CurriculumTrainer(Protocol):
@@ -101,6 +135,79 @@ def train_over_curriculum(trainer: CurriculumTrainer, max_env_steps: int | None 
             bar.close()
         if writer is not None:
             writer.close()
+
+
+class CurriculumTrainerBase:
+    """Set-up, worlds and loop of every trainer; a subclass builds its networks after ``super().__init__``
+    (the torch seed is set here first) and adds iterate(), save_actor(), save_checkpoint() and resume().
+
+    RNGs: ``seed_rng`` draws the training scenario seeds, ``action_rng`` (seed + 1) the actions; both
+    and torch's own are in every checkpoint (common_checkpoint) so that a resumed run continues exactly.
+    """
+
+    def __init__(
+        self, config, curriculum: Curriculum, seed: int, out_dir: str | Path, *, n_uavs: int | None,
+        checkpoint_every_updates: int,
+    ) -> None:  # fmt: skip
+        self.config = config
+        self.curriculum = curriculum
+        self.seed = seed
+        self.out_dir = Path(out_dir)
+        self.n_uavs = n_uavs
+        self.checkpoint_every_updates = checkpoint_every_updates
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(seed)
+        self.device = torch_device(config.device)
+        self.progress = Progress()
+        self.seed_rng = np.random.default_rng(seed)
+        self.action_rng = torch.Generator().manual_seed(seed + 1)
+        self.world: BatchedWorld | None = None
+        self.graph: NeighbourGraph | None = None
+        self.recent: list[EpisodeResult] = []
+
+    def world_config(self, stage: int) -> WorldConfig:
+        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs)
+
+    def _open_stage(self, stage: int) -> None:
+        """Fresh worlds of ``stage``, each on a new training scenario."""
+        if self.world is not None:
+            self.world.close()
+        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seed_rng)
+
+    def end_stage(self) -> None:
+        if self.world is not None:
+            self.world.close()
+        self.world, self.graph = None, None
+
+    def train(self, max_env_steps: int | None = None, progress_bar: bool = True) -> Path:
+        """Train until the curriculum ends (or until ``max_env_steps`` in total); returns the actor path."""
+        return train_over_curriculum(self, max_env_steps, progress_bar)
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+
+
+class RecurrentCurriculumTrainer(CurriculumTrainerBase):
+    """The recurrent baselines (RMAPPO, RMADDPG, RMATD3): flat observations of ``obs_dim``, GRU memory
+    (``_reset_memory``, zeroed whenever a stage's worlds open), their own actor-file kind."""
+
+    obs_dim: int
+    actor: torch.nn.Module
+
+    def _reset_memory(self) -> None:
+        raise NotImplementedError
+
+    def _open_stage(self, stage: int) -> None:
+        super()._open_stage(stage)
+        self._reset_memory()
+
+    def save_actor(self, path: Path) -> Path:
+        stage = min(self.progress.stage, len(self.curriculum.stages) - 1)
+        return save_actor_file(
+            self.actor, self.config, self.world_config(stage), self.obs_dim, path,
+            trained_env_steps=self.progress.env_steps, curriculum=self.curriculum.name, seed=self.seed,
+        )  # fmt: skip
 
 
 def progress_row(trainer: CurriculumTrainer, scenario: str, stats: dict[str, float], env_steps_per_s: float) -> dict:
@@ -178,10 +285,11 @@ def checkpoint_algo(path: str | Path) -> str | None:
     return (payload.get("config") or {}).get("algo")
 
 
-def common_checkpoint(trainer, config) -> dict:
-    """The fields every baseline checkpoint has (the trainer adds its networks and buffers)."""
+def common_checkpoint(trainer: CurriculumTrainerBase, kind: str = RECURRENT_TRAINING_KIND) -> dict:
+    """The fields every training checkpoint has (the trainer adds its networks and buffers)."""
+    config = trainer.config
     return {
-        "kind": RECURRENT_TRAINING_KIND,
+        "kind": kind,
         "schema": GRAPH_SCHEMA_VERSION,
         "algo": config.algo,
         "config": config.to_dict(),
