@@ -1,5 +1,6 @@
 """The onboard runtime: light imports, contract checks, safety, and a real Zenoh round trip."""
 
+import contextlib
 import json
 import socket
 import subprocess
@@ -188,25 +189,40 @@ def wait_for(predicate, timeout_s: float) -> bool:
     return bool(predicate())
 
 
-def test_fly_process_over_real_zenoh(model, mission_file):
-    """Telemetry in, setpoints out, over real Zenoh; garbage is counted and flying goes on."""
+@contextlib.contextmanager
+def flying(model, mission_file, on_setpoint, **kwargs):
+    """A FlyProcess on a test-private Zenoh port, run in a thread, and a peer session: a telemetry publisher
+    per vehicle, and every setpoint handed to ``on_setpoint``. Yields (process, publishers, mission)."""
     import zenoh
 
     from swarmnav.runtime.fly import FlyProcess
     from swarmnav.runtime.zenoh_session import open_session
 
     port = free_port()
-    proc = FlyProcess(model, mission_file, rate_hz=20, zenoh_port=port)
-    runner = threading.Thread(target=proc.run, kwargs={"duration_s": 20}, daemon=True)
+    proc = FlyProcess(model, mission_file, zenoh_port=port, **kwargs)
+    runner = threading.Thread(target=proc.run, kwargs={"duration_s": 30}, daemon=True)
     runner.start()
     peer = open_session(port=port)
-    got: dict[int, list] = {}
-    sub = peer.declare_subscriber(key("t", "*", "setpoint"), lambda s: got.setdefault(
-        decode_setpoint(s.payload.to_bytes()).vehicle, []).append(decode_setpoint(s.payload.to_bytes())))  # fmt: skip
+    sub = peer.declare_subscriber(key("t", "*", "setpoint"), lambda s: on_setpoint(decode_setpoint(s.payload.to_bytes())))
     m = load_mission(mission_file)
     pubs = {vid: peer.declare_publisher(key("t", vid, "telemetry"), congestion_control=zenoh.CongestionControl.BLOCK)
             for vid in m.vehicle_ids}  # fmt: skip
     try:
+        yield proc, pubs, m
+    finally:
+        proc.stop()
+        runner.join(timeout=5)
+        proc.close()
+        sub.undeclare()
+        for pub in pubs.values():
+            pub.undeclare()
+        peer.close()
+
+
+def test_fly_process_over_real_zenoh(model, mission_file):
+    """Telemetry in, setpoints out, over real Zenoh; garbage is counted and flying goes on."""
+    got: dict[int, list] = {}
+    with flying(model, mission_file, lambda sp: got.setdefault(sp.vehicle, []).append(sp), rate_hz=20) as (proc, pubs, m):
         deadline = time.monotonic() + 10
         step = 0
         while time.monotonic() < deadline and not all(len(got.get(v, [])) >= 5 for v in m.vehicle_ids):
@@ -230,46 +246,25 @@ def test_fly_process_over_real_zenoh(model, mission_file):
             time.sleep(0.05)
         assert any(sp.flags & FLAG_HOLD_STALE_SELF for sp in got[4])
         assert proc.counters()["neighbours_dropped_stale"] > 0
-    finally:
-        proc.stop()
-        runner.join(timeout=5)
-        proc.close()
-        sub.undeclare()
-        for p in pubs.values():
-            p.undeclare()
-        peer.close()
 
 
 def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mission_file):
     """Lockstep: one tick per world step, on every vehicle's state of that step; a missing vehicle delays the
     tick by the round timeout at most, and that tick is counted as a partial round."""
-    import zenoh
-
     from swarmnav.runtime.fly import FlyProcess
-    from swarmnav.runtime.zenoh_session import open_session
 
     with pytest.raises(SwarmnavError, match="--round-timeout"):
         FlyProcess(model, mission_file, trigger="telemetry", round_timeout_s=0.6, zenoh_port=free_port())
-    port = free_port()
-    proc = FlyProcess(model, mission_file, rate_hz=10, trigger="telemetry", round_timeout_s=0.4, zenoh_port=port)
-    runner = threading.Thread(target=proc.run, kwargs={"duration_s": 30}, daemon=True)
-    runner.start()
-    peer = open_session(port=port)
     got: list[tuple[float, Setpoint]] = []
-    sub = peer.declare_subscriber(
-        key("t", "*", "setpoint"), lambda s: got.append((time.monotonic(), decode_setpoint(s.payload.to_bytes())))
-    )
-    m = load_mission(mission_file)
-    pubs = {vid: peer.declare_publisher(key("t", vid, "telemetry"), congestion_control=zenoh.CongestionControl.BLOCK)
-            for vid in m.vehicle_ids}  # fmt: skip
+    on_setpoint = lambda sp: got.append((time.monotonic(), sp))  # noqa: E731
+    with flying(model, mission_file, on_setpoint, rate_hz=10, trigger="telemetry", round_timeout_s=0.4) as (proc, pubs, m):
+        everyone = set(m.vehicle_ids)
 
-    def report(t_boot_ms, vehicles):
-        for t in telemetry_for(m, t_boot_ms=t_boot_ms):
-            if t.vehicle in vehicles:
-                pubs[t.vehicle].put(encode_telemetry(t))
+        def report(t_boot_ms, vehicles):
+            for t in telemetry_for(m, t_boot_ms=t_boot_ms):
+                if t.vehicle in vehicles:
+                    pubs[t.vehicle].put(encode_telemetry(t))
 
-    everyone = set(m.vehicle_ids)
-    try:
         report(100, everyone)  # the first round: everyone is live from here on
         assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 100} == everyone, 10.0)
         # (with no state at all the runtime still ticks every 0.4 s, on what it has: t_boot_ms 100 here)
@@ -288,11 +283,3 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
         first = min(t for t, sp in got if sp.t_boot_ms == 300)
         assert first - t_sent >= 0.3  # waited for vehicle 5 (0.4 s after the round's first state)
         assert proc.counters()["partial_rounds"] == 1
-    finally:
-        proc.stop()
-        runner.join(timeout=5)
-        proc.close()
-        sub.undeclare()
-        for p in pubs.values():
-            p.undeclare()
-        peer.close()

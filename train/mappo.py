@@ -104,6 +104,26 @@ def clipped_value_loss(
     ).mean()
 
 
+def ppo_step(trainer, policy_loss, entropy, value_loss, ratio, log_ratio, stats: dict[str, float]) -> None:
+    """One gradient step of a PPO trainer (its actor, critic and their optimisers) on the joint loss,
+    each network's gradient clipped to max_grad_norm, and the minibatch's statistics added to ``stats``."""
+    cfg = trainer.config
+    loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_loss_coef * value_loss
+    trainer.actor_opt.zero_grad(set_to_none=True)
+    trainer.critic_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.max_grad_norm)
+    nn.utils.clip_grad_norm_(trainer.critic.parameters(), cfg.max_grad_norm)
+    trainer.actor_opt.step()
+    trainer.critic_opt.step()
+    with torch.no_grad():
+        stats["policy_loss"] += float(policy_loss)
+        stats["value_loss"] += float(value_loss)
+        stats["entropy"] += float(entropy)
+        stats["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
+        stats["clip_fraction"] += float(((ratio - 1).abs() > cfg.clip_ratio).float().mean())
+
+
 def gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
     """Entropy of the diagonal Gaussian over u (before the tanh), summed over action dimensions."""
     return (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum()
@@ -234,21 +254,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
                     values, flat("norm_old_values"), flat("norm_returns"), cfg.value_clip, cfg.huber_delta
                 )
 
-                loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_loss_coef * value_loss
-                self.actor_opt.zero_grad(set_to_none=True)
-                self.critic_opt.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-                nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step()
-                self.critic_opt.step()
-
-                with torch.no_grad():
-                    stats["policy_loss"] += float(policy_loss)
-                    stats["value_loss"] += float(value_loss)
-                    stats["entropy"] += float(entropy)
-                    stats["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
-                    stats["clip_fraction"] += float(((ratio - 1).abs() > cfg.clip_ratio).float().mean())
+                ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
                 count += 1
         return {k: v / max(count, 1) for k, v in stats.items()}
 

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import NeighbourGraph
@@ -33,6 +32,7 @@ from swarmnav.train.mappo import (
     compute_gae,
     gaussian_entropy,
     ppo_policy_loss,
+    ppo_step,
     scheduled_lr_fraction,
 )
 from swarmnav.train.networks import squashed_gaussian_log_prob
@@ -199,20 +199,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
                 value_loss = clipped_value_loss(
                     out["values"], out["norm_old_values"], out["norm_returns"], cfg.value_clip, cfg.huber_delta
                 )
-                loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_loss_coef * value_loss
-                self.actor_opt.zero_grad(set_to_none=True)
-                self.critic_opt.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-                nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step()
-                self.critic_opt.step()
-                with torch.no_grad():
-                    stats["policy_loss"] += float(policy_loss)
-                    stats["value_loss"] += float(value_loss)
-                    stats["entropy"] += float(entropy)
-                    stats["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
-                    stats["clip_fraction"] += float(((ratio - 1).abs() > cfg.clip_ratio).float().mean())
+                ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
                 count += 1
         stats = {k: v / max(count, 1) for k, v in stats.items()}
         stats["action_std"] = float(self.actor.std().mean().detach())
