@@ -3,12 +3,22 @@
 Every evaluation JSON written by `swarmnav eval --json` (or the training deliverables) carries
 its policy, scenario and metrics. Rows are labelled by the JSON's ``label`` (set for trained
 policies: the algorithm and curriculum) or else its ``policy``.
+
+Below the table, the paper's claims: each is two rows compared on one scenario's success rate,
+judged by a z-test over episodes (|z| >= 2, about 95 %, to call a difference; success_z), with
+the paper's two figures beside ours. Rows named "ALGO (BUDGET, SCENARIO only)" (a from-scratch run of
+one scenario, scripts/train_budget.sh) are grouped by budget and scenario, and each group is
+checked against the paper's ordering EC-InforMAPPO > InforMAPPO > RMAPPO > RMATD3, RMADDPG.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import re
 from pathlib import Path
+
+import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
 
@@ -41,6 +51,18 @@ PAPER_TABLE_2 = {
     "EC-InforMAPPO-CL": {"medium": (199.99, 97.5, 2.4, 0.05), "hard": (196.66, 97.0, 2.9, 0.06)},
     "EC-InforMAPPO-CL-3M-2M": {"hard": (191.74, 95.9, 4.0, 0.08)},
 }
+
+
+# The paper's ordering in success (its sections 4.2-4.3), as the pairs it implies.
+ORDERING = (("EC-InforMAPPO", "InforMAPPO"), ("InforMAPPO", "RMAPPO"), ("RMAPPO", "RMATD3"), ("RMAPPO", "RMADDPG"))
+# The curriculum claims (sections 4.4-4.5), all on hard: (better, worse) by label.
+CURRICULUM_CLAIMS = (
+    ("EC-InforMAPPO-CL", "EC-InforMAPPO (5M, hard only)"),
+    ("EC-InforMAPPO-CL-3M-2M", "EC-InforMAPPO (5M, hard only)"),
+    ("EC-InforMAPPO-CL", "EC-InforMAPPO-CL-3M-2M"),
+)
+FROM_SCRATCH = re.compile(r"^(?P<algo>[\w-]+) \((?P<budget>[\d.]+[kM]), (?P<scenario>\w+) only\)$")
+Z_CALL = 2.0
 
 
 def collect_evaluations(roots: list[str | Path] | str | Path) -> list[dict]:
@@ -99,12 +121,89 @@ def render_table(evaluations: list[dict]) -> str:
                 cells.append(ours)
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
+    lines.extend(render_claims(rows))
+    lines.append("")
     lines.append("Episodes and seeds per cell:")
     lines.append("")
     for label, by_scenario in rows.items():
         parts = [f"{s}: {e['episodes']} from seed {e.get('seed', '?')}" for s, e in sorted(by_scenario.items())]
         lines.append(f"- {label}: " + "; ".join(parts))
     return "\n".join(lines) + "\n"
+
+
+def episode_success(e: dict) -> np.ndarray | None:
+    """Each episode's fraction of successful UAVs, from the JSON's per-episode records (None without them)."""
+    episodes = e.get("per_episode")
+    if not episodes:
+        return None
+    return np.array([np.mean([a and c == 0 for a, c in zip(x["arrived"], x["collisions"])]) for x in episodes])
+
+
+def success_z(a: dict, b: dict) -> float | None:
+    """z statistic of a's success rate over b's; None when there is no spread to judge by (both 0 % or 100 %).
+
+    Episodes are the independent trials (the UAVs of one episode are not): with per-episode records, the
+    difference of the mean per-episode success fractions over its standard error; without, a pooled
+    two-proportion test with one trial per episode."""
+    fa, fb = episode_success(a), episode_success(b)
+    if fa is not None and fb is not None and len(fa) > 1 and len(fb) > 1:
+        se = math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb))
+        return None if se < 1e-12 else float((fa.mean() - fb.mean()) / se)
+    n1, n2 = a["episodes"], b["episodes"]
+    p1, p2 = a["success_rate"] / 100.0, b["success_rate"] / 100.0
+    pooled = (p1 * n1 + p2 * n2) / (n1 + n2)
+    if pooled in (0.0, 1.0):
+        return None
+    return (p1 - p2) / math.sqrt(pooled * (1 - pooled) * (1 / n1 + 1 / n2))
+
+
+def verdict(z: float | None, a: dict | None = None, b: dict | None = None) -> str:
+    if z is None:
+        both = a is not None and b is not None and a["success_rate"] == b["success_rate"]
+        return f"cannot tell (both {a['success_rate']:.0f} %)" if both else "cannot tell (no spread)"
+    if z >= Z_CALL:
+        return "holds"
+    if z <= -Z_CALL:
+        return "reversed"
+    return "no clear difference"
+
+
+def claim_pairs(rows: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
+    """(better, worse, scenario) of every claim whose two rows are both here."""
+    pairs = [(a, b, "hard") for a, b in CURRICULUM_CLAIMS if "hard" in rows.get(a, {}) and "hard" in rows.get(b, {})]
+    groups: dict[tuple[str, str], dict[str, str]] = {}
+    for label in rows:
+        m = FROM_SCRATCH.match(label)
+        if m and m["scenario"] in rows[label]:
+            groups.setdefault((m["budget"], m["scenario"]), {})[m["algo"]] = label
+    for (_, scenario), by_algo in groups.items():
+        pairs += [(by_algo[a], by_algo[b], scenario) for a, b in ORDERING if a in by_algo and b in by_algo]
+    return pairs
+
+
+def render_claims(rows: dict[str, dict[str, dict]]) -> list[str]:
+    pairs = claim_pairs(rows)
+    if not pairs:
+        return []
+    lines = [
+        "## The paper's claims",
+        "",
+        f"Success rates, ours (paper's); a difference is called at |z| >= {Z_CALL:g}, a z-test with episodes as the "
+        "trials (`swarmnav.sim_hil.results.success_z`).",
+        "",
+        "| claim | scenario | success % | return | z | on our world |",
+        "|---|---|---|---|---|---|",
+    ]
+    for better, worse, scenario in pairs:
+        a, b = rows[better][scenario], rows[worse][scenario]
+        pa, pb = paper_row(better).get(scenario), paper_row(worse).get(scenario)
+        paper = f" ({pa[1]:.1f} vs {pb[1]:.1f})" if pa and pb else ""
+        z = success_z(a, b)
+        lines.append(
+            f"| {better} > {worse} | {scenario} | {a['success_rate']:.1f} vs {b['success_rate']:.1f}{paper} | "
+            f"{a['average_return']:.1f} vs {b['average_return']:.1f} | {'-' if z is None else f'{z:.1f}'} | {verdict(z, a, b)} |"
+        )
+    return lines
 
 
 def write_results_table(root, out: str | Path) -> Path:

@@ -58,3 +58,49 @@ def test_learning_curves_get_one_row_of_plots_per_scenario_trained_on(tmp_path):
     assert rows.shape[0] == pytest.approx(3 * flat.shape[0], rel=0.1) and rows.shape[1] == flat.shape[1]
     with pytest.raises(SwarmnavError, match="no progress.csv"):
         plot_training_curves([tmp_path / "missing"], tmp_path / "x.png")
+
+
+def test_claims_are_judged_on_success_with_a_z_test():
+    from swarmnav.sim_hil.results import success_z, verdict
+
+    evaluations = [
+        evaluation("EC-InforMAPPO-CL", "hard", 30.0),
+        evaluation("EC-InforMAPPO (5M, hard only)", "hard", 0.0),
+        evaluation("InforMAPPO (5M, hard only)", "hard", 0.0),
+        evaluation("EC-InforMAPPO (1M, easy only)", "easy", 41.0),
+        evaluation("InforMAPPO (1M, easy only)", "easy", 44.0),
+        evaluation("RMAPPO (1M, easy only)", "easy", 20.0),
+        evaluation("RMADDPG (1M, easy only)", "easy", 25.0),
+    ]
+    table = render_table(evaluations)
+    claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in table.splitlines() if " > " in line}
+    assert claims["EC-InforMAPPO-CL > EC-InforMAPPO (5M, hard only)"][-1] == "holds |"
+    assert claims["EC-InforMAPPO-CL > EC-InforMAPPO (5M, hard only)"][2] == "30.0 vs 0.0 (97.0 vs 94.9)"
+    assert claims["EC-InforMAPPO (5M, hard only) > InforMAPPO (5M, hard only)"][-1] == "cannot tell (both 0 %) |"
+    assert claims["EC-InforMAPPO (1M, easy only) > InforMAPPO (1M, easy only)"][-1] == "no clear difference |"
+    assert claims["InforMAPPO (1M, easy only) > RMAPPO (1M, easy only)"][-1] == "holds |"
+    assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "reversed |"
+    assert "RMATD3" not in table  # a claim appears only when both of its rows are there
+    assert not any("CL-3M-2M" in k for k in claims)
+    # the statistic itself: 41 % vs 44 % of 1000 episodes is z = -1.36; 1 % vs 0 % is z = 3.17
+    a, b = evaluation("a", "easy", 41.0), evaluation("b", "easy", 44.0)
+    assert success_z(a, b) == pytest.approx(-1.357, abs=1e-3)
+    assert success_z(evaluation("a", "easy", 1.0), evaluation("b", "easy", 0.0)) == pytest.approx(3.170, abs=1e-3)
+    assert verdict(None).startswith("cannot tell")
+
+
+def test_with_per_episode_records_episodes_are_the_trials():
+    from swarmnav.sim_hil.results import success_z
+
+    def with_episodes(success_per_episode):  # 5 UAVs an episode, that many of them successful
+        e = evaluation("x", "hard", 100.0 * sum(success_per_episode) / (5 * len(success_per_episode)))
+        e["per_episode"] = [{"arrived": [i < k for i in range(5)], "collisions": [0] * 5} for k in success_per_episode]
+        return e
+
+    # all-or-nothing episodes (UAVs of an episode succeed together): 60 vs 40 of 100 episodes
+    together_a, together_b = with_episodes([5] * 60 + [0] * 40), with_episodes([5] * 40 + [0] * 60)
+    # the same rates, spread evenly: 3 of 5 and 2 of 5 in every episode, far less episode-to-episode spread
+    spread_a, spread_b = with_episodes([3] * 100), with_episodes([2] * 100)
+    assert success_z(together_a, together_b) == pytest.approx(0.2 / (2 * 0.24 / 99) ** 0.5)  # 2.87
+    assert success_z(spread_a, spread_b) is None  # no spread at all: nothing to judge by
+    assert success_z(with_episodes([3] * 99 + [4]), spread_b) > 10
