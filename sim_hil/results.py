@@ -5,8 +5,8 @@ its policy, scenario and metrics. Rows are labelled by the JSON's ``label`` (set
 policies: the algorithm and curriculum) or else its ``policy``.
 
 Below the table, the paper's claims: each is two rows compared on one scenario's success rate,
-judged by a z-test over episodes (|z| >= 2, about 95 %, to call a difference; success_z), with
-the paper's two figures beside ours. Rows named "ALGO (BUDGET, SCENARIO only)" (a from-scratch run of
+judged by a permutation test over episodes (a difference is called at p < 0.05; success_p_value),
+with the paper's two figures beside ours. Rows named "ALGO (BUDGET, SCENARIO only)" (a from-scratch run of
 one scenario, scripts/train_budget.sh) are grouped by budget and scenario, and each group is
 checked against the paper's ordering EC-InforMAPPO > InforMAPPO > RMAPPO > RMATD3, RMADDPG.
 """
@@ -62,7 +62,8 @@ CURRICULUM_CLAIMS = (
     ("EC-InforMAPPO-CL", "EC-InforMAPPO-CL-3M-2M"),
 )
 FROM_SCRATCH = re.compile(r"^(?P<algo>[\w-]+) \((?P<budget>[\d.]+[kM]), (?P<scenario>\w+) only\)$")
-Z_CALL = 2.0
+P_CALL = 0.05  # a difference is called below this two-sided p-value
+PERMUTATIONS = 10_000
 
 
 def collect_evaluations(roots: list[str | Path] | str | Path) -> list[dict]:
@@ -139,33 +140,45 @@ def episode_success(e: dict) -> np.ndarray | None:
     return np.array([np.mean([a and c == 0 for a, c in zip(x["arrived"], x["collisions"])]) for x in episodes])
 
 
-def success_z(a: dict, b: dict) -> float | None:
-    """z statistic of a's success rate over b's; None when there is no spread to judge by (both 0 % or 100 %).
+def success_p_value(a: dict, b: dict, permutations: int = PERMUTATIONS) -> float | None:
+    """Two-sided p-value of the difference in success rate between a and b; None when there is nothing to
+    judge by (every episode of both the same, e.g. both 0 %).
 
-    Episodes are the independent trials (the UAVs of one episode are not): with per-episode records, the
-    difference of the mean per-episode success fractions over its standard error; without, a pooled
-    two-proportion test with one trial per episode."""
+    Episodes are the independent trials (the UAVs of one episode are not). With per-episode records it is a
+    permutation test of the mean per-episode success fraction (``permutations`` random relabellings, fixed
+    seed, so the table is the same every time it is built): exact enough for rare successes, where a normal
+    approximation calls a difference from a handful of episodes. Without records, a pooled two-proportion
+    z-test with one trial per episode."""
     fa, fb = episode_success(a), episode_success(b)
-    if fa is not None and fb is not None and len(fa) > 1 and len(fb) > 1:
-        se = math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb))
-        return None if se < 1e-12 else float((fa.mean() - fb.mean()) / se)
+    if fa is not None and fb is not None and len(fa) and len(fb):
+        x = np.concatenate([fa, fb])
+        if np.all(x == x[0]):
+            return None
+        observed = abs(fa.mean() - fb.mean())
+        rng = np.random.default_rng(0)
+        at_least, done = 0, 0
+        while done < permutations:
+            rows = min(1000, permutations - done)
+            shuffled = rng.permuted(np.broadcast_to(x, (rows, len(x))), axis=1)
+            diffs = np.abs(shuffled[:, : len(fa)].mean(axis=1) - shuffled[:, len(fa) :].mean(axis=1))
+            at_least += int((diffs >= observed - 1e-12).sum())
+            done += rows
+        return (at_least + 1) / (permutations + 1)
     n1, n2 = a["episodes"], b["episodes"]
     p1, p2 = a["success_rate"] / 100.0, b["success_rate"] / 100.0
     pooled = (p1 * n1 + p2 * n2) / (n1 + n2)
     if pooled in (0.0, 1.0):
         return None
-    return (p1 - p2) / math.sqrt(pooled * (1 - pooled) * (1 / n1 + 1 / n2))
+    z = (p1 - p2) / math.sqrt(pooled * (1 - pooled) * (1 / n1 + 1 / n2))
+    return math.erfc(abs(z) / math.sqrt(2))
 
 
-def verdict(z: float | None, a: dict | None = None, b: dict | None = None) -> str:
-    if z is None:
-        both = a is not None and b is not None and a["success_rate"] == b["success_rate"]
-        return f"cannot tell (both {a['success_rate']:.0f} %)" if both else "cannot tell (no spread)"
-    if z >= Z_CALL:
-        return "holds"
-    if z <= -Z_CALL:
-        return "reversed"
-    return "no clear difference"
+def verdict(p: float | None, a: dict, b: dict) -> str:
+    if p is None:
+        return f"cannot tell (both {a['success_rate']:.0f} %)"
+    if p >= P_CALL:
+        return "no clear difference"
+    return "holds" if a["success_rate"] > b["success_rate"] else "reversed"
 
 
 def claim_pairs(rows: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
@@ -188,20 +201,22 @@ def render_claims(rows: dict[str, dict[str, dict]]) -> list[str]:
     lines = [
         "## The paper's claims",
         "",
-        f"Success rates, ours (paper's); a difference is called at |z| >= {Z_CALL:g}, a z-test with episodes as the "
-        "trials (`swarmnav.sim_hil.results.success_z`).",
+        f"Success rates, ours (paper's). A difference is called at p < {P_CALL:g}: a two-sided permutation test "
+        f"with episodes as the trials ({PERMUTATIONS:,} relabellings; `swarmnav.sim_hil.results.success_p_value`).",
         "",
-        "| claim | scenario | success % | return | z | on our world |",
+        "| claim | scenario | success % | return | p | on our world |",
         "|---|---|---|---|---|---|",
     ]
     for better, worse, scenario in pairs:
         a, b = rows[better][scenario], rows[worse][scenario]
         pa, pb = paper_row(better).get(scenario), paper_row(worse).get(scenario)
         paper = f" ({pa[1]:.1f} vs {pb[1]:.1f})" if pa and pb else ""
-        z = success_z(a, b)
+        p = success_p_value(a, b)
+        floor = 1 / (PERMUTATIONS + 1)  # no relabelling was as far apart: p is at most this
+        p_text = "-" if p is None else (f"<= {floor:.4f}" if p <= floor * 1.000001 else f"{p:.4f}")
         lines.append(
             f"| {better} > {worse} | {scenario} | {a['success_rate']:.1f} vs {b['success_rate']:.1f}{paper} | "
-            f"{a['average_return']:.1f} vs {b['average_return']:.1f} | {'-' if z is None else f'{z:.1f}'} | {verdict(z, a, b)} |"
+            f"{a['average_return']:.1f} vs {b['average_return']:.1f} | {p_text} | {verdict(p, a, b)} |"
         )
     return lines
 

@@ -60,8 +60,8 @@ def test_learning_curves_get_one_row_of_plots_per_scenario_trained_on(tmp_path):
         plot_training_curves([tmp_path / "missing"], tmp_path / "x.png")
 
 
-def test_claims_are_judged_on_success_with_a_z_test():
-    from swarmnav.sim_hil.results import success_z, verdict
+def test_claims_are_judged_on_success_with_a_test_over_episodes():
+    from swarmnav.sim_hil.results import success_p_value
 
     evaluations = [
         evaluation("EC-InforMAPPO-CL", "hard", 30.0),
@@ -82,25 +82,29 @@ def test_claims_are_judged_on_success_with_a_z_test():
     assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "reversed |"
     assert "RMATD3" not in table  # a claim appears only when both of its rows are there
     assert not any("CL-3M-2M" in k for k in claims)
-    # the statistic itself: 41 % vs 44 % of 1000 episodes is z = -1.36; 1 % vs 0 % is z = 3.17
-    a, b = evaluation("a", "easy", 41.0), evaluation("b", "easy", 44.0)
-    assert success_z(a, b) == pytest.approx(-1.357, abs=1e-3)
-    assert success_z(evaluation("a", "easy", 1.0), evaluation("b", "easy", 0.0)) == pytest.approx(3.170, abs=1e-3)
-    assert verdict(None).startswith("cannot tell")
+    # without per-episode records, a pooled z-test with one trial per episode: 41 % vs 44 % of 1000 is z = -1.36
+    p = success_p_value(evaluation("a", "easy", 41.0), evaluation("b", "easy", 44.0))
+    assert p == pytest.approx(0.1748, abs=1e-3)
 
 
-def test_with_per_episode_records_episodes_are_the_trials():
-    from swarmnav.sim_hil.results import success_z
+def with_episodes(success_per_episode):
+    """An evaluation of len(...) episodes of 5 UAVs, that many of them successful in each."""
+    e = evaluation("x", "hard", 100.0 * sum(success_per_episode) / (5 * len(success_per_episode)))
+    e["per_episode"] = [{"arrived": [i < k for i in range(5)], "collisions": [0] * 5} for k in success_per_episode]
+    e["episodes"] = len(success_per_episode)
+    return e
 
-    def with_episodes(success_per_episode):  # 5 UAVs an episode, that many of them successful
-        e = evaluation("x", "hard", 100.0 * sum(success_per_episode) / (5 * len(success_per_episode)))
-        e["per_episode"] = [{"arrived": [i < k for i in range(5)], "collisions": [0] * 5} for k in success_per_episode]
-        return e
 
-    # all-or-nothing episodes (UAVs of an episode succeed together): 60 vs 40 of 100 episodes
-    together_a, together_b = with_episodes([5] * 60 + [0] * 40), with_episodes([5] * 40 + [0] * 60)
-    # the same rates, spread evenly: 3 of 5 and 2 of 5 in every episode, far less episode-to-episode spread
-    spread_a, spread_b = with_episodes([3] * 100), with_episodes([2] * 100)
-    assert success_z(together_a, together_b) == pytest.approx(0.2 / (2 * 0.24 / 99) ** 0.5)  # 2.87
-    assert success_z(spread_a, spread_b) is None  # no spread at all: nothing to judge by
-    assert success_z(with_episodes([3] * 99 + [4]), spread_b) > 10
+def test_with_per_episode_records_episodes_are_the_trials_of_a_permutation_test():
+    from swarmnav.sim_hil.results import success_p_value
+
+    # successes in 5 of 1000 episodes against none: a z-test on the fractions would call it (z about 2.2),
+    # but a random split of those 5 episodes puts all of them on one side 2 x (1/2)^5 = 6 % of the time
+    rare = with_episodes([2] * 5 + [0] * 995)
+    assert success_p_value(rare, with_episodes([0] * 1000)) == pytest.approx(0.0625, abs=0.01)
+    # all-or-nothing episodes, 60 vs 40 of 100 (Fisher's exact test: p = 0.0072)
+    p = success_p_value(with_episodes([5] * 60 + [0] * 40), with_episodes([5] * 40 + [0] * 60))
+    assert p == pytest.approx(0.0072, abs=0.004)
+    assert success_p_value(with_episodes([3] * 100), with_episodes([3] * 100)) is None  # nothing to judge by
+    assert success_p_value(with_episodes([3] * 100), with_episodes([2] * 100)) < 1e-3  # no spread, but apart
+    assert success_p_value(rare, rare) == 1.0
