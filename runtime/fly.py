@@ -38,7 +38,7 @@ from swarmnav.runtime.wire import (
 from swarmnav.runtime.zenoh_session import open_session
 
 MAX_RATE_HZ = 50.0
-MAX_ROUND_TIMEOUT_S = 0.45  # below SafetyConfig.stale_self_s (0.5 s): a waiting round never makes a vehicle stale
+ROUND_TIMEOUT_SHARE_OF_STALE_SELF = 0.9  # a waiting round stays below stale_self_s: no vehicle goes stale
 
 
 class FlyProcess:
@@ -66,9 +66,10 @@ class FlyProcess:
         self.core = RuntimeCore(self.actor, self.mission, egos, safety)
         self.period_s = 1.0 / rate_hz
         self.round_timeout_s = self.period_s if round_timeout_s is None else float(round_timeout_s)
-        if not self.period_s <= self.round_timeout_s <= MAX_ROUND_TIMEOUT_S:
-            raise SwarmnavError(f"--round-timeout must be in [{self.period_s:g}, {MAX_ROUND_TIMEOUT_S:g}] s (one tick period "
-                                f"up to below the 0.5 s staleness limit), got {self.round_timeout_s:g}")  # fmt: skip
+        limit = ROUND_TIMEOUT_SHARE_OF_STALE_SELF * self.core.safety.stale_self_s
+        if not self.period_s <= self.round_timeout_s <= limit:
+            raise SwarmnavError(f"--round-timeout must be in [{self.period_s:g}, {limit:g}] s (one tick period up to below "
+                                f"the own-state staleness limit), got {self.round_timeout_s:g}")  # fmt: skip
         self.trigger = trigger
         self.name = name or ("swarm" if vehicle is None else f"vehicle{vehicle}")
         self.swarm = self.mission.swarm

@@ -267,6 +267,10 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
 
         report(100, everyone)  # the first round: everyone is live from here on
         assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 100} == everyone, 10.0)
+        # the very first states can race the runtime's first tick (one vehicle heard, so everyone heard):
+        # whatever partial round that gives is over after one round timeout, and is not counted below
+        time.sleep(0.5)
+        partial_before = proc.counters().get("partial_rounds", 0)
         # (with no state at all the runtime still ticks every 0.4 s, on what it has: t_boot_ms 100 here)
         # the next step's states come in one by one, the last 0.25 s late (more than the 0.1 s tick period)
         report(200, everyone - {5})
@@ -275,11 +279,11 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
         report(200, {5})
         assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 200} == everyone, 5.0)
         assert len([sp for _, sp in got if sp.t_boot_ms == 200]) == len(everyone)  # one tick, on the whole round
-        assert proc.counters().get("partial_rounds", 0) == 0
+        assert proc.counters().get("partial_rounds", 0) == partial_before
         # a vehicle that never reports: the tick comes anyway, on the round timeout, counted
         t_sent = time.monotonic()
         report(300, everyone - {5})
         assert wait_for(lambda: any(sp.t_boot_ms == 300 for _, sp in got), 5.0)
         first = min(t for t, sp in got if sp.t_boot_ms == 300)
         assert first - t_sent >= 0.3  # waited for vehicle 5 (0.4 s after the round's first state)
-        assert proc.counters()["partial_rounds"] == 1
+        assert proc.counters()["partial_rounds"] == partial_before + 1
