@@ -17,6 +17,7 @@ import torch
 
 from swarmnav.export.onnx_export import sha256_of
 from swarmnav.runtime.actor import INPUT_NAMES
+from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import ACTOR_KIND, load_actor, save_atomic
@@ -37,6 +38,13 @@ class DistillConfig:
     minibatch_size: int = 2048
     lr: float = 2e-3
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise SwarmnavError(f"distillation needs at least 1 round, got {self.rounds}")
+        if self.steps < self.rounds * self.n_worlds * len(SCENARIOS):
+            raise SwarmnavError(f"{self.steps:,} distillation steps cannot fill {self.rounds} rounds of "
+                                f"{self.n_worlds} worlds x {len(SCENARIOS)} scenarios")  # fmt: skip
 
 
 def _obs_tensors(inputs: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
@@ -108,6 +116,7 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
         "parameters": count_parameters(student),
         "flops_per_agent": actor_flops_per_agent(cfg.hidden_dim, cfg.gnn_layers, k, heads=cfg.attention_heads),
         "distill_env_steps": cfg.steps,
+        "distill_rounds": cfg.rounds,
     }
     if "schema" not in payload:
         from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION

@@ -13,10 +13,14 @@ from conftest import make_fresh_actor
 
 from swarmnav.cli import main
 from swarmnav.export.parity import closed_loop_parity, open_loop_parity
-from swarmnav.runtime.actor import OnnxActor, OnnxPolicy
+from swarmnav.runtime.actor import INPUT_NAMES, OnnxActor, OnnxPolicy
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
+from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, scenario_config
 from swarmnav.sim_hil.sil import DEFAULT_POLICY
+from swarmnav.sim_hil.world import BatchedWorld
+from swarmnav.train.checkpoint import load_actor
+from swarmnav.train.networks import GraphActor
 
 
 @pytest.fixture(scope="module")
@@ -152,3 +156,43 @@ def test_runtime_refuses_models_of_another_contract(fresh_actor, tmp_path):
     onnx.save(model, bare)
     with pytest.raises(SwarmnavError, match="metadata lacks"):
         OnnxPolicy(bare)
+
+
+def test_distillation_fits_the_teacher_and_records_its_rounds(fresh_actor, tmp_path, capsys):
+    teacher_pt, _ = fresh_actor
+    student_pt = tmp_path / "student.pt"
+    assert main(["distill", "--teacher", str(teacher_pt), "--out", str(student_pt), "--hidden", "16",
+                 "--steps", "4800", "--rounds", "2"]) == 0  # fmt: skip
+    log = capsys.readouterr().out
+    assert "round 1/2" in log and "round 2/2" in log
+    student, meta = load_actor(student_pt)
+    teacher, _ = load_actor(teacher_pt)
+    assert meta["distill_rounds"] == 2 and meta["hidden_dim"] == 16
+    assert meta["teacher_sha256"] == hashlib.sha256(teacher_pt.read_bytes()).hexdigest()
+    assert meta["parameters"] < meta["teacher_parameters"]
+    # on observations it never saw (held-out scenario seeds), the student is much closer to the teacher than
+    # the same network freshly initialised
+    world = BatchedWorld(scenario_config("hard"), 4, k=int(meta["k"]), seed_source=lambda w: EVALUATION_SEED_START + w)
+    try:
+        inputs = world.reset([EVALUATION_SEED_START + w for w in range(4)]).as_inputs()
+    finally:
+        world.close()
+    obs = tuple(torch.from_numpy(inputs[n]) for n in INPUT_NAMES)
+    torch.manual_seed(0)
+    untrained = GraphActor(16, 2)
+    with torch.no_grad():
+        target = torch.tanh(teacher(*obs))
+        fitted = torch.nn.functional.mse_loss(torch.tanh(student(*obs)), target).item()
+        fresh = torch.nn.functional.mse_loss(torch.tanh(untrained(*obs)), target).item()
+    assert fitted < 0.5 * fresh
+
+
+@pytest.mark.parametrize(("steps", "rounds", "message"), [("960", "0", "at least 1 round"),
+                                                          ("40", "2", "cannot fill 2 rounds")])  # fmt: skip
+def test_distillation_refuses_impossible_settings_in_one_line(fresh_actor, tmp_path, capsys, steps, rounds, message):
+    teacher_pt, _ = fresh_actor
+    assert main(["distill", "--teacher", str(teacher_pt), "--out", str(tmp_path / "s.pt"), "--steps", steps,
+                 "--rounds", rounds]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "s.pt").exists()
