@@ -261,8 +261,7 @@ def cmd_table(args: argparse.Namespace) -> int:
 def cmd_distill(args: argparse.Namespace) -> int:
     from swarmnav.export.distill import DistillConfig, distill
 
-    cfg = DistillConfig(hidden_dim=args.hidden, gnn_layers=args.layers, steps=args.steps, rounds=args.rounds,
-                        seed=args.seed)
+    cfg = DistillConfig(hidden_dim=args.hidden, gnn_layers=args.layers, steps=args.steps, rounds=args.rounds, seed=args.seed)
     print(f"wrote {distill(args.teacher, args.out, cfg)}")
     return 0
 
@@ -408,7 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layers", type=int, default=2, help="student attention layers")
     p.add_argument("--steps", type=int, default=300_000, help="env steps flown while distilling")
     p.add_argument("--rounds", type=int, default=6,
-                   help="DAgger rounds the steps are split over (each flies the latest student, relabelled by the teacher)")  # fmt: skip
+                   help="DAgger rounds the steps are split over (each flies the latest student)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_distill)
 

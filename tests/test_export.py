@@ -94,9 +94,7 @@ def test_eval_of_the_onnx_file_equals_eval_of_the_checkpoint(fresh_actor, tmp_pa
     pt, path = fresh_actor
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     for policy, out in ((pt, a), (path, b)):
-        main(
-            ["eval", "--policy", str(policy), "--scenario", "medium", "--episodes", "6", "--json", str(out), "--quiet"]
-        )
+        main(["eval", "--policy", str(policy), "--scenario", "medium", "--episodes", "6", "--json", str(out), "--quiet"])
     ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
     assert ra["success_rate"] == rb["success_rate"] and ra["collision_rate"] == rb["collision_rate"]
 
