@@ -140,30 +140,44 @@ def episode_success(e: dict) -> np.ndarray | None:
     return np.array([np.mean([a and c == 0 for a, c in zip(x["arrived"], x["collisions"])]) for x in episodes])
 
 
+def episode_return(e: dict) -> np.ndarray | None:
+    """Each episode's mean return over its UAVs, from the JSON's per-episode records (None without them)."""
+    episodes = e.get("per_episode")
+    if not episodes:
+        return None
+    return np.array([np.mean(x["returns"]) for x in episodes])
+
+
+def permutation_p_value(fa: np.ndarray, fb: np.ndarray, permutations: int = PERMUTATIONS) -> float | None:
+    """Two-sided p-value of the difference in means of two samples of episodes: the share of ``permutations``
+    random relabellings (fixed seed, so a table is the same every time it is built) at least as far apart as
+    observed, counting the observed labelling. None when there is nothing to judge by (every value the same)."""
+    x = np.concatenate([fa, fb])
+    if np.all(x == x[0]):
+        return None
+    observed = abs(fa.mean() - fb.mean())
+    rng = np.random.default_rng(0)
+    at_least, done = 0, 0
+    while done < permutations:
+        rows = min(1000, permutations - done)
+        shuffled = rng.permuted(np.broadcast_to(x, (rows, len(x))), axis=1)
+        diffs = np.abs(shuffled[:, : len(fa)].mean(axis=1) - shuffled[:, len(fa) :].mean(axis=1))
+        at_least += int((diffs >= observed - 1e-9 * max(1.0, observed)).sum())
+        done += rows
+    return (at_least + 1) / (permutations + 1)
+
+
 def success_p_value(a: dict, b: dict, permutations: int = PERMUTATIONS) -> float | None:
     """Two-sided p-value of the difference in success rate between a and b; None when there is nothing to
     judge by (every episode of both the same, e.g. both 0 %).
 
     Episodes are the independent trials (the UAVs of one episode are not). With per-episode records it is a
-    permutation test of the mean per-episode success fraction (``permutations`` random relabellings, fixed
-    seed, so the table is the same every time it is built): exact enough for rare successes, where a normal
-    approximation calls a difference from a handful of episodes. Without records, a pooled two-proportion
-    z-test with one trial per episode."""
+    permutation test of the mean per-episode success fraction: exact enough for rare successes, where a
+    normal approximation calls a difference from a handful of episodes. Without records, a pooled
+    two-proportion z-test with one trial per episode."""
     fa, fb = episode_success(a), episode_success(b)
     if fa is not None and fb is not None and len(fa) and len(fb):
-        x = np.concatenate([fa, fb])
-        if np.all(x == x[0]):
-            return None
-        observed = abs(fa.mean() - fb.mean())
-        rng = np.random.default_rng(0)
-        at_least, done = 0, 0
-        while done < permutations:
-            rows = min(1000, permutations - done)
-            shuffled = rng.permuted(np.broadcast_to(x, (rows, len(x))), axis=1)
-            diffs = np.abs(shuffled[:, : len(fa)].mean(axis=1) - shuffled[:, len(fa) :].mean(axis=1))
-            at_least += int((diffs >= observed - 1e-12).sum())
-            done += rows
-        return (at_least + 1) / (permutations + 1)
+        return permutation_p_value(fa, fb, permutations)
     n1, n2 = a["episodes"], b["episodes"]
     p1, p2 = a["success_rate"] / 100.0, b["success_rate"] / 100.0
     pooled = (p1 * n1 + p2 * n2) / (n1 + n2)
@@ -173,12 +187,26 @@ def success_p_value(a: dict, b: dict, permutations: int = PERMUTATIONS) -> float
     return math.erfc(abs(z) / math.sqrt(2))
 
 
-def verdict(p: float | None, a: dict, b: dict) -> str:
+def return_p_value(a: dict, b: dict, permutations: int = PERMUTATIONS) -> float | None:
+    """Two-sided p-value of the difference in average return, the same permutation test over episodes; None
+    without per-episode records (a mean alone says nothing of the spread)."""
+    fa, fb = episode_return(a), episode_return(b)
+    if fa is None or fb is None or not len(fa) or not len(fb):
+        return None
+    return permutation_p_value(fa, fb, permutations)
+
+
+def verdict(p: float | None, a: dict, b: dict, key: str = "success_rate") -> str:
     if p is None:
-        return f"cannot tell (both {a['success_rate']:.0f} %)"
+        return f"cannot tell (both {a['success_rate']:.0f} %)" if key == "success_rate" else "-"
     if p >= P_CALL:
         return "no clear difference"
-    return "holds" if a["success_rate"] > b["success_rate"] else "reversed"
+    return "holds" if a[key] > b[key] else "reversed"
+
+
+def p_text(p: float | None) -> str:
+    floor = 1 / (PERMUTATIONS + 1)  # no relabelling was as far apart: p is at most this
+    return "-" if p is None else (f"<= {floor:.4f}" if p <= floor * 1.000001 else f"{p:.4f}")
 
 
 def claim_pairs(rows: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
@@ -201,22 +229,24 @@ def render_claims(rows: dict[str, dict[str, dict]]) -> list[str]:
     lines = [
         "## The paper's claims",
         "",
-        f"Success rates, ours (paper's). A difference is called at p < {P_CALL:g}: a two-sided permutation test "
-        f"with episodes as the trials ({PERMUTATIONS:,} relabellings; `swarmnav.sim_hil.results.success_p_value`).",
+        f"Success rates, ours (paper's): the paper's claims are about success. A difference is called at p < "
+        f"{P_CALL:g}: a two-sided permutation test with episodes as the trials ({PERMUTATIONS:,} relabellings; "
+        "`swarmnav.sim_hil.results.success_p_value`). Average return (the paper reports it, but claims nothing "
+        "by it) is judged by the same test over each episode's mean return: it still orders policies that "
+        "never succeed.",
         "",
-        "| claim | scenario | success % | return | p | on our world |",
-        "|---|---|---|---|---|---|",
+        "| claim | scenario | success % | p | on our world | return | p | in return |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for better, worse, scenario in pairs:
         a, b = rows[better][scenario], rows[worse][scenario]
         pa, pb = paper_row(better).get(scenario), paper_row(worse).get(scenario)
         paper = f" ({pa[1]:.1f} vs {pb[1]:.1f})" if pa and pb else ""
-        p = success_p_value(a, b)
-        floor = 1 / (PERMUTATIONS + 1)  # no relabelling was as far apart: p is at most this
-        p_text = "-" if p is None else (f"<= {floor:.4f}" if p <= floor * 1.000001 else f"{p:.4f}")
+        p, p_ret = success_p_value(a, b), return_p_value(a, b)
         lines.append(
             f"| {better} > {worse} | {scenario} | {a['success_rate']:.1f} vs {b['success_rate']:.1f}{paper} | "
-            f"{a['average_return']:.1f} vs {b['average_return']:.1f} | {p_text} | {verdict(p, a, b)} |"
+            f"{p_text(p)} | {verdict(p, a, b)} | {a['average_return']:.1f} vs {b['average_return']:.1f} | "
+            f"{p_text(p_ret)} | {verdict(p_ret, a, b, 'average_return')} |"
         )
     return lines
 

@@ -74,12 +74,13 @@ def test_claims_are_judged_on_success_with_a_test_over_episodes():
     ]
     table = render_table(evaluations)
     claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in table.splitlines() if " > " in line}
-    assert claims["EC-InforMAPPO-CL > EC-InforMAPPO (5M, hard only)"][-1] == "holds |"
+    assert claims["EC-InforMAPPO-CL > EC-InforMAPPO (5M, hard only)"][4] == "holds"
     assert claims["EC-InforMAPPO-CL > EC-InforMAPPO (5M, hard only)"][2] == "30.0 vs 0.0 (97.0 vs 94.9)"
-    assert claims["EC-InforMAPPO (5M, hard only) > InforMAPPO (5M, hard only)"][-1] == "cannot tell (both 0 %) |"
-    assert claims["EC-InforMAPPO (1M, easy only) > InforMAPPO (1M, easy only)"][-1] == "no clear difference |"
-    assert claims["InforMAPPO (1M, easy only) > RMAPPO (1M, easy only)"][-1] == "holds |"
-    assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "reversed |"
+    assert claims["EC-InforMAPPO (5M, hard only) > InforMAPPO (5M, hard only)"][4] == "cannot tell (both 0 %)"
+    assert claims["EC-InforMAPPO (1M, easy only) > InforMAPPO (1M, easy only)"][4] == "no clear difference"
+    assert claims["InforMAPPO (1M, easy only) > RMAPPO (1M, easy only)"][4] == "holds"
+    assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][4] == "reversed"
+    assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "- |"  # no episodes: no return test
     assert "RMATD3" not in table  # a claim appears only when both of its rows are there
     assert not any("CL-3M-2M" in k for k in claims)
     # without per-episode records, a pooled z-test with one trial per episode: 41 % vs 44 % of 1000 is z = -1.36
@@ -87,10 +88,14 @@ def test_claims_are_judged_on_success_with_a_test_over_episodes():
     assert p == pytest.approx(0.1748, abs=1e-3)
 
 
-def with_episodes(success_per_episode):
-    """An evaluation of len(...) episodes of 5 UAVs, that many of them successful in each."""
-    e = evaluation("x", "hard", 100.0 * sum(success_per_episode) / (5 * len(success_per_episode)))
-    e["per_episode"] = [{"arrived": [i < k for i in range(5)], "collisions": [0] * 5} for k in success_per_episode]
+def with_episodes(success_per_episode, returns=None, label="x"):
+    """An evaluation of len(...) episodes of 5 UAVs, that many of them successful in each (and each UAV's
+    return that episode's entry of ``returns``, 1.0 without them)."""
+    e = evaluation(label, "easy", 100.0 * sum(success_per_episode) / (5 * len(success_per_episode)))
+    returns = [1.0] * len(success_per_episode) if returns is None else returns
+    e["average_return"] = sum(returns) / len(returns)
+    e["per_episode"] = [{"arrived": [i < k for i in range(5)], "collisions": [0] * 5, "returns": [r] * 5}
+                        for k, r in zip(success_per_episode, returns)]  # fmt: skip
     e["episodes"] = len(success_per_episode)
     return e
 
@@ -108,3 +113,25 @@ def test_with_per_episode_records_episodes_are_the_trials_of_a_permutation_test(
     assert success_p_value(with_episodes([3] * 100), with_episodes([3] * 100)) is None  # nothing to judge by
     assert success_p_value(with_episodes([3] * 100), with_episodes([2] * 100)) < 1e-3  # no spread, but apart
     assert success_p_value(rare, rare) == 1.0
+
+
+def test_policies_that_never_succeed_are_still_ordered_by_return_over_episodes():
+    from swarmnav.sim_hil.results import return_p_value
+
+    never = [0] * 200
+    rmappo = with_episodes(never, [-2.0 + (i % 7) for i in range(200)], "RMAPPO (1M, easy only)")  # mean 1.0
+    rmatd3 = with_episodes(never, [-40.0 + (i % 7) for i in range(200)], "RMATD3 (1M, easy only)")
+    rmaddpg = with_episodes(never, [-1.8 + (i % 7) for i in range(200)], "RMADDPG (1M, easy only)")
+    claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in render_table([rmappo, rmatd3, rmaddpg]).splitlines()
+              if " > " in line}  # fmt: skip
+    assert claims["RMAPPO (1M, easy only) > RMATD3 (1M, easy only)"][4:] == [
+        "cannot tell (both 0 %)", "1.0 vs -37.0", "<= 0.0001", "holds |"]  # fmt: skip
+    # 0.2 apart with a spread of 2 over 200 episodes each (one standard error): not called
+    assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "no clear difference |"
+    assert return_p_value(rmaddpg, rmappo) > 0.05
+    assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][5] == "1.0 vs 1.2"
+    better = with_episodes(never, [30.0 + (i % 7) for i in range(200)], "RMATD3 (1M, easy only)")
+    line = next(line for line in render_table([rmappo, better]).splitlines() if " > " in line)
+    assert line.endswith("| 1.0 vs 33.0 | <= 0.0001 | reversed |")
+    assert return_p_value(rmappo, rmappo) == 1.0
+    assert return_p_value(evaluation("a", "easy", 0.0), rmappo) is None  # no per-episode records
