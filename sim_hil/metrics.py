@@ -4,6 +4,13 @@
 - success rate (%): UAVs that reached their target and never collided;
 - collision rate (%): UAVs with at least one collision;
 - collision frequency: collisions per UAV per episode.
+
+Two more that say how the others fail (not in the paper's table):
+
+- arrival rate (%): UAVs that reached their target, collided on the way or not;
+- timeout rate (%): UAVs that neither reached their target nor collided: out of time.
+
+Every UAV is exactly one of: a success, a collided one (arrived or not), a timeout.
 """
 
 from __future__ import annotations
@@ -44,14 +51,29 @@ def summarise(results: list[EpisodeResult]) -> dict[str, float | int]:
     returns = np.concatenate([r.returns for r in results])
     success = np.concatenate([r.success for r in results])
     collisions = np.concatenate([r.collisions for r in results])
+    arrived = np.concatenate([r.arrived for r in results])
     return {
         "average_return": float(returns.mean()),
         "success_rate": float(100.0 * success.mean()),
         "collision_rate": float(100.0 * (collisions > 0).mean()),
         "collision_frequency": float(collisions.mean()),
+        "arrival_rate": float(100.0 * arrived.mean()),
+        "timeout_rate": float(100.0 * (~arrived & (collisions == 0)).mean()),
         "episodes": len(results),
         "mean_episode_steps": float(np.mean([r.steps for r in results])),
     }
+
+
+def summary_lines(s: dict) -> list[str]:
+    """The summary as the commands print it, one metric a line."""
+    return [
+        f"  average return      {s['average_return']:.2f}",
+        f"  success rate        {s['success_rate']:.1f} %",
+        f"  collision rate      {s['collision_rate']:.1f} %",
+        f"  collision frequency {s['collision_frequency']:.3f}",
+        f"  arrival rate        {s['arrival_rate']:.1f} % (collided on the way or not)",
+        f"  timeout rate        {s['timeout_rate']:.1f} % (neither arrived nor collided)",
+    ]
 
 
 def outcome_signature(result: EpisodeResult) -> tuple:

@@ -31,7 +31,7 @@ from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.mission import make_mission, write_mission
 from swarmnav.runtime.reports import write_report_json
-from swarmnav.sim_hil.metrics import EpisodeResult, summarise
+from swarmnav.sim_hil.metrics import EpisodeResult, summarise, summary_lines
 from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -300,10 +300,7 @@ def run_sil(
         print("sil: interrupted; every process was shut down", file=sys.stderr)
         return 130
     s = report.summary
-    print(f"  average return      {s['average_return']:.2f}")
-    print(f"  success rate        {s['success_rate']:.1f} %")
-    print(f"  collision rate      {s['collision_rate']:.1f} %")
-    print(f"  collision frequency {s['collision_frequency']:.3f}")
+    print("\n".join(summary_lines(s)))
     if report.latency:
         print(f"  setpoint latency    median {report.latency['median_us'] / 1000:.2f} ms, "
               f"p99 {report.latency['p99_us'] / 1000:.2f} ms ({report.latency['samples']} setpoints)")  # fmt: skip

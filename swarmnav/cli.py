@@ -83,6 +83,7 @@ def load_policy(spec: str, config):
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.evaluate import evaluate
+    from swarmnav.sim_hil.metrics import summary_lines
     from swarmnav.sim_hil.scenario import scenario_config
 
     config = scenario_config(args.scenario, args.uavs, args.obstacles)
@@ -92,10 +93,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     s = report.summary
     print(f"{args.policy} on {config.scenario} ({config.n_uavs} UAVs, {config.n_obstacles} obstacles), "
           f"{s['episodes']} episodes from seed {args.seed}:")  # fmt: skip
-    print(f"  average return      {s['average_return']:.2f}")
-    print(f"  success rate        {s['success_rate']:.1f} %")
-    print(f"  collision rate      {s['collision_rate']:.1f} %")
-    print(f"  collision frequency {s['collision_frequency']:.3f}")
+    print("\n".join(summary_lines(s)))
     meta = getattr(policy, "meta", None) or getattr(getattr(policy, "actor", None), "metadata", None) or {}
     extra = {"label": args.label} if args.label else {}
     if meta.get("trained_env_steps") not in (None, ""):
