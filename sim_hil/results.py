@@ -124,12 +124,49 @@ def render_table(evaluations: list[dict]) -> str:
     lines.append("")
     lines.extend(render_claims(rows))
     lines.append("")
+    lines.extend(render_failures(rows))
     lines.append("Episodes and seeds per cell:")
     lines.append("")
     for label, by_scenario in rows.items():
         parts = [f"{s}: {e['episodes']} from seed {e.get('seed', '?')}" for s, e in sorted(by_scenario.items())]
         lines.append(f"- {label}: " + "; ".join(parts))
     return "\n".join(lines) + "\n"
+
+
+def uav_outcomes(e: dict) -> dict[str, float] | None:
+    """Every UAV of the evaluation as exactly one outcome, in percent: success, collided but arrived, collided
+    and never arrived, timed out (neither); None without per-episode records."""
+    episodes = e.get("per_episode")
+    if not episodes:
+        return None
+    arrived = np.concatenate([np.asarray(x["arrived"], bool) for x in episodes])
+    collided = np.concatenate([np.asarray(x["collisions"]) > 0 for x in episodes])
+    return {
+        "success": 100.0 * float((arrived & ~collided).mean()),
+        "collided, arrived": 100.0 * float((arrived & collided).mean()),
+        "collided, never arrived": 100.0 * float((~arrived & collided).mean()),
+        "timed out": 100.0 * float((~arrived & ~collided).mean()),
+    }
+
+
+def render_failures(rows: dict[str, dict[str, dict]], scenario: str = "hard") -> list[str]:
+    """How each row's UAVs end on one scenario: the split behind success and collision rate."""
+    outcomes = {label: uav_outcomes(by[scenario]) for label, by in rows.items() if scenario in by}
+    outcomes = {label: o for label, o in outcomes.items() if o is not None}
+    if not outcomes:
+        return []
+    names = list(next(iter(outcomes.values())))
+    lines = [
+        f"## How the UAVs end ({scenario})",
+        "",
+        "Every UAV of every episode is one of these (% of UAVs); success and collision rate above are the first "
+        "column and the sum of the middle two. The paper reports no such split.",
+        "",
+        "| policy | " + " | ".join(f"{n} %" for n in names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    lines += [f"| {label} | " + " | ".join(f"{o[n]:.1f}" for n in names) + " |" for label, o in outcomes.items()]
+    return lines + [""]
 
 
 def episode_success(e: dict) -> np.ndarray | None:

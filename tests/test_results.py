@@ -135,3 +135,13 @@ def test_policies_that_never_succeed_are_still_ordered_by_return_over_episodes()
     assert line.endswith("| 1.0 vs 33.0 | <= 0.0001 | reversed |")
     assert return_p_value(rmappo, rmappo) == 1.0
     assert return_p_value(evaluation("a", "easy", 0.0), rmappo) is None  # no per-episode records
+
+
+def test_the_failure_split_adds_up_to_every_uav():
+    e = evaluation("EC-InforMAPPO-CL", "hard", 50.0)
+    e["per_episode"] = [{"arrived": [True, True, False, False], "collisions": [0, 1, 2, 0], "returns": [0.0] * 4}]
+    table = render_table([e, evaluation("no-records", "hard", 10.0)])
+    assert "## How the UAVs end (hard)" in table
+    split = table.split("## How the UAVs end (hard)")[1]
+    assert row(split, "EC-InforMAPPO-CL")[1:] == ["25.0", "25.0", "25.0", "25.0 |"]
+    assert "no-records" not in split.split("Episodes and seeds")[0]
