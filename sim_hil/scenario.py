@@ -56,6 +56,8 @@ class WorldConfig:
             raise ScenarioError(f"--uavs must be at least 1, got {self.n_uavs}")
         if self.n_obstacles < 0:
             raise ScenarioError(f"--obstacles must be at least 0, got {self.n_obstacles}")
+        if self.max_steps < 1:
+            raise ScenarioError(f"--max-steps must be at least 1, got {self.max_steps}")
         if len(self.reward_weights) != 7:
             raise ScenarioError("reward_weights needs the paper's 7 weights")
 

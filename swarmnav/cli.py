@@ -6,6 +6,7 @@ Imports are lazy so that `swarmnav fly` on a vehicle needs only the runtime's de
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -87,6 +88,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.scenario import scenario_config
 
     config = scenario_config(args.scenario, args.uavs, args.obstacles)
+    if args.max_steps is not None:
+        config = dataclasses.replace(config, max_steps=args.max_steps)
     policy = load_policy(args.policy, config)
     k = getattr(policy, "k", 24)
     report = evaluate(policy, config, args.episodes, args.seed, n_worlds=args.worlds, k=k, progress=not args.quiet)
@@ -102,7 +105,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.json,
         report.to_json(
             policy=args.policy, scenario=config.scenario, seed=args.seed, uavs=config.n_uavs,
-            obstacles=config.n_obstacles, **extra,
+            obstacles=config.n_obstacles, max_steps=config.max_steps, **extra,
         ),
     )  # fmt: skip
     return 0
@@ -358,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="scripted:goto, scripted:apf, PATH.pt or PATH.onnx")
     _add_world_args(p)
     p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--max-steps", type=int, help="episode length in steps (the paper's, and the default: 100); a diagnostic")
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
     p.add_argument("--worlds", type=int, default=32, help="worlds stepped in parallel (does not change results)")
     p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")

@@ -62,10 +62,10 @@ def test_eval_is_deterministic_and_independent_of_the_batch(tmp_path):
 def test_overrides_reach_the_world(tmp_path):
     out = tmp_path / "o.json"
     main(["eval", "--policy", "scripted:goto", "--uavs", "3", "--obstacles", "4", "--episodes", "2", "--json", str(out),
-          "--quiet"])  # fmt: skip
+          "--max-steps", "7", "--quiet"])  # fmt: skip
     data = json.loads(out.read_text())
-    assert data["uavs"] == 3 and data["obstacles"] == 4
-    assert all(len(e["arrived"]) == 3 for e in data["per_episode"])
+    assert data["uavs"] == 3 and data["obstacles"] == 4 and data["max_steps"] == 7
+    assert all(len(e["arrived"]) == 3 and e["steps"] == 7 for e in data["per_episode"])  # 7 steps: nobody arrives
 
 
 def test_world_plot_and_mission(tmp_path):
@@ -82,6 +82,7 @@ def test_world_plot_and_mission(tmp_path):
         (["world", "--obstacles", "2000"], "too dense"),
         (["eval", "--policy", "scripted:nope", "--episodes", "1"], "unknown scripted controller"),
         (["eval", "--policy", "missing.pt", "--episodes", "1"], "no such policy file"),
+        (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "--max-steps must be at least 1"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_2(argv, message):
