@@ -66,11 +66,16 @@ def test_resume_continues_exactly(tmp_path):
     interrupted = small_trainer(tmp_path / "resumed")
     interrupted.train(max_env_steps=PER_UPDATE, progress_bar=False)
     interrupted.close()
+    log = tmp_path / "resumed" / "progress.csv"
+    with log.open("a") as f:  # a row logged after the checkpoint by a run that was then killed
+        f.write(f"{2 * PER_UPDATE}" + ",0" * (len(log.read_text().splitlines()[0].split(",")) - 1) + "\n")
     resumed = MAPPOTrainer.resume(tmp_path / "resumed")
     assert resumed.progress.env_steps == PER_UPDATE
     resumed.train(max_env_steps=3 * PER_UPDATE, progress_bar=False)
     assert_same(params(resumed.actor), params(straight.actor))
     assert_same(params(resumed.critic), params(straight.critic))
+    steps = [[row.split(",")[0] for row in f.read_text().splitlines()[1:]] for f in (log, tmp_path / "straight" / "progress.csv")]
+    assert steps[0] == steps[1] == [str(n * PER_UPDATE) for n in (1, 2, 3)]  # the stale row is gone, none doubled
     straight.close()
     resumed.close()
 

@@ -63,6 +63,25 @@ def append_csv_row(path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
+def truncate_log(path: Path, env_steps: int) -> int:
+    """Drop the rows of progress.csv past ``env_steps``: what a run logged after its last checkpoint before it
+    was interrupted, and will log again when it resumes from that checkpoint. Returns the rows dropped."""
+    if not path.exists():
+        return 0
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return 0
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= env_steps]
+    dropped = len(rows) - len(kept)
+    if dropped:
+        tmp = path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            csv.writer(f).writerows(kept)
+        tmp.replace(path)
+    return dropped
+
+
 def open_tensorboard(out_dir: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -95,6 +114,7 @@ def train_over_curriculum(trainer: CurriculumTrainer, max_env_steps: int | None 
     out_dir.mkdir(parents=True, exist_ok=True)
     stop_at = curriculum.total_env_steps if max_env_steps is None else max_env_steps
     log_path = out_dir / "progress.csv"
+    truncate_log(log_path, progress.env_steps)  # a resumed run logs again what it logged after its checkpoint
     writer = open_tensorboard(out_dir)
     bar = None
     if progress_bar:
