@@ -129,12 +129,36 @@ class FlyProcess:
 
     def tick_once(self) -> int:
         with self._lock:
-            setpoints = self.core.tick()
-            self._reported.clear()
-            self._round_started_at = None
+            setpoints = self._tick_locked()
+        return self._publish(setpoints)
+
+    def _tick_locked(self) -> list:
+        setpoints = self.core.tick()
+        self._reported.clear()
+        self._round_started_at = None
+        return setpoints
+
+    def _publish(self, setpoints) -> int:
         for sp in setpoints:
             self._publishers[sp.vehicle].put(encode_setpoint(sp))
         return len(setpoints)
+
+    def _tick_round_if_due(self, idle_deadline: float) -> bool:
+        """Telemetry trigger: tick when the round is whole, or on its timeout (counted as partial), or, when
+        no state came since the last tick, at ``idle_deadline``. Decided and ticked under one lock, so a state
+        that arrives meanwhile belongs wholly to the next round."""
+        with self._lock:
+            ready = self._round_complete()
+            started = self._round_started_at
+            deadline = idle_deadline if started is None else started + self.round_timeout_s
+            if not ready and time.monotonic() < deadline:
+                return False
+            if not ready and started is not None:
+                extra = self.core.counters.extra
+                extra["partial_rounds"] = extra.get("partial_rounds", 0) + 1
+            setpoints = self._tick_locked()
+        self._publish(setpoints)
+        return True
 
     def run(self, duration_s: float | None = None) -> None:
         t_end = None if duration_s is None else time.monotonic() + duration_s
@@ -153,16 +177,7 @@ class FlyProcess:
             else:
                 self._wake.wait(timeout=self.period_s)
                 self._wake.clear()
-                with self._lock:
-                    ready = self._round_complete()
-                    started = self._round_started_at
-                deadline = next_tick if started is None else started + self.round_timeout_s
-                if ready or time.monotonic() >= deadline:
-                    if not ready and started is not None:
-                        with self._lock:
-                            extra = self.core.counters.extra
-                            extra["partial_rounds"] = extra.get("partial_rounds", 0) + 1
-                    self.tick_once()
+                if self._tick_round_if_due(idle_deadline=next_tick):
                     next_tick = time.monotonic() + self.round_timeout_s
             if time.monotonic() >= next_counters:
                 self._counter_pub.put(json.dumps(self.counters()))

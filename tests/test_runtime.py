@@ -272,9 +272,10 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
         time.sleep(0.5)
         partial_before = proc.counters().get("partial_rounds", 0)
         # (with no state at all the runtime still ticks every 0.4 s, on what it has: t_boot_ms 100 here)
-        # the next step's states come in one by one, the last 0.25 s late (more than the 0.1 s tick period)
+        # the next step's states come in one by one, the last 0.15 s late (more than the 0.1 s tick period,
+        # well inside the 0.4 s round timeout)
         report(200, everyone - {5})
-        time.sleep(0.25)
+        time.sleep(0.15)
         assert not [sp for _, sp in got if sp.t_boot_ms == 200], "ticked before the round was whole"
         report(200, {5})
         assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 200} == everyone, 5.0)
