@@ -32,7 +32,7 @@ class DistillConfig:
     gnn_layers: int = 2
     attention_heads: int = 1
     steps: int = 300_000  # env steps flown over all rounds
-    rounds: int = 6
+    rounds: int = 10  # better than 6 for the 20M teacher on validation episodes (docs/EXPORT.md)
     n_worlds: int = 16
     epochs_per_round: int = 4
     minibatch_size: int = 2048

@@ -6,7 +6,7 @@
 #   scripts/ship_policy.sh runs/ec-informappo-cl20m-s0 policies/ec-informappo-cl20m "EC-InforMAPPO-CL (20M)"
 #
 # Every figure lands as JSON in DEST_DIR (and results/sil/); `swarmnav table` turns them into docs/RESULTS.md.
-# EPISODES (default 1000) and SEED (default 1000000) are the paper's evaluation protocol; DISTILL_ROUNDS (default 6)
+# EPISODES (default 1000) and SEED (default 1000000) are the paper's evaluation protocol; DISTILL_ROUNDS (default 10)
 # splits the distillation's 300k env steps into that many DAgger rounds.
 set -euo pipefail
 run=${1:?run folder}; dest=${2:?destination folder}; label=${3:?results-table label}
@@ -24,7 +24,7 @@ for s in easy medium hard; do
   swarmnav eval --policy "$dest/actor.pt" --scenario "$s" --episodes "$episodes" --seed "$seed" --quiet \
     --label "$label" --json "$dest/eval_teacher_$s.json"
 done
-swarmnav distill --teacher "$dest/actor.pt" --out "$dest/student.pt" --rounds "${DISTILL_ROUNDS:-6}"
+swarmnav distill --teacher "$dest/actor.pt" --out "$dest/student.pt" --rounds "${DISTILL_ROUNDS:-10}"
 for s in easy medium hard; do
   swarmnav eval --policy "$dest/student.pt" --scenario "$s" --episodes "$episodes" --seed "$seed" --quiet \
     --label "$label student" --json "$dest/eval_student_$s.json"

@@ -408,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=int, default=20, help="student hidden width (teacher: 64)")
     p.add_argument("--layers", type=int, default=2, help="student attention layers")
     p.add_argument("--steps", type=int, default=300_000, help="env steps flown while distilling")
-    p.add_argument("--rounds", type=int, default=6,
+    p.add_argument("--rounds", type=int, default=10,
                    help="DAgger rounds the steps are split over (each flies the latest student)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_distill)
