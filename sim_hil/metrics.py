@@ -44,21 +44,33 @@ class EpisodeResult:
         }
 
 
+def outcome_split(arrived: np.ndarray, collisions: np.ndarray) -> dict[str, float]:
+    """Every UAV as exactly one outcome, in percent of UAVs: success, collided but arrived, collided and never
+    arrived, timed out (neither arrived nor collided)."""
+    arrived, collided = np.asarray(arrived, bool), np.asarray(collisions) > 0
+    return {
+        "success": 100.0 * float((arrived & ~collided).mean()),
+        "collided, arrived": 100.0 * float((arrived & collided).mean()),
+        "collided, never arrived": 100.0 * float((~arrived & collided).mean()),
+        "timed out": 100.0 * float((~arrived & ~collided).mean()),
+    }
+
+
 def summarise(results: list[EpisodeResult]) -> dict[str, float | int]:
     """The four metrics over a list of episodes (rates in percent, 0-100)."""
     if not results:
         raise ValueError("no episodes to summarise")
     returns = np.concatenate([r.returns for r in results])
-    success = np.concatenate([r.success for r in results])
     collisions = np.concatenate([r.collisions for r in results])
     arrived = np.concatenate([r.arrived for r in results])
+    split = outcome_split(arrived, collisions)
     return {
         "average_return": float(returns.mean()),
-        "success_rate": float(100.0 * success.mean()),
+        "success_rate": split["success"],
         "collision_rate": float(100.0 * (collisions > 0).mean()),
         "collision_frequency": float(collisions.mean()),
         "arrival_rate": float(100.0 * arrived.mean()),
-        "timeout_rate": float(100.0 * (~arrived & (collisions == 0)).mean()),
+        "timeout_rate": split["timed out"],
         "episodes": len(results),
         "mean_episode_steps": float(np.mean([r.steps for r in results])),
     }

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.sim_hil.metrics import outcome_split
 
 SCENARIOS = ("easy", "medium", "hard")
 METRICS = (
@@ -134,19 +135,11 @@ def render_table(evaluations: list[dict]) -> str:
 
 
 def uav_outcomes(e: dict) -> dict[str, float] | None:
-    """Every UAV of the evaluation as exactly one outcome, in percent: success, collided but arrived, collided
-    and never arrived, timed out (neither); None without per-episode records."""
+    """metrics.outcome_split of an evaluation's UAVs; None without per-episode records."""
     episodes = e.get("per_episode")
     if not episodes:
         return None
-    arrived = np.concatenate([np.asarray(x["arrived"], bool) for x in episodes])
-    collided = np.concatenate([np.asarray(x["collisions"]) > 0 for x in episodes])
-    return {
-        "success": 100.0 * float((arrived & ~collided).mean()),
-        "collided, arrived": 100.0 * float((arrived & collided).mean()),
-        "collided, never arrived": 100.0 * float((~arrived & collided).mean()),
-        "timed out": 100.0 * float((~arrived & ~collided).mean()),
-    }
+    return outcome_split(np.concatenate([x["arrived"] for x in episodes]), np.concatenate([x["collisions"] for x in episodes]))
 
 
 def render_failures(rows: dict[str, dict[str, dict]], scenario: str = "hard") -> list[str]:
