@@ -29,19 +29,36 @@ class EpisodeResult:
     arrived: np.ndarray  # (N,) bool: reached d <= d_min at least once
     collisions: np.ndarray  # (N,) int: collision events
     steps: int
+    # (N, 3) int: the collision events split by what was touched, COLLISION_KINDS (None where not recorded)
+    collision_kinds: np.ndarray | None = None
 
     @property
     def success(self) -> np.ndarray:
         return self.arrived & (self.collisions == 0)
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "seed": int(self.seed),
             "steps": int(self.steps),
             "returns": [round(float(r), 4) for r in self.returns],
             "arrived": [bool(a) for a in self.arrived],
             "collisions": [int(c) for c in self.collisions],
         }
+        if self.collision_kinds is not None:
+            out["collision_kinds"] = np.asarray(self.collision_kinds, dtype=int).tolist()
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict) -> EpisodeResult:
+        kinds = data.get("collision_kinds")
+        return cls(
+            int(data["seed"]), np.array(data["returns"], dtype=np.float64), np.array(data["arrived"], dtype=bool),
+            np.array(data["collisions"], dtype=np.int64), int(data["steps"]),
+            None if kinds is None else np.array(kinds, dtype=np.int64).reshape(-1, len(COLLISION_KINDS)),
+        )  # fmt: skip
+
+
+COLLISION_KINDS = ("obstacle", "uav", "wall")
 
 
 def outcome_split(arrived: np.ndarray, collisions: np.ndarray) -> dict[str, float]:
@@ -73,7 +90,17 @@ def summarise(results: list[EpisodeResult]) -> dict[str, float | int]:
         "timeout_rate": split["timed out"],
         "episodes": len(results),
         "mean_episode_steps": float(np.mean([r.steps for r in results])),
+        **collision_kind_summary(results),
     }
+
+
+def collision_kind_summary(results: list[EpisodeResult]) -> dict:
+    """Collision events per UAV per episode by what was touched, and the share of UAVs whose first collision was
+    each kind (percent of UAVs); empty where some episode did not record kinds."""
+    if any(r.collision_kinds is None for r in results):
+        return {}
+    kinds = np.concatenate([r.collision_kinds for r in results])  # (UAVs, 3)
+    return {"collision_frequency_by_kind": {k: float(kinds[:, i].mean()) for i, k in enumerate(COLLISION_KINDS)}}
 
 
 def summary_lines(s: dict) -> list[str]:
@@ -85,7 +112,12 @@ def summary_lines(s: dict) -> list[str]:
         f"  collision frequency {s['collision_frequency']:.3f}",
         f"  arrival rate        {s['arrival_rate']:.1f} % (collided on the way or not)",
         f"  timeout rate        {s['timeout_rate']:.1f} % (neither arrived nor collided)",
-    ]
+    ] + (
+        ["  collisions by kind  " + ", ".join(f"{k} {v:.3f}" for k, v in s["collision_frequency_by_kind"].items())
+         + " (events per UAV per episode)"]  # fmt: skip
+        if "collision_frequency_by_kind" in s
+        else []
+    )
 
 
 def outcome_signature(result: EpisodeResult) -> tuple:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.sim_hil.metrics import outcome_split
+from swarmnav.sim_hil.metrics import COLLISION_KINDS, outcome_split
 
 SCENARIOS = ("easy", "medium", "hard")
 METRICS = (
@@ -153,12 +153,17 @@ def render_failures(rows: dict[str, dict[str, dict]], scenario: str = "hard") ->
         f"## How the UAVs end ({scenario})",
         "",
         "Every UAV of every episode is one of these (% of UAVs); success and collision rate above are the first "
-        "column and the sum of the middle two. The paper reports no such split.",
+        "column and the sum of the middle two. The paper reports no such split. The last column splits the "
+        "collision frequency by what was touched (events per UAV per episode: obstacle / UAV / wall), where the "
+        "evaluation recorded it.",
         "",
-        "| policy | " + " | ".join(f"{n} %" for n in names) + " |",
-        "|---|" + "---|" * len(names),
+        "| policy | " + " | ".join(f"{n} %" for n in names) + " | collisions: obstacle / UAV / wall |",
+        "|---|" + "---|" * (len(names) + 1),
     ]
-    lines += [f"| {label} | " + " | ".join(f"{o[n]:.1f}" for n in names) + " |" for label, o in outcomes.items()]
+    for label, o in outcomes.items():
+        kinds = rows[label][scenario].get("collision_frequency_by_kind")
+        split = " / ".join(f"{kinds[k]:.3f}" for k in COLLISION_KINDS) if kinds else "-"
+        lines.append(f"| {label} | " + " | ".join(f"{o[n]:.1f}" for n in names) + f" | {split} |")
     return lines + [""]
 
 

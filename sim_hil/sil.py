@@ -239,9 +239,7 @@ class SilHarness:
                     line, buffer = buffer.split(b"\n", 1)
                     event = json.loads(line)
                     if event["event"] == "episode":
-                        r = event["result"]
-                        results.append(EpisodeResult(r["seed"], np.array(r["returns"]), np.array(r["arrived"]),
-                                                     np.array(r["collisions"]), r["steps"]))  # fmt: skip
+                        results.append(EpisodeResult.from_json(event["result"]))
                         if bar is not None:
                             bar.update(1)
                             bar.set_postfix(success=f"{summarise(results)['success_rate']:.1f}%")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from swarmnav.runtime.graph import build_neighbour_graph
-from swarmnav.sim_hil.scenario import WorldConfig, generate_scenario
+from swarmnav.sim_hil.scenario import ScenarioError, WorldConfig, generate_scenario
 
 
 def neighbourhood_counts(config: WorldConfig, scenarios: int = 300, points_per_line: int = 11) -> dict[str, float]:
@@ -35,3 +35,65 @@ def neighbourhood_counts(config: WorldConfig, scenarios: int = 300, points_per_l
         "max": float(c.max()),
         "over_k24_pct": float(100 * (c > 24).mean()),
     }
+
+
+def free_space_grid(config: WorldConfig, obstacles: np.ndarray, cell_m: float = 0.05, margin_m: float = 0.0) -> np.ndarray:
+    """Voxels (cell-centred, ``cell_m`` wide) where a UAV's centre is free: farther than r_uav + margin from the walls
+    and than r_obstacle + r_uav + margin from every obstacle centre. (X, Y, Z) booleans."""
+    size = np.asarray(config.arena_size_m, dtype=np.float64)
+    shape = tuple(int(n) for n in np.round(size / cell_m))
+    axes = [(np.arange(n) + 0.5) * cell_m for n in shape]
+    r_wall = config.uav_radius_m + margin_m
+    free = np.ones(shape, dtype=bool)
+    for axis, centres in enumerate(axes):
+        inside = (centres > r_wall) & (centres < size[axis] - r_wall)
+        free &= inside.reshape([-1 if a == axis else 1 for a in range(3)])
+    r2 = (config.obstacle_radius_m + config.uav_radius_m + margin_m) ** 2
+    for o in obstacles:
+        d2 = sum(((axes[a] - o[a]) ** 2).reshape([-1 if b == a else 1 for b in range(3)]) for a in range(3))
+        free &= d2 > r2
+    return free
+
+
+def _voxel(point: np.ndarray, cell_m: float, shape: tuple[int, ...]) -> tuple[int, ...]:
+    return tuple(int(i) for i in np.clip((np.asarray(point) / cell_m).astype(int), 0, np.asarray(shape) - 1))
+
+
+def reachable_from(free: np.ndarray, start: tuple[int, ...], goal: tuple[int, ...]) -> bool:
+    """Is ``goal`` connected to ``start`` through face-adjacent free voxels? (a flood fill, stopped once it arrives)"""
+    if not (free[start] and free[goal]):
+        return False
+    reached = np.zeros_like(free)
+    reached[start] = True
+    while True:
+        grown = reached.copy()
+        grown[1:] |= reached[:-1]
+        grown[:-1] |= reached[1:]
+        grown[:, 1:] |= reached[:, :-1]
+        grown[:, :-1] |= reached[:, 1:]
+        grown[:, :, 1:] |= reached[:, :, :-1]
+        grown[:, :, :-1] |= reached[:, :, 1:]
+        grown &= free
+        if grown[goal]:
+            return True
+        if np.array_equal(grown, reached):
+            return False
+        reached = grown
+
+
+def reachability(
+    config: WorldConfig, scenarios: int, seed: int = 1_000_000, cell_m: float = 0.05, margin_m: float = 0.0
+) -> dict[str, float]:
+    """Share of UAVs whose target a UAV sphere can reach from its start around the (static) obstacles, over scenario
+    seeds ``seed ..``: the ceiling of any policy's arrival rate (other UAVs, which move, are not obstacles here)."""
+    if scenarios < 1 or margin_m < 0 or cell_m <= 0:
+        raise ScenarioError(
+            f"reachability needs at least 1 scenario, a margin >= 0 and a cell > 0 (got {scenarios}, {margin_m}, {cell_m})"
+        )
+    ok = []
+    for s in range(seed, seed + scenarios):
+        scenario = generate_scenario(config, s)
+        free = free_space_grid(config, scenario.obstacles, cell_m, margin_m)
+        for start, target in zip(scenario.starts, scenario.targets, strict=True):
+            ok.append(reachable_from(free, _voxel(start, cell_m, free.shape), _voxel(target, cell_m, free.shape)))
+    return {"uavs": len(ok), "reachable_pct": 100.0 * float(np.mean(ok))}

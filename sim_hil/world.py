@@ -21,7 +21,7 @@ import numpy as np
 import pybullet
 
 from swarmnav.runtime.graph import DEFAULT_K, NeighbourGraph, build_neighbour_graph, squared_norm
-from swarmnav.sim_hil.metrics import EpisodeResult
+from swarmnav.sim_hil.metrics import COLLISION_KINDS, EpisodeResult
 from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario
 
 REWARD_TERMS = ("arrival", "move", "orientation", "time", "hold", "collision", "safety")
@@ -116,6 +116,7 @@ class BatchedWorld:
         self._contacts = np.zeros((b, n, n + m + 1), dtype=bool)  # entities: UAVs, obstacles, wall
         self._returns = np.zeros((b, n))
         self._collisions = np.zeros((b, n), dtype=np.int64)
+        self._collision_kinds = np.zeros((b, n, len(COLLISION_KINDS)), dtype=np.int64)  # obstacle, uav, wall
         self._build_bodies()
 
     # -- PyBullet -----------------------------------------------------------------------------
@@ -232,6 +233,7 @@ class BatchedWorld:
         self._contacts[w] = False
         self._returns[w] = 0.0
         self._collisions[w] = 0
+        self._collision_kinds[w] = 0
         self._place_uavs([w])
 
     def observe(self) -> NeighbourGraph:
@@ -269,7 +271,8 @@ class BatchedWorld:
 
         contact, d_other = self._query_contacts()
         contact = np.concatenate([contact, outside.any(-1)[..., None]], axis=-1)
-        new_collisions = (contact & ~self._contacts).sum(-1)
+        began = contact & ~self._contacts  # (B, N, N + M + 1): UAVs, obstacles, the walls
+        new_collisions = began.sum(-1)
         self._contacts = contact
         to_target = self.targets - p
         d = np.sqrt(squared_norm(to_target))
@@ -279,6 +282,10 @@ class BatchedWorld:
         rewards = terms @ np.asarray(c.reward_weights)
         rewards[frozen] = 0.0
         new_collisions[frozen] = 0
+        n = c.n_uavs
+        kinds = np.stack([began[..., n:-1].sum(-1), began[..., :n].sum(-1), began[..., -1]], axis=-1)
+        kinds[frozen] = 0
+        self._collision_kinds += kinds
         self._distance = d
         self._arrived |= at_target
         self._returns += rewards
@@ -297,6 +304,7 @@ class BatchedWorld:
                         arrived=self._arrived[w].copy(),
                         collisions=self._collisions[w].copy(),
                         steps=int(self.steps[w]),
+                        collision_kinds=self._collision_kinds[w].copy(),
                     ),
                 )
             )
@@ -313,13 +321,16 @@ class BatchedWorld:
         return self._collisions.copy()
 
     _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
-              "_distance", "_arrived", "_contacts", "_returns", "_collisions")  # fmt: skip
+              "_distance", "_arrived", "_contacts", "_returns", "_collisions", "_collision_kinds")  # fmt: skip
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to continue every episode exactly (for resumable training)."""
         return {name: getattr(self, name).copy() for name in self._STATE}
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        state = dict(state)
+        if "_collision_kinds" not in state:  # written before kinds were recorded: count them from here on
+            state["_collision_kinds"] = np.zeros_like(self._collision_kinds)
         for name in self._STATE:
             current = getattr(self, name)
             if state[name].shape != current.shape:

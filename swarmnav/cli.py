@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -41,6 +42,12 @@ def cmd_world(args: argparse.Namespace) -> int:
         print(f"entities within {config.sensor_range_m:g} m per agent over {args.stats} scenarios "
               "(UAVs on their start-target lines):")  # fmt: skip
         print("  " + "  ".join(f"{k} {v:.1f}" for k, v in counts.items()))
+    if args.reachability:
+        from swarmnav.sim_hil.stats import reachability
+
+        r = reachability(config, args.reachability, seed=args.seed, margin_m=args.margin)
+        print(f"targets reachable around the obstacles (UAV sphere, {args.margin:g} m margin, 5 cm voxels), "
+              f"{args.reachability} scenarios from seed {args.seed}: {r['reachable_pct']:.1f} % of {r['uavs']} UAVs")  # fmt: skip
     if args.plot:
         from swarmnav.sim_hil.plot import plot_scenario
 
@@ -201,11 +208,53 @@ def _trainer_class(algo: str | None):
     return MAPPOTrainer
 
 
+def parse_config_overrides(config_class, pairs: list[str]) -> dict:
+    """`--set KEY=VALUE` pairs as typed overrides of the config dataclass's fields; a bad one is refused in one line."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(config_class)
+    names = {f.name for f in dataclasses.fields(config_class)}
+    reserved = {"algo": "--algo", "init_from": "--init-from", "init_env_steps": "--init-from"}
+    out: dict = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise SwarmnavError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set entropy_coef=0.001")
+        if key in reserved:
+            raise SwarmnavError(f"--set {key}: use {reserved[key]} instead")
+        if key not in names:
+            raise SwarmnavError(f"--set {key}: {config_class.__name__} has no such field (fields: {', '.join(sorted(names))})")
+        hint = hints[key]
+        types = [t for t in typing.get_args(hint) if t is not type(None)] or [hint]
+        if type(None) in typing.get_args(hint) and text.strip().lower() == "none":
+            out[key] = None
+            continue
+        kind = types[0]
+        try:
+            if kind is bool:
+                if text.strip().lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = text.strip().lower() in ("true", "1")
+            else:
+                out[key] = kind(text)
+        except ValueError:
+            raise SwarmnavError(f"--set {key}={text!r}: not a valid {kind.__name__}") from None
+        if kind is float and not math.isfinite(out[key]):
+            raise SwarmnavError(f"--set {key}={text!r}: must be finite")
+    return out
+
+
 def train_config(args: argparse.Namespace):
     """The algorithm's config with the defaults of its dataclass, overridden only where the user said so."""
+    from swarmnav.train.baseline_config import BASELINE_CONFIGS
     from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig
 
-    overrides = {} if args.worlds is None else {"n_worlds": args.worlds}
+    config_class = BASELINE_CONFIGS[args.algo] if args.algo in BASELINE_ALGORITHMS else MAPPOConfig
+    overrides = parse_config_overrides(config_class, args.set or [])
+    if args.worlds is not None:
+        overrides["n_worlds"] = args.worlds
     if args.lr_schedule is not None:
         if args.algo in ("rmaddpg", "rmatd3"):
             raise SwarmnavError(f"--lr-schedule is a PPO setting; {args.algo} keeps its learning rates constant")
@@ -215,6 +264,21 @@ def train_config(args: argparse.Namespace):
 
         return baseline_config(args.algo, torch_threads=args.threads, **overrides)
     return MAPPOConfig(algo=args.algo, attention_heads=args.heads, torch_threads=args.threads, **overrides)
+
+
+def fine_tune_config(config, init_from: str):
+    """The run's config, recording the checkpoint it starts from (`--init-from`) and the steps that one had trained."""
+    from swarmnav.train.checkpoint import load_checkpoint
+    from swarmnav.train.config import MAPPOConfig
+    from swarmnav.train.mappo import TRAINING_KIND
+
+    if not isinstance(config, MAPPOConfig):
+        raise SwarmnavError(f"--init-from fine-tunes ec-informappo or informappo, not {config.algo}")
+    if not Path(init_from).is_file():
+        raise SwarmnavError(f"--init-from {init_from}: no such file (a run's checkpoint.pt)")
+    ckpt = load_checkpoint(init_from, kind=TRAINING_KIND)
+    steps = int(ckpt["config"].get("init_env_steps", 0)) + int(ckpt["progress"]["env_steps"])
+    return dataclasses.replace(config, init_from=str(init_from), init_env_steps=steps)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -232,10 +296,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
         config = train_config(args)
+        if args.init_from:
+            config = fine_tune_config(config, args.init_from)
         curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
         trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs)
+        if args.init_from:
+            trainer.load_networks(args.init_from)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
-        print(f"training {args.algo} curriculum {args.curriculum} ({stages}) seed {args.seed} -> {out}")
+        start = f" from {args.init_from} ({config.init_env_steps:,} env steps)" if args.init_from else ""
+        print(f"training {args.algo} curriculum {args.curriculum} ({stages}) seed {args.seed}{start} -> {out}")
     try:
         actor = trainer.train(progress_bar=not args.quiet)
     finally:
@@ -355,6 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", default="swarm0", help="swarm name written into the mission")
     p.add_argument("--stats", type=int, metavar="N", default=0,
                    help="print neighbourhood statistics over N scenarios (how K was chosen)")  # fmt: skip
+    p.add_argument("--reachability", type=int, metavar="N", default=0,
+                   help="share of UAVs whose target can be reached around the obstacles, over N scenarios "
+                   "from --seed")  # fmt: skip
+    p.add_argument("--margin", type=float, default=0.0, help="extra clearance (m) the --reachability paths keep")
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("eval", help="evaluate a policy with the paper's metrics")
@@ -397,6 +470,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PPO learning-rate decay to 5%%: over the whole run (default), within each stage, or none")  # fmt: skip
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a field of the algorithm's config (train/config.py), e.g. --set entropy_coef=0; "
+                   "repeatable")  # fmt: skip
+    p.add_argument("--init-from", metavar="CHECKPOINT",
+                   help="fine-tune: start from the actor, critic and value normaliser of a run's checkpoint.pt")  # fmt: skip
     p.add_argument("--out", required=True, help="run folder: logs, checkpoints, the final actor.pt")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--quiet", action="store_true")

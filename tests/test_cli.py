@@ -83,6 +83,12 @@ def test_world_plot_and_mission(tmp_path):
         (["eval", "--policy", "scripted:nope", "--episodes", "1"], "unknown scripted controller"),
         (["eval", "--policy", "missing.pt", "--episodes", "1"], "no such policy file"),
         (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "--max-steps must be at least 1"),
+        (["train", "--set", "entropy_coeff=0", "--out", "x"], "MAPPOConfig has no such field"),
+        (["train", "--set", "entropy_coef=lots", "--out", "x"], "not a valid float"),
+        (["train", "--set", "entropy_coef", "--out", "x"], "expected KEY=VALUE"),
+        (["train", "--set", "algo=rmappo", "--out", "x"], "use --algo instead"),
+        (["train", "--init-from", "missing.pt", "--out", "x"], "no such file"),
+        (["train", "--algo", "rmappo", "--init-from", "missing.pt", "--out", "x"], "fine-tunes ec-informappo or informappo"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_2(argv, message):

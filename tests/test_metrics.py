@@ -26,3 +26,17 @@ def test_every_uav_is_a_success_a_collision_or_a_timeout():
     assert s["episodes"] == 2 and s["mean_episode_steps"] == 80.0
     with pytest.raises(ValueError, match="no episodes"):
         summarise([])
+
+
+def test_collisions_by_kind_and_the_json_round_trip():
+    kinds = np.array([[1, 0, 1], [0, 0, 0], [0, 1, 0]])  # obstacle, uav, wall per UAV
+    e = EpisodeResult(seed=7, returns=np.array([1.0, 2.0, 3.0]), arrived=np.array([True, True, False]),
+                      collisions=kinds.sum(-1), steps=42, collision_kinds=kinds)  # fmt: skip
+    s = summarise([e])
+    assert s["collision_frequency_by_kind"] == pytest.approx({"obstacle": 1 / 3, "uav": 1 / 3, "wall": 1 / 3})
+    assert sum(s["collision_frequency_by_kind"].values()) == pytest.approx(s["collision_frequency"])
+    back = EpisodeResult.from_json(e.to_json())
+    assert back.to_json() == e.to_json() and back.collision_kinds.tolist() == kinds.tolist()
+    # Episodes that did not record kinds (an older JSON) give no split rather than a wrong one.
+    old = EpisodeResult.from_json({k: v for k, v in e.to_json().items() if k != "collision_kinds"})
+    assert old.collision_kinds is None and "collision_frequency_by_kind" not in summarise([e, old])

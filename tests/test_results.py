@@ -143,5 +143,8 @@ def test_the_failure_split_adds_up_to_every_uav():
     table = render_table([e, evaluation("no-records", "hard", 10.0)])
     assert "## How the UAVs end (hard)" in table
     split = table.split("## How the UAVs end (hard)")[1]
-    assert row(split, "EC-InforMAPPO-CL")[1:] == ["25.0", "25.0", "25.0", "25.0 |"]
+    assert row(split, "EC-InforMAPPO-CL")[1:] == ["25.0", "25.0", "25.0", "25.0", "- |"]  # no kinds recorded
+    e["collision_frequency_by_kind"] = {"obstacle": 0.5, "uav": 0.25, "wall": 0.0}
+    split = render_table([e]).split("## How the UAVs end (hard)")[1]
+    assert row(split, "EC-InforMAPPO-CL")[-1] == "0.500 / 0.250 / 0.000 |"
     assert "no-records" not in split.split("Episodes and seeds")[0]

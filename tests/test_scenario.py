@@ -55,3 +55,27 @@ def test_impossible_request_fails_fast_with_a_clear_error():
         generate_scenario(scenario_config("hard", uavs=400), 0)
     with pytest.raises(ScenarioError):
         scenario_config("hard", uavs=0)
+
+
+def test_reachability_sees_a_wall_of_obstacles_and_a_gap_in_it():
+    from swarmnav.sim_hil.scenario import WorldConfig
+    from swarmnav.sim_hil.stats import _voxel, free_space_grid, reachability, reachable_from
+
+    # A 2.4 x 2.4 x 1.2 m box cut in two at x = 1.2 by three obstacles: inflated by the UAV's radius they leave no gap.
+    config = WorldConfig(arena_size_m=(2.4, 2.4, 1.2), n_obstacles=3)
+    wall = np.array([[1.2, 0.4, 0.6], [1.2, 1.2, 0.6], [1.2, 2.0, 0.6]])
+    start, target = np.array([0.5, 1.2, 0.6]), np.array([1.9, 1.2, 0.6])
+
+    def connected(obstacles, margin=0.0):
+        free = free_space_grid(config, obstacles, margin_m=margin)
+        return reachable_from(free, _voxel(start, 0.05, free.shape), _voxel(target, 0.05, free.shape))
+
+    assert not connected(wall)
+    assert connected(wall[[0, 2]])  # the middle obstacle removed: a 0.4 m gap for a 0.4 m UAV (plus margin)
+    assert not connected(wall[[0, 2]], margin=0.25)  # but not with 0.25 m to spare on each side
+    assert connected(np.zeros((0, 3)), margin=0.25)
+    assert connected(np.zeros((0, 3)))
+    # The presets: every UAV of the first evaluation scenarios can reach its target (docs/WORLD.md has 100 of hard).
+    assert reachability(scenario_config("hard"), 2)["reachable_pct"] == 100.0
+    with pytest.raises(ScenarioError, match="at least 1 scenario"):
+        reachability(scenario_config("hard"), 0)

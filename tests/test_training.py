@@ -117,6 +117,37 @@ def test_bad_checkpoints_are_refused_with_one_line(tmp_path):
     t.close()
 
 
+def test_fine_tuning_starts_from_another_runs_networks(tmp_path):
+    source = small_trainer(tmp_path / "source")
+    source.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    source.close()
+    ckpt = tmp_path / "source" / "checkpoint.pt"
+    # The trainer API: networks and value normaliser from the checkpoint, a set init_log_std replacing its std.
+    tuned = small_trainer(tmp_path / "tuned", init_log_std=-1.5)
+    tuned.load_networks(ckpt)
+    for name in ("critic", "value_norm"):
+        assert_same(params(getattr(tuned, name)), params(getattr(source, name)))
+    theirs, ours = params(source.actor), params(tuned.actor)
+    assert_same({k: v for k, v in ours.items() if k != "log_std"}, {k: v for k, v in theirs.items() if k != "log_std"})
+    assert torch.equal(ours["log_std"], torch.full((3,), -1.5))
+    assert not tuned.actor_opt.state and tuned.progress.env_steps == 0  # optimisers and progress are its own
+    tuned.close()
+    with pytest.raises(SwarmnavError, match="its hidden_dim is 64, this run's is 32"):
+        small_trainer(tmp_path / "narrow", hidden_dim=32).load_networks(ckpt)
+    # The command line: the run records where it started, its actor counts both runs' steps, and it resumes.
+    from swarmnav.cli import main
+
+    small = [f"--set={k}={v}" for k, v in SMALL.items() if k != "n_worlds"]
+    out = tmp_path / "cli"
+    argv = ["train", "--curriculum", "none", "--scenario", "easy", "--steps", str(PER_UPDATE), "--worlds", "4", *small,
+            "--set", "entropy_coef=0", "--init-from", str(ckpt), "--out", str(out), "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    _, meta = load_actor(out / "actor.pt")
+    assert meta["trained_env_steps"] == 2 * PER_UPDATE
+    run = load_checkpoint(out / "checkpoint.pt")["config"]
+    assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["entropy_coef"] == 0.0
+
+
 class RandomPolicy:
     name = "random"
 

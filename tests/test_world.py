@@ -47,6 +47,7 @@ def test_wall_stops_the_uav_and_counts_one_collision():
     assert w.velocities[0, 0, 0] == 0.0
     assert w._collisions[0, 0] == 1  # in contact for several steps, counted once
     assert w._collisions[0, 1] == 0
+    assert w._collision_kinds[0].tolist() == [[0, 0, 1], [0, 0, 0]]  # obstacle, uav, wall
     assert r.rewards.shape == (1, 2)
 
 
@@ -59,6 +60,7 @@ def test_obstacle_contact_is_counted_once_when_it_begins_and_again_after_leaving
         counts.append(int(w._collisions[0, 0]))
     assert counts[-1] == 1  # one contact episode, many steps long
     assert counts.index(1) > 0
+    assert w._collision_kinds[0, 0].tolist() == [1, 0, 0]
 
 
 def test_uav_uav_contact_is_a_collision_for_both():
@@ -66,6 +68,7 @@ def test_uav_uav_contact_is_a_collision_for_both():
     for _ in range(6):
         w.step(np.array([[[1.0, 0, 0], [-1.0, 0, 0]]]))
     assert list(w._collisions[0]) == [1, 1]
+    assert w._collision_kinds[0].tolist() == [[0, 1, 0], [0, 1, 0]]
 
 
 def test_d_other_from_pybullet_matches_the_geometry():

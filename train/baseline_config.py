@@ -129,12 +129,11 @@ class RMATD3Config(RMADDPGConfig):
             raise SwarmnavError(f"policy_delay must be at least 1, got {self.policy_delay}")
 
 
+BASELINE_CONFIGS = {"rmappo": RMAPPOConfig, "rmaddpg": RMADDPGConfig, "rmatd3": RMATD3Config}
+
+
 def baseline_config(algo: str, **overrides) -> RMAPPOConfig | RMADDPGConfig:
     """The default configuration of a baseline, with overrides."""
-    if algo == "rmappo":
-        return RMAPPOConfig(**overrides)
-    if algo == "rmaddpg":
-        return RMADDPGConfig(**overrides)
-    if algo == "rmatd3":
-        return RMATD3Config(**overrides)
-    raise SwarmnavError(f"unknown baseline {algo!r}: choose rmappo, rmaddpg or rmatd3")
+    if algo not in BASELINE_CONFIGS:
+        raise SwarmnavError(f"unknown baseline {algo!r}: choose rmappo, rmaddpg or rmatd3")
+    return BASELINE_CONFIGS[algo](**overrides)

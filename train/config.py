@@ -48,6 +48,13 @@ class MAPPOConfig:
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
+    # The actor's log_std at the start of the run: None is -0.5 for a fresh run and the loaded value for a
+    # fine-tune (init_from); a number sets it in either case.
+    init_log_std: float | None = None
+    # Fine-tuning (`swarmnav train --init-from`): the training checkpoint whose actor, critic and value
+    # normaliser this run starts from (optimisers and progress start fresh), and the env steps it had trained.
+    init_from: str = ""
+    init_env_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.lr_schedule not in ("curriculum", "stage", "constant"):

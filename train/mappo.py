@@ -17,10 +17,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import NeighbourGraph
 from swarmnav.train.checkpoint import actor_payload, load_checkpoint, save_atomic
 from swarmnav.train.config import Curriculum, MAPPOConfig
-from swarmnav.train.networks import GraphActor, GraphCritic, squashed_gaussian_log_prob
+from swarmnav.train.networks import INIT_LOG_STD, GraphActor, GraphCritic, squashed_gaussian_log_prob
 from swarmnav.train.runner import (
     CurriculumTrainerBase,
     Progress,
@@ -153,7 +154,9 @@ class MAPPOTrainer(CurriculumTrainerBase):
     ) -> None:
         super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
         heads = config.attention_heads
-        self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
+        log_std = INIT_LOG_STD if config.init_log_std is None else config.init_log_std
+        self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads, init_log_std=log_std)
+        self.actor.to(self.device)
         self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
@@ -268,12 +271,33 @@ class MAPPOTrainer(CurriculumTrainerBase):
         stats["action_std"] = float(self.actor.std().mean().detach())
         return buf["rewards"].shape[0] * self.world.n_worlds, stats
 
+    # -- fine-tuning ---------------------------------------------------------------------------
+    def load_networks(self, path: str | Path) -> None:
+        """Start from the actor, critic and value normaliser of another run's checkpoint (fine-tuning).
+
+        The optimisers, progress and RNGs stay this run's own; the networks must have this run's shape.
+        A set ``config.init_log_std`` replaces the loaded exploration std."""
+        ckpt = load_checkpoint(path, kind=TRAINING_KIND)
+        theirs = MAPPOConfig.from_dict(ckpt["config"])
+        for name in ("algo", "hidden_dim", "gnn_layers", "attention_heads", "k"):
+            if getattr(theirs, name) != getattr(self.config, name):
+                raise SwarmnavError(
+                    f"{path}: cannot fine-tune from it: its {name} is {getattr(theirs, name)!r}, this run's is "
+                    f"{getattr(self.config, name)!r}"
+                )
+        for name in ("actor", "critic", "value_norm"):
+            getattr(self, name).load_state_dict(ckpt[name])
+        if self.config.init_log_std is not None:
+            with torch.no_grad():
+                self.actor.log_std.fill_(self.config.init_log_std)
+
     # -- checkpoints ---------------------------------------------------------------------------
     def save_actor(self, path: Path) -> Path:
         stage = min(self.progress.stage, len(self.curriculum.stages) - 1)
         save_atomic(
             actor_payload(
-                self.actor, self.config, self.world_config(stage), trained_env_steps=self.progress.env_steps,
+                self.actor, self.config, self.world_config(stage),
+                trained_env_steps=self.config.init_env_steps + self.progress.env_steps,
                 curriculum=self.curriculum.name, seed=self.seed,
             ),
             path,

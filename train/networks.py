@@ -29,6 +29,7 @@ from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM
 
 _MASK_FILL = -1e9
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+INIT_LOG_STD = -0.5  # a fresh actor's exploration: std 0.61 in u (pre-tanh)
 
 
 class StarAttention(nn.Module):
@@ -118,11 +119,14 @@ def _mlp(sizes: list[int], final_gain: float) -> nn.Sequential:
 class GraphActor(nn.Module):
     """mu = MLP([x_agg_i, o_i]); a = tanh(u), u ~ N(mu, exp(log_std)) with a state-independent log_std."""
 
-    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, action_dim: int = 3, heads: int = 1):
+    def __init__(
+        self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, action_dim: int = 3, heads: int = 1,
+        init_log_std: float = INIT_LOG_STD,
+    ) -> None:  # fmt: skip
         super().__init__()
         self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads)
         self.head = _mlp([hidden_dim + SELF_DIM, hidden_dim, hidden_dim, action_dim], final_gain=0.01)
-        self.log_std = nn.Parameter(torch.full((action_dim,), -0.5))
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
 
     def forward(self, self_features, node_features, edge_features, mask) -> torch.Tensor:
         """The mean mu of the pre-tanh Gaussian, (B, action_dim)."""
