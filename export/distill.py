@@ -38,6 +38,7 @@ class DistillConfig:
     minibatch_size: int = 2048
     lr: float = 2e-3
     seed: int = 0
+    placement: str | None = None  # the worlds' obstacle placement; None: the teacher's (its actor file's world)
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
@@ -62,7 +63,8 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     rng = np.random.default_rng(cfg.seed)
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
     steps_per_round = max(1, cfg.steps // cfg.rounds)
-    worlds = {s: BatchedWorld(scenario_config(s), cfg.n_worlds, k=k,
+    placement = cfg.placement or (meta.get("world") or {}).get("obstacle_placement", "separated")
+    worlds = {s: BatchedWorld(scenario_config(s, placement=placement), cfg.n_worlds, k=k,
                               seed_source=lambda _w: int(rng.integers(0, EVALUATION_SEED_START)))
               for s in SCENARIOS}  # fmt: skip
     graphs = {s: w.reset([int(rng.integers(0, EVALUATION_SEED_START)) for _ in range(cfg.n_worlds)])
@@ -117,6 +119,7 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
         "flops_per_agent": actor_flops_per_agent(cfg.hidden_dim, cfg.gnn_layers, k, heads=cfg.attention_heads),
         "distill_env_steps": cfg.steps,
         "distill_rounds": cfg.rounds,
+        "distill_placement": placement,
     }
     if "schema" not in payload:
         from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION

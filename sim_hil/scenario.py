@@ -14,6 +14,7 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import squared_norm
 
 SCENARIO_OBSTACLES = {"easy": 15, "medium": 30, "hard": 45}
+OBSTACLE_PLACEMENTS = ("separated", "uniform")
 EVALUATION_SEED_START = 1_000_000  # scenario seeds at or above this are held out for evaluation
 _POOL_SIZE = 256
 _MAX_CANDIDATES = 256 * 40
@@ -48,6 +49,10 @@ class WorldConfig:
     d_safe_m: float = 0.4
     min_target_distance_m: float = 2.0
     clearance_m: float = 0.2  # extra free space around starts and targets
+    # How obstacles are placed (the paper says only "randomly placed"): "separated" never lets two overlap (random
+    # sequential addition, the densest reading); "uniform" draws every centre independently and uniformly, so
+    # obstacles may overlap and cluster (InforMARL's navigation scenarios place them so). docs/WORLD.md.
+    obstacle_placement: str = "separated"
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)
     reward_weights: tuple[float, ...] = field(default=(1.0, 10.0, 0.5, 1.0, 1.0, 1.0, 2.5))
 
@@ -58,15 +63,23 @@ class WorldConfig:
             raise ScenarioError(f"--obstacles must be at least 0, got {self.n_obstacles}")
         if self.max_steps < 1:
             raise ScenarioError(f"--max-steps must be at least 1, got {self.max_steps}")
+        if self.obstacle_placement not in OBSTACLE_PLACEMENTS:
+            raise ScenarioError(
+                f"unknown obstacle placement {self.obstacle_placement!r}: choose one of {', '.join(OBSTACLE_PLACEMENTS)}"
+            )
         if len(self.reward_weights) != 7:
             raise ScenarioError("reward_weights needs the paper's 7 weights")
 
 
-def scenario_config(scenario: str = "hard", uavs: int | None = None, obstacles: int | None = None) -> WorldConfig:
-    """The preset `easy`, `medium` or `hard`, with optional overrides of the counts."""
+def scenario_config(
+    scenario: str = "hard", uavs: int | None = None, obstacles: int | None = None, placement: str | None = None
+) -> WorldConfig:
+    """The preset `easy`, `medium` or `hard`, with optional overrides of the counts and the obstacle placement."""
     if scenario not in SCENARIO_OBSTACLES:
         raise ScenarioError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIO_OBSTACLES)}")
     config = WorldConfig(scenario=scenario, n_obstacles=SCENARIO_OBSTACLES[scenario])
+    if placement is not None:
+        config = replace(config, obstacle_placement=placement)
     if uavs is not None:
         config = replace(config, n_uavs=uavs)
     if obstacles is not None:
@@ -140,10 +153,13 @@ def generate_scenario(config: WorldConfig, seed: int) -> Scenario:
         raise ScenarioError("the arena is too small for an obstacle")
 
     where = f"in a {size[0]:g}x{size[1]:g}x{size[2]:g} arena"
-    obstacles = _sequential_fill(
-        rng, config.n_obstacles, np.full(3, r_o), size - r_o, 2 * r_o,
-        lambda pool: np.ones(len(pool), dtype=bool), f"{config.n_obstacles} obstacles {where}",
-    )  # fmt: skip
+    if config.obstacle_placement == "uniform":  # independent centres, fully inside the arena; overlaps allowed
+        obstacles = rng.uniform(np.full(3, r_o), size - r_o, size=(config.n_obstacles, 3))
+    else:
+        obstacles = _sequential_fill(
+            rng, config.n_obstacles, np.full(3, r_o), size - r_o, 2 * r_o,
+            lambda pool: np.ones(len(pool), dtype=bool), f"{config.n_obstacles} obstacles {where}",
+        )  # fmt: skip
     margin = r_u + config.clearance_m
     low, high = np.full(3, margin), size - margin
     obstacle_gap = r_o + r_u + config.clearance_m

@@ -109,6 +109,7 @@ class SilHarness:
         geofence: bool = True,
         trigger: str | None = None,
         position_rate_hz: float = 50.0,
+        placement: str | None = None,
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -122,7 +123,7 @@ class SilHarness:
         from swarmnav.runtime.actor import OnnxActor
 
         OnnxActor(self.policy)  # refuse a bad model before starting anything
-        self.config = scenario_config(scenario, uavs, obstacles)
+        self.config = scenario_config(scenario, uavs, obstacles, placement)
         self.episodes, self.seed, self.clock, self.deployment = episodes, seed, clock, deployment
         self.progress = progress
         self.geofence = geofence
@@ -210,7 +211,8 @@ class SilHarness:
         trajectories = self.work_dir / "trajectories.npz"
         world = self._spawn("vehicles", [
             "-m", "swarmnav.sim_hil.sil_world", "--scenario", self.config.scenario, "--uavs", str(n),
-            "--obstacles", str(self.config.n_obstacles), "--seed", str(self.seed), "--episodes", str(self.episodes),
+            "--obstacles", str(self.config.n_obstacles), "--placement", self.config.obstacle_placement,
+            "--seed", str(self.seed), "--episodes", str(self.episodes),
             "--clock", self.clock, "--swarm", self.swarm, "--runtimes", *runtimes, "--zenoh-port", str(zenoh_port),
             "--vehicle-port-base", str(vehicle_base), "--gcs-port-base", str(gcs_base),
             "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz),
@@ -286,10 +288,10 @@ def _last_counters(child: Child) -> dict:
 def run_sil(
     policy: str | None, scenario: str, episodes: int, seed: int, clock: str, deployment: str,
     json_path: str | None, plot_path: str | None, uavs: int | None = None, obstacles: int | None = None,
-    progress: bool = True, geofence: bool = True,
+    progress: bool = True, geofence: bool = True, placement: str | None = None,
 ) -> int:  # fmt: skip
     harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress,
-                         geofence=geofence)  # fmt: skip
+                         geofence=geofence, placement=placement)  # fmt: skip
     print(f"sil: {harness.policy.name}, {episodes} episodes of {scenario} from seed {seed}, {clock} clock, "
           f"{deployment} deployment; logs in {harness.work_dir}", flush=True)  # fmt: skip
     try:
@@ -311,7 +313,8 @@ def run_sil(
         payload = {
             "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({shown})",
             "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
-            "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles, **s, "wall_s": report.wall_s,
+            "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles,
+            "placement": harness.config.obstacle_placement, **s, "wall_s": report.wall_s,
             "setpoint_latency": report.latency, "counters": report.counters,
             "per_episode": [e.to_json() for e in report.episodes],
         }  # fmt: skip

@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="hard")
     p.add_argument("--uavs", type=int, default=None)
     p.add_argument("--obstacles", type=int, default=None)
+    p.add_argument("--placement", choices=("separated", "uniform"), default=None)
     p.add_argument("--seed", type=int, default=1_000_000)
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         _emit({"event": "episode", "index": len(swarm.results), "result": result.to_json()})
 
     swarm = SimulatedSwarm(
-        scenario_config(args.scenario, args.uavs, args.obstacles), seed=args.seed, clock=args.clock,
+        scenario_config(args.scenario, args.uavs, args.obstacles, args.placement), seed=args.seed, clock=args.clock,
         episodes=args.episodes, position_rate_hz=args.position_rate, vehicle_port_base=args.vehicle_port_base,
         gcs_port_base=args.gcs_port_base, swarm=args.swarm, on_episode_start=announcer.announce, on_episode_end=on_end,
     )  # fmt: skip

@@ -434,9 +434,10 @@ def run_vehicles(
     position_rate_hz: float,
     duration_s: float | None,
     episodes: int | None,
+    placement: str | None = None,
 ) -> int:
     """`swarmnav vehicles`: serve the vehicles until ^C / SIGTERM, duration_s or episodes; print the metrics."""
-    config = scenario_config(scenario, uavs, obstacles)
+    config = scenario_config(scenario, uavs, obstacles, placement)
     if duration_s is not None and duration_s <= 0:
         raise SwarmnavError(f"--duration must be positive, got {duration_s}")
 

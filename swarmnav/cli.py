@@ -22,13 +22,15 @@ def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") 
     p.add_argument("--scenario", choices=SCENARIOS, default=default_scenario)
     p.add_argument("--uavs", type=int, default=None, help="override the preset's number of UAVs (5)")
     p.add_argument("--obstacles", type=int, default=None, help="override the preset's number of obstacles")
+    p.add_argument("--placement", choices=("separated", "uniform"), default=None,
+                   help="obstacle placement: never overlapping (default) or independent uniform (docs/WORLD.md)")  # fmt: skip
 
 
 # -- world ---------------------------------------------------------------------------------------
 def cmd_world(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
-    config = scenario_config(args.scenario, args.uavs, args.obstacles)
+    config = scenario_config(args.scenario, args.uavs, args.obstacles, args.placement)
     scenario = generate_scenario(config, args.seed)
     print(f"scenario {config.scenario} seed {args.seed}: {config.n_uavs} UAVs, {config.n_obstacles} obstacles")
     for i, (s, t) in enumerate(zip(scenario.starts, scenario.targets)):
@@ -94,14 +96,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.metrics import summary_lines
     from swarmnav.sim_hil.scenario import scenario_config
 
-    config = scenario_config(args.scenario, args.uavs, args.obstacles)
+    config = scenario_config(args.scenario, args.uavs, args.obstacles, args.placement)
     if args.max_steps is not None:
         config = dataclasses.replace(config, max_steps=args.max_steps)
     policy = load_policy(args.policy, config)
     k = getattr(policy, "k", 24)
     report = evaluate(policy, config, args.episodes, args.seed, n_worlds=args.worlds, k=k, progress=not args.quiet)
     s = report.summary
-    print(f"{args.policy} on {config.scenario} ({config.n_uavs} UAVs, {config.n_obstacles} obstacles), "
+    print(f"{args.policy} on {config.scenario} ({config.n_uavs} UAVs, "
+          f"{config.n_obstacles} {config.obstacle_placement} obstacles), "
           f"{s['episodes']} episodes from seed {args.seed}:")  # fmt: skip
     print("\n".join(summary_lines(s)))
     meta = getattr(policy, "meta", None) or getattr(getattr(policy, "actor", None), "metadata", None) or {}
@@ -112,7 +115,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.json,
         report.to_json(
             policy=args.policy, scenario=config.scenario, seed=args.seed, uavs=config.n_uavs,
-            obstacles=config.n_obstacles, max_steps=config.max_steps, **extra,
+            obstacles=config.n_obstacles, placement=config.obstacle_placement, max_steps=config.max_steps, **extra,
         ),
     )  # fmt: skip
     return 0
@@ -299,7 +302,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.init_from:
             config = fine_tune_config(config, args.init_from)
         curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
-        trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs)
+        trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs, placement=args.placement)
         if args.init_from:
             trainer.load_networks(args.init_from)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
@@ -331,7 +334,8 @@ def cmd_table(args: argparse.Namespace) -> int:
 def cmd_distill(args: argparse.Namespace) -> int:
     from swarmnav.export.distill import DistillConfig, distill
 
-    cfg = DistillConfig(hidden_dim=args.hidden, gnn_layers=args.layers, steps=args.steps, rounds=args.rounds, seed=args.seed)
+    cfg = DistillConfig(hidden_dim=args.hidden, gnn_layers=args.layers, steps=args.steps, rounds=args.rounds, seed=args.seed,
+                        placement=args.placement)  # fmt: skip
     print(f"wrote {distill(args.teacher, args.out, cfg)}")
     return 0
 
@@ -391,7 +395,7 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
 
     return run_vehicles(
         scenario=args.scenario, seed=args.seed, uavs=args.uavs, obstacles=args.obstacles, clock=args.clock,
-        position_rate_hz=args.position_rate, duration_s=args.duration, episodes=args.episodes,
+        position_rate_hz=args.position_rate, duration_s=args.duration, episodes=args.episodes, placement=args.placement,
     )  # fmt: skip
 
 
@@ -408,7 +412,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.sil import run_sil
 
     return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
-                   args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence)  # fmt: skip
+                   args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence,
+                   placement=args.placement)  # fmt: skip
 
 
 # -- the parser ----------------------------------------------------------------------------------
@@ -464,6 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=5_000_000, help="env steps over the whole curriculum")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--uavs", type=int, default=None)
+    p.add_argument("--placement", choices=("separated", "uniform"), default="separated",
+                   help="obstacle placement of the training worlds (docs/WORLD.md)")  # fmt: skip
     p.add_argument("--worlds", type=int, default=None, help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")
     p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
     p.add_argument("--lr-schedule", choices=("curriculum", "stage", "constant"), default=None,
@@ -489,6 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=10,
                    help="DAgger rounds the steps are split over (each flies the latest student)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--placement", choices=("separated", "uniform"), default=None,
+                   help="obstacle placement of the worlds flown (default: the teacher's)")  # fmt: skip
     p.set_defaults(func=cmd_distill)
 
     p = sub.add_parser("export", help="export an actor checkpoint to ONNX with its contract inside")

@@ -148,3 +148,12 @@ def test_the_failure_split_adds_up_to_every_uav():
     split = render_table([e]).split("## How the UAVs end (hard)")[1]
     assert row(split, "EC-InforMAPPO-CL")[-1] == "0.500 / 0.250 / 0.000 |"
     assert "no-records" not in split.split("Episodes and seeds")[0]
+
+
+def test_uniform_placement_rows_are_marked_and_keep_the_papers_numbers():
+    separated = evaluation("EC-InforMAPPO-CL", "hard", 50.0)
+    uniform = {**evaluation("EC-InforMAPPO-CL", "hard", 80.0), "placement": "uniform"}
+    table = render_table([separated, uniform])
+    hard_success = 2 + 2 * 4 + 1
+    assert row(table, "EC-InforMAPPO-CL")[hard_success] == "50.0 (97.0)"
+    assert row(table, "EC-InforMAPPO-CL [uniform placement]")[hard_success] == "80.0 (97.0)"

@@ -26,9 +26,11 @@ def test_same_seed_same_scenario_and_golden_values():
     np.testing.assert_allclose(a.obstacles[0], [0.845376, 1.631415, 1.361529], atol=1e-6)
 
 
+@pytest.mark.parametrize("placement", ["separated", "uniform"])
 @pytest.mark.parametrize("scenario", ["easy", "medium", "hard"])
-def test_starts_and_targets_are_collision_free_with_margin(scenario):
-    cfg = scenario_config(scenario)
+def test_starts_and_targets_are_collision_free_with_margin(scenario, placement):
+    cfg = scenario_config(scenario, placement=placement)
+    overlapping = 0
     for seed in range(20):
         s = generate_scenario(cfg, seed)
         size = np.array(cfg.arena_size_m)
@@ -37,7 +39,9 @@ def test_starts_and_targets_are_collision_free_with_margin(scenario):
             s.obstacles <= size - cfg.obstacle_radius_m
         )
         od = np.linalg.norm(s.obstacles[:, None] - s.obstacles[None], axis=-1) + np.eye(len(s.obstacles)) * 9
-        assert od.min() >= 2 * cfg.obstacle_radius_m
+        overlapping += int(od.min() < 2 * cfg.obstacle_radius_m)
+        if placement == "separated":
+            assert od.min() >= 2 * cfg.obstacle_radius_m
         gap = cfg.obstacle_radius_m + cfg.uav_radius_m + cfg.clearance_m
         for pts in (s.starts, s.targets):
             assert np.linalg.norm(pts[:, None] - s.obstacles[None], axis=-1).min() >= gap
@@ -46,6 +50,17 @@ def test_starts_and_targets_are_collision_free_with_margin(scenario):
             assert pd.min() >= 2 * cfg.uav_radius_m + cfg.clearance_m
         assert np.all(np.linalg.norm(s.targets - s.starts, axis=-1) >= cfg.min_target_distance_m)
         assert len({tuple(t) for t in s.targets}) == 5
+    if placement == "uniform":  # independent centres overlap in most scenarios of every preset
+        assert overlapping >= 10
+
+
+def test_uniform_placement_is_seeded_and_refuses_unknown_placements():
+    cfg = scenario_config("hard", placement="uniform")
+    a, b = generate_scenario(cfg, 3), generate_scenario(cfg, 3)
+    np.testing.assert_array_equal(a.obstacles, b.obstacles)
+    assert not np.allclose(a.obstacles, generate_scenario(scenario_config("hard"), 3).obstacles)
+    with pytest.raises(ScenarioError, match="unknown obstacle placement 'grid'"):
+        scenario_config("hard", placement="grid")
 
 
 def test_impossible_request_fails_fast_with_a_clear_error():

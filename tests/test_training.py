@@ -148,6 +148,22 @@ def test_fine_tuning_starts_from_another_runs_networks(tmp_path):
     assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["entropy_coef"] == 0.0
 
 
+def test_the_worlds_placement_is_trained_on_recorded_and_resumed(tmp_path):
+    curriculum = Curriculum("test", (Stage("hard", 2 * PER_UPDATE),))
+    t = MAPPOTrainer(MAPPOConfig(**SMALL), curriculum, 0, tmp_path, placement="uniform")
+    t.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    assert t.world.config.obstacle_placement == "uniform"
+    t.close()
+    resumed = MAPPOTrainer.resume(tmp_path)
+    assert resumed.placement == "uniform" and resumed.world.config.obstacle_placement == "uniform"
+    resumed.train(progress_bar=False)
+    _, meta = load_actor(tmp_path / "actor.pt")
+    assert meta["world"]["obstacle_placement"] == "uniform"
+    _, snapshot = load_actor(actor_file_from_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "s.pt"))
+    assert snapshot["world"]["obstacle_placement"] == "uniform"
+    resumed.close()
+
+
 class RandomPolicy:
     name = "random"
 

@@ -87,8 +87,11 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
         meta = {
             "algo": cfg.algo, "hidden_dim": cfg.hidden_dim, "gnn_layers": cfg.gnn_layers, "k": cfg.k,
             "attention_heads": cfg.attention_heads,
-            "world": dataclasses.asdict(scenario_config(stages[stage][0], uavs=payload["n_uavs"])),
-            "trained_env_steps": payload["progress"]["env_steps"], "curriculum": payload["curriculum_name"],
+            "world": dataclasses.asdict(
+                scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
+            ),
+            "trained_env_steps": cfg.init_env_steps + payload["progress"]["env_steps"],
+            "curriculum": payload["curriculum_name"],
             "seed": payload["seed"],
         }  # fmt: skip
         state = payload["actor"]

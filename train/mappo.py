@@ -27,6 +27,7 @@ from swarmnav.train.runner import (
     Progress,
     common_checkpoint,
     curriculum_of,
+    placement_of,
     restore_common,
 )
 
@@ -150,9 +151,13 @@ class MAPPOTrainer(CurriculumTrainerBase):
         out_dir: str | Path,
         *,
         n_uavs: int | None = None,
+        placement: str = "separated",
         checkpoint_every_updates: int = 10,
     ) -> None:
-        super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
+        super().__init__(
+            config, curriculum, seed, out_dir, n_uavs=n_uavs, placement=placement,
+            checkpoint_every_updates=checkpoint_every_updates,
+        )  # fmt: skip
         heads = config.attention_heads
         log_std = INIT_LOG_STD if config.init_log_std is None else config.init_log_std
         self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads, init_log_std=log_std)
@@ -322,7 +327,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
         """Continue the run in ``out_dir`` from its checkpoint, exactly where it stopped."""
         ckpt = load_checkpoint(Path(out_dir) / "checkpoint.pt", kind=TRAINING_KIND)
         config = replace(MAPPOConfig.from_dict(ckpt["config"]), **overrides)
-        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"])
+        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"], placement=placement_of(ckpt))
         for name in ("actor", "critic", "value_norm", "actor_opt", "critic_opt"):
             getattr(trainer, name).load_state_dict(ckpt[name])
         restore_common(trainer, ckpt)

@@ -52,6 +52,7 @@ from swarmnav.train.runner import (
     common_checkpoint,
     curriculum_of,
     load_run_file,
+    placement_of,
     restore_common,
 )
 
@@ -180,9 +181,13 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
         out_dir: str | Path,
         *,
         n_uavs: int | None = None,
+        placement: str = "separated",
         checkpoint_every_updates: int = 25,
     ) -> None:
-        super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
+        super().__init__(
+            config, curriculum, seed, out_dir, n_uavs=n_uavs, placement=placement,
+            checkpoint_every_updates=checkpoint_every_updates,
+        )  # fmt: skip
         self.td3 = config.td3
         self.policy_delay = config.policy_delay if isinstance(config, RMATD3Config) else 1
         N = self.n_agents = self.world_config(0).n_uavs
@@ -359,7 +364,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
         if ckpt["algo"] not in ("rmaddpg", "rmatd3"):
             raise SwarmnavError(f"{out_dir}: holds a {ckpt['algo']} run, not rmaddpg or rmatd3")
         config = replace(RMADDPGConfig.from_dict(ckpt["config"]), **overrides)
-        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"])
+        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"], placement=placement_of(ckpt))
         for name in ("actor", "actor_target", "critics", "critics_target", "actor_opt", "critic_opt", "replay"):
             getattr(trainer, name).load_state_dict(ckpt[name])
         trainer.replay_rng.bit_generator.state = ckpt["replay_rng"]

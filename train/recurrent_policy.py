@@ -41,7 +41,9 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
         stage = min(payload["progress"]["stage"], len(stages) - 1)
         meta = {
             "algo": payload["algo"], "hidden_dim": cfg["hidden_dim"], "k": cfg["k"], "obs_dim": flat_observation_dim(cfg["k"]),
-            "world": dataclasses.asdict(scenario_config(stages[stage][0], uavs=payload["n_uavs"])),
+            "world": dataclasses.asdict(
+                scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
+            ),
             "trained_env_steps": payload["progress"]["env_steps"], "curriculum": payload["curriculum_name"],
             "seed": payload["seed"],
         }  # fmt: skip

@@ -50,6 +50,7 @@ from swarmnav.train.runner import (
     common_checkpoint,
     curriculum_of,
     load_run_file,
+    placement_of,
     restore_common,
 )
 
@@ -65,9 +66,13 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         out_dir: str | Path,
         *,
         n_uavs: int | None = None,
+        placement: str = "separated",
         checkpoint_every_updates: int = 10,
     ) -> None:
-        super().__init__(config, curriculum, seed, out_dir, n_uavs=n_uavs, checkpoint_every_updates=checkpoint_every_updates)
+        super().__init__(
+            config, curriculum, seed, out_dir, n_uavs=n_uavs, placement=placement,
+            checkpoint_every_updates=checkpoint_every_updates,
+        )  # fmt: skip
         self.n_agents = self.world_config(0).n_uavs  # the same in every stage
         self.obs_dim = flat_observation_dim(config.k)
         self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim).to(self.device)
@@ -235,7 +240,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         if ckpt["algo"] != "rmappo":
             raise SwarmnavError(f"{out_dir}: holds a {ckpt['algo']} run, not rmappo")
         config = replace(RMAPPOConfig.from_dict(ckpt["config"]), **overrides)
-        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"])
+        trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"], placement=placement_of(ckpt))
         trainer.actor.load_state_dict(ckpt["actor"])
         trainer.critic.load_state_dict(ckpt["critic"])
         trainer.value_norm.load_state_dict(ckpt["value_norm"])

@@ -167,13 +167,14 @@ class CurriculumTrainerBase:
 
     def __init__(
         self, config, curriculum: Curriculum, seed: int, out_dir: str | Path, *, n_uavs: int | None,
-        checkpoint_every_updates: int,
+        checkpoint_every_updates: int, placement: str = "separated",
     ) -> None:  # fmt: skip
         self.config = config
         self.curriculum = curriculum
         self.seed = seed
         self.out_dir = Path(out_dir)
         self.n_uavs = n_uavs
+        self.placement = placement  # the worlds' obstacle placement (WorldConfig.obstacle_placement)
         self.checkpoint_every_updates = checkpoint_every_updates
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(seed)
@@ -186,7 +187,7 @@ class CurriculumTrainerBase:
         self.recent: list[EpisodeResult] = []
 
     def world_config(self, stage: int) -> WorldConfig:
-        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs)
+        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
 
     def _open_stage(self, stage: int) -> None:
         """Fresh worlds of ``stage``, each on a new training scenario."""
@@ -317,6 +318,7 @@ def common_checkpoint(trainer: CurriculumTrainerBase, kind: str = RECURRENT_TRAI
         "curriculum_name": trainer.curriculum.name,
         "seed": trainer.seed,
         "n_uavs": trainer.n_uavs,
+        "placement": trainer.placement,
         "progress": vars(trainer.progress).copy(),
         "seed_rng": trainer.seed_rng.bit_generator.state,
         "action_rng": trainer.action_rng.get_state(),
@@ -327,6 +329,11 @@ def common_checkpoint(trainer: CurriculumTrainerBase, kind: str = RECURRENT_TRAI
 
 def curriculum_of(ckpt: dict) -> Curriculum:
     return Curriculum(ckpt["curriculum_name"], tuple(Stage(s, n) for s, n in ckpt["curriculum"]))
+
+
+def placement_of(ckpt: dict) -> str:
+    """The obstacle placement a training checkpoint's worlds use (checkpoints written before it existed: separated)."""
+    return ckpt.get("placement", "separated")
 
 
 def restore_common(trainer, ckpt: dict) -> None:
