@@ -45,8 +45,8 @@ def short_episodes(monkeypatch):
     chunks and windows."""
 
     def apply(max_steps=7, obstacles=None):
-        def config(scenario, uavs=None, n_obstacles=None):
-            c = dataclasses.replace(scenario_config(scenario, uavs, n_obstacles), max_steps=max_steps)
+        def config(scenario, uavs=None, n_obstacles=None, placement=None):
+            c = dataclasses.replace(scenario_config(scenario, uavs, n_obstacles, placement), max_steps=max_steps)
             return c if obstacles is None else dataclasses.replace(c, n_obstacles=obstacles)
 
         monkeypatch.setattr(runner_module, "scenario_config", config)  # every trainer's world_config
