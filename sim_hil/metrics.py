@@ -95,8 +95,8 @@ def summarise(results: list[EpisodeResult]) -> dict[str, float | int]:
 
 
 def collision_kind_summary(results: list[EpisodeResult]) -> dict:
-    """Collision events per UAV per episode by what was touched, and the share of UAVs whose first collision was
-    each kind (percent of UAVs); empty where some episode did not record kinds."""
+    """Collision events per UAV per episode by what was touched (COLLISION_KINDS); empty where some episode did not
+    record kinds."""
     if any(r.collision_kinds is None for r in results):
         return {}
     kinds = np.concatenate([r.collision_kinds for r in results])  # (UAVs, 3)

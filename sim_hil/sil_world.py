@@ -28,7 +28,7 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.wire import mission_ack_key, mission_key
 from swarmnav.runtime.zenoh_session import open_session
 from swarmnav.sim_hil.metrics import EpisodeResult
-from swarmnav.sim_hil.scenario import scenario_config
+from swarmnav.sim_hil.scenario import OBSTACLE_PLACEMENTS, scenario_config
 from swarmnav.sim_hil.vehicles import EpisodeStart, SimulatedSwarm
 
 
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="hard")
     p.add_argument("--uavs", type=int, default=None)
     p.add_argument("--obstacles", type=int, default=None)
-    p.add_argument("--placement", choices=("separated", "uniform"), default=None)
+    p.add_argument("--placement", choices=OBSTACLE_PLACEMENTS, default=None)
     p.add_argument("--seed", type=int, default=1_000_000)
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")

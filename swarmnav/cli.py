@@ -16,13 +16,14 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.reports import write_report_json as _write_json
 
 SCENARIOS = ("easy", "medium", "hard")
+PLACEMENTS = ("separated", "uniform")  # sim_hil.scenario.OBSTACLE_PLACEMENTS, kept here so --help imports no numpy
 
 
 def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default=default_scenario)
     p.add_argument("--uavs", type=int, default=None, help="override the preset's number of UAVs (5)")
     p.add_argument("--obstacles", type=int, default=None, help="override the preset's number of obstacles")
-    p.add_argument("--placement", choices=("separated", "uniform"), default=None,
+    p.add_argument("--placement", choices=PLACEMENTS, default=None,
                    help="obstacle placement: never overlapping (default) or independent uniform (docs/WORLD.md)")  # fmt: skip
 
 
@@ -213,7 +214,6 @@ def _trainer_class(algo: str | None):
 
 def parse_config_overrides(config_class, pairs: list[str]) -> dict:
     """`--set KEY=VALUE` pairs as typed overrides of the config dataclass's fields; a bad one is refused in one line."""
-    import dataclasses
     import typing
 
     hints = typing.get_type_hints(config_class)
@@ -469,7 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=5_000_000, help="env steps over the whole curriculum")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--uavs", type=int, default=None)
-    p.add_argument("--placement", choices=("separated", "uniform"), default="separated",
+    p.add_argument("--placement", choices=PLACEMENTS, default="separated",
                    help="obstacle placement of the training worlds (docs/WORLD.md)")  # fmt: skip
     p.add_argument("--worlds", type=int, default=None, help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")
     p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
@@ -496,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=10,
                    help="DAgger rounds the steps are split over (each flies the latest student)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--placement", choices=("separated", "uniform"), default=None,
+    p.add_argument("--placement", choices=PLACEMENTS, default=None,
                    help="obstacle placement of the worlds flown (default: the teacher's)")  # fmt: skip
     p.set_defaults(func=cmd_distill)
 

@@ -94,3 +94,10 @@ def test_reachability_sees_a_wall_of_obstacles_and_a_gap_in_it():
     assert reachability(scenario_config("hard"), 2)["reachable_pct"] == 100.0
     with pytest.raises(ScenarioError, match="at least 1 scenario"):
         reachability(scenario_config("hard"), 0)
+
+
+def test_the_command_line_offers_exactly_the_worlds_placements():
+    from swarmnav.cli import PLACEMENTS
+    from swarmnav.sim_hil.scenario import OBSTACLE_PLACEMENTS
+
+    assert PLACEMENTS == OBSTACLE_PLACEMENTS
