@@ -6,11 +6,17 @@ Subscribes to every vehicle's telemetry of the swarm on Zenoh, ticks (default 10
 vehicles in one process, batched into one onnxruntime call per tick.
 
 Triggers: ``timer`` ticks on the wall clock (flight, realtime SIL); ``telemetry`` ticks as
-soon as every live vehicle has reported since the last tick (one round of lockstep SIL,
+soon as every vehicle of the round has reported since the last tick (one round of lockstep SIL,
 or every vehicle's newest state in real time), or ``round_timeout_s`` after the round's first
 state when some vehicle has not (default: one tick period; lockstep SIL waits longer, see
 docs/FLIGHT.md), or ``round_timeout_s`` after the last tick when no state came at all.
 A tick on the timeout with an incomplete round counts in the ``partial_rounds`` counter.
+The vehicles of a round are the live ones (telemetry fresher than ``stale_neighbour_s``) and
+those that were live or reported at the last tick that anyone reported to; before the first
+such tick and after a new mission, all of the mission's vehicles. So a swarm that was silent
+for a while (a pause, an episode reset) is still waited for as a whole, not ticked on
+whichever vehicle reports first; a vehicle that stopped reporting leaves the rounds once
+its telemetry is stale.
 """
 
 from __future__ import annotations
@@ -78,6 +84,7 @@ class FlyProcess:
         self._lock = threading.Lock()
         self._reported: set[int] = set()  # vehicles heard from since the last tick
         self._round_started_at: float | None = None  # when the first of them was heard
+        self._last_round: set[int] = set(self.mission.vehicle_ids)  # who reported in the last round (see top)
         self.session = open_session(zenoh_config, zenoh_port)
         import zenoh
 
@@ -115,6 +122,7 @@ class FlyProcess:
             mission = parse_mission(json.loads(sample.payload.to_bytes()), "mission update")
             with self._lock:
                 self.core.set_mission(mission)
+                self._last_round = set(mission.vehicle_ids)
         except (SwarmnavError, ValueError, UnicodeDecodeError) as exc:
             with self._lock:
                 self.core.counters.extra["missions_rejected"] = self.core.counters.extra.get("missions_rejected", 0) + 1
@@ -123,9 +131,10 @@ class FlyProcess:
         self._mission_ack.put(json.dumps(mission.scenario))
 
     def _round_complete(self) -> bool:
-        """Telemetry trigger: every live vehicle has reported since the last tick (in lockstep: one world step)."""
-        live = self.core.live_vehicles()
-        return bool(live) and live <= self._reported
+        """Telemetry trigger: every vehicle of the round has reported since the last tick (in lockstep: one
+        world step). The round's vehicles are the live ones and the last round's (see the module docstring)."""
+        expected = (self.core.live_vehicles() | self._last_round) & set(self.core.mission.vehicle_ids)
+        return bool(expected) and expected <= self._reported
 
     def tick_once(self) -> int:
         with self._lock:
@@ -134,6 +143,8 @@ class FlyProcess:
 
     def _tick_locked(self) -> list:
         setpoints = self.core.tick()
+        if self._reported:  # an idle tick (nobody heard) keeps the last round's vehicles
+            self._last_round = self._reported | self.core.live_vehicles()
         self._reported.clear()
         self._round_started_at = None
         return setpoints

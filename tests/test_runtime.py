@@ -265,26 +265,49 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
                 if t.vehicle in vehicles:
                     pubs[t.vehicle].put(encode_telemetry(t))
 
-        report(100, everyone)  # the first round: everyone is live from here on
-        assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 100} == everyone, 10.0)
-        # the very first states can race the runtime's first tick (one vehicle heard, so everyone heard):
-        # whatever partial round that gives is over after one round timeout, and is not counted below
-        time.sleep(0.5)
-        partial_before = proc.counters().get("partial_rounds", 0)
-        # (with no state at all the runtime still ticks every 0.4 s, on what it has: t_boot_ms 100 here)
-        # the next step's states come in one by one, the last 0.15 s late (more than the 0.1 s tick period,
-        # well inside the 0.4 s round timeout)
-        report(200, everyone - {5})
-        time.sleep(0.15)
-        assert not [sp for _, sp in got if sp.t_boot_ms == 200], "ticked before the round was whole"
-        report(200, {5})
-        assert wait_for(lambda: {sp.vehicle for _, sp in got if sp.t_boot_ms == 200} == everyone, 5.0)
-        assert len([sp for _, sp in got if sp.t_boot_ms == 200]) == len(everyone)  # one tick, on the whole round
-        assert proc.counters().get("partial_rounds", 0) == partial_before
+        def first_tick_on(t_boot_ms) -> set[int]:
+            """The vehicles of the first tick that had a state of this step (idle ticks may follow it)."""
+            this_step = [sp for _, sp in got if sp.t_boot_ms == t_boot_ms]
+            first = min((sp.t_wall_ns for sp in this_step), default=None)
+            return {sp.vehicle for sp in this_step if sp.t_wall_ns == first}
+
+        whole = lambda t_boot: {sp.vehicle for _, sp in got if sp.t_boot_ms == t_boot} == everyone  # noqa: E731
+        # the first round is the whole mission, even though nobody was heard before it
+        report(100, everyone)
+        assert wait_for(lambda: whole(100), 10.0)
+        assert first_tick_on(100) == everyone  # one tick, on every vehicle's state
+        assert proc.counters().get("partial_rounds", 0) == 0
+        # then the swarm pauses for longer than stale_neighbour_s (an episode reset): everyone's state is stale
+        # (with no state at all the runtime still ticks every 0.4 s, on what it has: t_boot_ms 100 here).
+        # The next step's states come in one by one, the last 0.15 s late (more than the 0.1 s tick period,
+        # well inside the 0.4 s round timeout): the round still waits for everyone.
+        # On a loaded machine this thread can stall past the timeout, and then a tick on the timeout is right:
+        # such a try is not judged, and the next world step tries again.
+        pause_s = SafetyConfig().stale_neighbour_s + 0.2
+        for t_boot in range(200, 1200, 100):
+            time.sleep(pause_s)
+            partial_before = proc.counters().get("partial_rounds", 0)
+            t_first = time.monotonic()
+            report(t_boot, everyone - {5})
+            time.sleep(0.15)
+            early = [sp for _, sp in got if sp.t_boot_ms == t_boot]
+            stalled = time.monotonic() - t_first >= 0.3
+            report(t_boot, {5})
+            assert wait_for(lambda step=t_boot: whole(step), 5.0)
+            if stalled:
+                time.sleep(0.5)  # whatever partial round vehicle 5's late state opened is over
+                continue
+            assert not early, "ticked before the round was whole"
+            assert first_tick_on(t_boot) == everyone  # one tick, on the whole round
+            assert proc.counters().get("partial_rounds", 0) == partial_before
+            break
+        else:
+            pytest.fail("the test thread stalled past the round timeout in every try: the machine is overloaded")
         # a vehicle that never reports: the tick comes anyway, on the round timeout, counted
+        t_boot += 100
         t_sent = time.monotonic()
-        report(300, everyone - {5})
-        assert wait_for(lambda: any(sp.t_boot_ms == 300 for _, sp in got), 5.0)
-        first = min(t for t, sp in got if sp.t_boot_ms == 300)
+        report(t_boot, everyone - {5})
+        assert wait_for(lambda step=t_boot: any(sp.t_boot_ms == step for _, sp in got), 5.0)
+        first = min(t for t, sp in got if sp.t_boot_ms == t_boot)
         assert first - t_sent >= 0.3  # waited for vehicle 5 (0.4 s after the round's first state)
         assert proc.counters()["partial_rounds"] == partial_before + 1
