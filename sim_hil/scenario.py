@@ -15,6 +15,9 @@ from swarmnav.runtime.graph import squared_norm
 
 SCENARIO_OBSTACLES = {"easy": 15, "medium": 30, "hard": 45}
 OBSTACLE_PLACEMENTS = ("separated", "uniform")
+# When the collision term's -100 is paid: "event" once when a contact begins (per thing touched), "contact" for
+# every step in contact (per thing touched). Evaluation counts events either way (docs/WORLD.md).
+COLLISION_REWARDS = ("event", "contact")
 EVALUATION_SEED_START = 1_000_000  # scenario seeds at or above this are held out for evaluation
 _POOL_SIZE = 256
 _MAX_CANDIDATES = 256 * 40
@@ -55,6 +58,7 @@ class WorldConfig:
     obstacle_placement: str = "separated"
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)
     reward_weights: tuple[float, ...] = field(default=(1.0, 10.0, 0.5, 1.0, 1.0, 1.0, 2.5))
+    collision_reward: str = "event"  # COLLISION_REWARDS; only the reward depends on it, never the metrics
 
     def __post_init__(self) -> None:
         if self.n_uavs < 1:
@@ -66,6 +70,10 @@ class WorldConfig:
         if self.obstacle_placement not in OBSTACLE_PLACEMENTS:
             raise ScenarioError(
                 f"unknown obstacle placement {self.obstacle_placement!r}: choose one of {', '.join(OBSTACLE_PLACEMENTS)}"
+            )
+        if self.collision_reward not in COLLISION_REWARDS:
+            raise ScenarioError(
+                f"unknown collision reward {self.collision_reward!r}: choose one of {', '.join(COLLISION_REWARDS)}"
             )
         if len(self.reward_weights) != 7:
             raise ScenarioError("reward_weights needs the paper's 7 weights")

@@ -9,7 +9,8 @@ give the surface distance d_other to every obstacle or UAV within d_safe.
 Walls: the arena is a closed box. A UAV whose sphere would cross a wall is stopped
 at the wall (position clamped, the velocity into the wall zeroed); touching a wall is
 a collision, like touching an obstacle. A collision is counted once when a contact
-begins (per UAV and per thing touched); the UAV is not removed.
+begins (per UAV and per thing touched); the UAV is not removed. The reward's -100 is paid
+per event too, or, with WorldConfig.collision_reward "contact", for every step in contact.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def reward_terms(
     """The paper's seven reward terms, unweighted, stacked on the last axis (REWARD_TERMS order).
 
     d_prev, d: distance to target before and after the step; velocity, to_target: (..., 3)
-    after the step; new_collisions: collision events this step; d_other: surface distance
+    after the step; new_collisions: the collisions this step pays for (events, or contacts under
+    config.collision_reward "contact"); d_other: surface distance
     to the nearest obstacle or other UAV (inf if none within d_safe); first_arrival: bool.
     The orientation term is 0 at zero speed or at the target, where the angle is undefined.
     """
@@ -278,7 +280,8 @@ class BatchedWorld:
         d = np.sqrt(squared_norm(to_target))
         at_target = d <= c.d_min_m
         first_arrival = at_target & ~self._arrived
-        terms = reward_terms(self._distance, d, v, to_target, new_collisions, d_other, first_arrival, c)
+        penalised = new_collisions if c.collision_reward == "event" else contact.sum(-1)
+        terms = reward_terms(self._distance, d, v, to_target, penalised, d_other, first_arrival, c)
         rewards = terms @ np.asarray(c.reward_weights)
         rewards[frozen] = 0.0
         new_collisions[frozen] = 0

@@ -63,6 +63,29 @@ def test_obstacle_contact_is_counted_once_when_it_begins_and_again_after_leaving
     assert w._collision_kinds[0, 0].tolist() == [1, 0, 0]
 
 
+def test_collision_reward_per_event_or_per_step_in_contact_counts_the_same_events():
+    """collision_reward "contact" pays -100 for every step UAV 0 spends inside the obstacle; "event" once.
+    The same flight, so every other reward term is equal, and the collision counts are the same."""
+    from dataclasses import replace
+
+    flights = {}
+    for mode in ("event", "contact"):
+        w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], replace(CFG, collision_reward=mode))
+        rewards, in_contact = [], []
+        for _ in range(25):
+            rewards.append(w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]])).rewards[0, 0])
+            in_contact.append(bool(w._contacts[0, 0].any()))
+        flights[mode] = (np.array(rewards), np.array(in_contact), int(w._collisions[0, 0]))
+    (r_event, contact, n_event), (r_contact, contact2, n_contact) = flights["event"], flights["contact"]
+    assert (contact == contact2).all() and contact.sum() >= 2  # several steps inside the obstacle
+    assert n_event == n_contact == 1
+    weight = CFG.reward_weights[5]
+    # the first step of contact costs the same; every further step costs another -100 under "contact"
+    np.testing.assert_allclose(r_event - r_contact, 100.0 * weight * (contact & np.roll(contact, 1) & (np.arange(25) > 0)))
+    with pytest.raises(ValueError, match="unknown collision reward 'often'"):
+        replace(CFG, collision_reward="often")
+
+
 def test_uav_uav_contact_is_a_collision_for_both():
     w = world_with([[1, 3, 1], [2, 3, 1]], [[4, 1, 1], [4, 5, 1]], FAR_OBSTACLE)
     for _ in range(6):

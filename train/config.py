@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.sim_hil.scenario import COLLISION_REWARDS
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
@@ -45,6 +46,9 @@ class MAPPOConfig:
     # decay in every stage (the first shipped run: it starved the short easy stage, docs/TRAINING.md);
     # "constant" is MAPPO's default.
     lr_schedule: str = "curriculum"
+    # The training worlds' collision reward (WorldConfig.collision_reward): "event" pays -100 when a contact begins,
+    # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
+    collision_reward: str = "event"
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
@@ -59,6 +63,8 @@ class MAPPOConfig:
     def __post_init__(self) -> None:
         if self.lr_schedule not in ("curriculum", "stage", "constant"):
             raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
+        if self.collision_reward not in COLLISION_REWARDS:
+            raise SwarmnavError(f"unknown collision_reward {self.collision_reward!r}: {' or '.join(COLLISION_REWARDS)}")
         if self.algo not in GRAPH_ALGORITHMS:
             raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 

@@ -187,7 +187,9 @@ class CurriculumTrainerBase:
         self.recent: list[EpisodeResult] = []
 
     def world_config(self, stage: int) -> WorldConfig:
-        return scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
+        config = scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
+        # the training reward's collision term (MAPPOConfig.collision_reward; the baselines' configs have none)
+        return dataclasses.replace(config, collision_reward=getattr(self.config, "collision_reward", "event"))
 
     def _open_stage(self, stage: int) -> None:
         """Fresh worlds of ``stage``, each on a new training scenario."""
