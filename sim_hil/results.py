@@ -139,6 +139,8 @@ def render_table(evaluations: list[dict]) -> str:
     lines.extend(render_claims(rows))
     lines.append("")
     lines.extend(render_failures(rows))
+    lines.extend(render_distillation(evaluations))
+    lines.extend(render_sil_agreement(evaluations))
     lines.append("Episodes and seeds per cell:")
     lines.append("")
     for label, by_scenario in rows.items():
@@ -177,6 +179,123 @@ def render_failures(rows: dict[str, dict[str, dict]], scenario: str = "hard") ->
         kinds = rows[label][scenario].get("collision_frequency_by_kind")
         split = " / ".join(f"{kinds[k]:.3f}" for k in COLLISION_KINDS) if kinds else "-"
         lines.append(f"| {label} | " + " | ".join(f"{o[n]:.1f}" for n in names) + f" | {split} |")
+    return lines + [""]
+
+
+# -- the same episodes flown two ways: teacher / student / ONNX, and SIL / in-process -----------------------
+def policy_key(e: dict) -> str:
+    """The policy file as RUN/FILE (``ec-informappo-cl20m/student.onnx``), whether the JSON holds it relative or
+    absolute."""
+    path = Path(e.get("policy", "?"))
+    return f"{path.parent.name}/{path.name}"
+
+
+def episode_outcomes(e: dict) -> dict[int, tuple]:
+    """Each episode's outcome by scenario seed: every UAV's (arrived, collided). Empty without per-episode records."""
+    return {
+        x["seed"]: tuple((bool(a), c > 0) for a, c in zip(x["arrived"], x["collisions"]))
+        for x in e.get("per_episode") or []
+    }
+
+
+def differing_episodes(a: dict, b: dict) -> tuple[int, int] | None:
+    """(episodes of ``a`` whose outcome differs in ``b``, episodes compared); None unless b flew all of a's."""
+    oa, ob = episode_outcomes(a), episode_outcomes(b)
+    if not oa or not set(oa) <= set(ob):
+        return None
+    return sum(oa[s] != ob[s] for s in oa), len(oa)
+
+
+def _world_of(e: dict) -> tuple:
+    return (e["scenario"], e.get("placement", "separated"), e.get("seed"))
+
+
+def _rates(e: dict) -> str:
+    return f"{e['success_rate']:.1f} / {e['collision_rate']:.1f}"
+
+
+def render_distillation(evaluations: list[dict]) -> list[str]:
+    """Teacher (actor.pt), student (student.pt) and its ONNX export (student.onnx) on the same episodes."""
+    roles = {"actor.pt": "teacher", "student.pt": "student", "student.onnx": "onnx"}
+    groups: dict[tuple, dict[str, dict]] = {}
+    for e in evaluations:
+        key = policy_key(e)
+        run, name = key.split("/", 1)
+        if name in roles and "clock" not in e:
+            groups.setdefault((run, *_world_of(e)), {})[roles[name]] = e
+    rows = [(k, g) for k, g in groups.items() if "teacher" in g and "student" in g]
+    if not rows:
+        return []
+    lines = [
+        "## Distillation and export: teacher, student and ONNX on the same episodes",
+        "",
+        "Success / collision % of a run's teacher (actor.pt), its distilled student (student.pt) and the student's "
+        "ONNX export (student.onnx, run by onnxruntime), each evaluated in process on the same scenario seeds; "
+        "the last column counts the episodes in which any UAV ends differently (arrived, collided) under ONNX than "
+        "under torch (docs/EXPORT.md).",
+        "",
+        "| run | scenario | placement | episodes | teacher | student | student - teacher (success) | ONNX "
+        "| ONNX vs torch: episodes that differ |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (run, scenario, placement, _seed), g in sorted(rows, key=lambda r: (r[0][0], r[0][2], SCENARIOS.index(r[0][1]))):
+        t, st, onnx = g["teacher"], g["student"], g.get("onnx")
+        delta = st["success_rate"] - t["success_rate"]
+        parity = differing_episodes(onnx, st) if onnx else None
+        lines.append(
+            f"| {run} | {scenario} | {placement} | {st['episodes']} | {_rates(t)} | {_rates(st)} | {delta:+.1f} | "
+            f"{_rates(onnx) if onnx else '-'} | {f'{parity[0]} of {parity[1]}' if parity else '-'} |"
+        )
+    return lines + [""]
+
+
+def _latency_text(e: dict) -> str:
+    lat = e.get("setpoint_latency") or {}
+    if "median_us" not in lat:
+        return "-"
+    return f"{lat['median_us'] / 1000:.2f} / {lat['p99_us'] / 1000:.2f}"
+
+
+def render_sil_agreement(evaluations: list[dict]) -> list[str]:
+    """Every SIL run against the same policy file flown in process on the same episodes (and a realtime run
+    against lockstep SIL on them too)."""
+    sil = [e for e in evaluations if "clock" in e]
+    if not sil:
+        return []
+    lines = [
+        "## SIL against the in-process evaluation",
+        "",
+        "Each `swarmnav sil` run (the exported actor flown through the runtime, Zenoh, the bridges and MAVLink "
+        "vehicles, docs/FLIGHT.md) beside `swarmnav eval` of the same ONNX file on the same scenario seeds, and a "
+        "realtime run beside the lockstep run on its seeds: episodes in which any UAV ends differently (arrived, "
+        "collided). Latency: from a vehicle's state to the setpoint that answers it, at the vehicles, median / "
+        "p99 ms.",
+        "",
+        "| SIL run | placement | episodes | success / collision % | compared with | on these episodes "
+        "| episodes that differ | setpoint latency ms |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for e in sorted(sil, key=lambda e: (policy_key(e), e.get("placement", "separated"), e["clock"])):
+        refs = [r for r in evaluations if r is not e and policy_key(r) == policy_key(e) and _world_of(r)[:2] == _world_of(e)[:2]]
+        refs = [r for r in refs if "clock" not in r or (e["clock"] == "realtime" and r["clock"] == "lockstep")]
+        compared = []
+        for r in sorted(refs, key=lambda r: "clock" in r):
+            diff = differing_episodes(e, r)
+            if diff is None:
+                continue
+            seeds = set(episode_outcomes(e))
+            same = [x for x in r["per_episode"] if x["seed"] in seeds]
+            arrived = np.concatenate([x["arrived"] for x in same]).astype(bool)
+            collided = np.concatenate([x["collisions"] for x in same]) > 0
+            name = f"SIL {r['clock']}" if "clock" in r else "in-process eval"
+            compared.append((name, f"{100 * (arrived & ~collided).mean():.1f} / {100 * collided.mean():.1f}", diff))
+        if not compared:
+            compared = [("-", "-", None)]
+        for name, rates, diff in compared:
+            lines.append(
+                f"| {e['clock']}, {policy_key(e)} | {e.get('placement', 'separated')} | {e['episodes']} | {_rates(e)} | "
+                f"{name} | {rates} | {f'{diff[0]} of {diff[1]}' if diff else '-'} | {_latency_text(e)} |"
+            )
     return lines + [""]
 
 

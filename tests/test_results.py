@@ -157,3 +157,36 @@ def test_uniform_placement_rows_are_marked_and_keep_the_papers_numbers():
     hard_success = 2 + 2 * 4 + 1
     assert row(table, "EC-InforMAPPO-CL")[hard_success] == "50.0 (97.0)"
     assert row(table, "EC-InforMAPPO-CL [uniform placement]")[hard_success] == "80.0 (97.0)"
+
+
+def flown(policy, label, success_by_seed, **extra):
+    """An evaluation of `policy` whose episode of seed s has one UAV, successful when success_by_seed[s]."""
+    e = {**evaluation(label, "hard", 100.0 * sum(success_by_seed.values()) / len(success_by_seed)), "policy": policy,
+         "episodes": len(success_by_seed), **extra}  # fmt: skip
+    e["per_episode"] = [{"seed": s, "arrived": [True], "collisions": [0 if ok else 1], "returns": [0.0]}
+                        for s, ok in success_by_seed.items()]  # fmt: skip
+    return e
+
+
+def test_distillation_and_sil_sections_count_the_episodes_that_end_differently():
+    seeds = {1_000_000 + i: i % 2 == 0 for i in range(10)}
+    flipped = {**seeds, 1_000_001: True}  # one episode ends differently
+    teacher = flown("/abs/policies/run-a/actor.pt", "T", seeds)
+    student = flown("policies/run-a/student.pt", "S", seeds)
+    onnx = flown("policies/run-a/student.onnx", "S (ONNX)", flipped)
+    lockstep = flown("policies/run-a/student.onnx", "SIL lockstep", seeds, clock="lockstep",
+                     setpoint_latency={"median_us": 2500.0, "p99_us": 7000.0})  # fmt: skip
+    first_four = dict(list(flipped.items())[:4])
+    realtime = flown("policies/run-a/student.onnx", "SIL realtime", first_four, clock="realtime")
+    other_world = flown("policies/run-a/student.onnx", "other", seeds, placement="uniform")
+    table = render_table([teacher, student, onnx, lockstep, realtime, other_world])
+    distil = table.split("## Distillation")[1].split("##")[0]
+    assert row(distil, "run-a")[1:4] == ["hard", "separated", "10"]
+    assert row(distil, "run-a")[-1] == "1 of 10 |"  # ONNX against student.pt on the same seeds
+    sil = [line.split(" | ") for line in table.split("## SIL against")[1].splitlines() if line.startswith("| ")][1:]
+    by = {(r[0], r[4]): r for r in sil}
+    assert by[("| lockstep, run-a/student.onnx", "in-process eval")][6] == "1 of 10"  # the uniform eval is not used
+    assert by[("| lockstep, run-a/student.onnx", "in-process eval")][7] == "2.50 / 7.00 |"
+    assert by[("| realtime, run-a/student.onnx", "SIL lockstep")][6] == "1 of 4"
+    assert by[("| realtime, run-a/student.onnx", "in-process eval")][6] == "0 of 4"
+    assert by[("| realtime, run-a/student.onnx", "in-process eval")][7] == "- |"  # no latency recorded
