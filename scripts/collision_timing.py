@@ -1,5 +1,6 @@
 """When and where a policy's collisions begin: before or after the UAV's first arrival, at which step of the
-episode, at what speed, how far from the target, and which wall (side walls or floor/ceiling).
+episode, at what speed, how far from the target, and which wall (side walls or floor/ceiling); and how many
+steps each UAV spends in contact (InforMARL counts its collisions so, once per step in contact).
 
     python scripts/collision_timing.py POLICY [--scenario hard] [--placement uniform] [--episodes 200] [--seed 1500000]
 
@@ -35,7 +36,7 @@ def main() -> None:
     low, high = config.uav_radius_m, np.asarray(config.arena_size_m) - config.uav_radius_m
     events: list[tuple[int, int, bool, float, float]] = []  # kind, step, after arrival, speed, distance to target
     wall_axes = np.zeros(3, dtype=int)
-    n_uavs = 0
+    n_uavs, contact_steps = 0, 0
     for start in range(args.seed, args.seed + args.episodes, BATCH):
         batch = min(BATCH, args.seed + args.episodes - start)
         world = BatchedWorld(config, batch, seed_source=lambda _w: None)  # no new episodes: worlds just stop
@@ -48,6 +49,7 @@ def main() -> None:
                 step += 1
                 began = np.maximum(world._collision_kinds - kinds, 0)
                 began[~active] = 0
+                contact_steps += int(world._contacts[active].any(-1).sum())
                 for b, i, k in zip(*np.nonzero(began)):
                     p_i = world.positions[b, i]
                     events.append((int(k), step, bool(arrived[b, i]), float(np.linalg.norm(world.velocities[b, i])),
@@ -68,6 +70,8 @@ def main() -> None:
               f"step median {np.median(steps):.0f} (first 10 steps {np.mean(steps <= 10) * 100:.0f} %), "
               f"speed median {np.median(speed):.2f} m/s, target {np.median(dist):.2f} m away (median)")  # fmt: skip
     print(f"  wall contacts by axis: x {wall_axes[0]}, y {wall_axes[1]}, z (floor/ceiling) {wall_axes[2]}")
+    print(f"  collision frequency {len(events) / n_uavs:.3f} events per UAV per episode; counted once per step in "
+          f"contact instead: {contact_steps / n_uavs:.3f}")
 
 
 if __name__ == "__main__":
