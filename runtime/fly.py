@@ -133,7 +133,7 @@ class FlyProcess:
     def _round_complete(self) -> bool:
         """Telemetry trigger: every vehicle of the round has reported since the last tick (in lockstep: one
         world step). The round's vehicles are the live ones and the last round's (see the module docstring)."""
-        expected = (self.core.live_vehicles() | self._last_round) & set(self.core.mission.vehicle_ids)
+        expected = self.core.live_vehicles() | self._last_round
         return bool(expected) and expected <= self._reported
 
     def tick_once(self) -> int:
@@ -144,7 +144,8 @@ class FlyProcess:
     def _tick_locked(self) -> list:
         setpoints = self.core.tick()
         if self._reported:  # an idle tick (nobody heard) keeps the last round's vehicles
-            self._last_round = self._reported | self.core.live_vehicles()
+            # (_reported may hold vehicles the mission does not know: the core dropped their telemetry)
+            self._last_round = (self._reported | self.core.live_vehicles()) & set(self.core.mission.vehicle_ids)
         self._reported.clear()
         self._round_started_at = None
         return setpoints

@@ -206,6 +206,14 @@ def differing_episodes(a: dict, b: dict) -> tuple[int, int] | None:
     return sum(oa[s] != ob[s] for s in oa), len(oa)
 
 
+def rates_on(e: dict, seeds) -> str:
+    """Success / collision % of ``e``'s UAVs on the episodes of these seeds (all of which ``e`` flew)."""
+    outcomes = episode_outcomes(e)
+    uavs = [uav for s in seeds for uav in outcomes[s]]
+    success = 100 * np.mean([arrived and not collided for arrived, collided in uavs])
+    return f"{success:.1f} / {100 * np.mean([collided for _, collided in uavs]):.1f}"
+
+
 def _world_of(e: dict) -> tuple:
     return (e["scenario"], e.get("placement", "separated"), e.get("seed"))
 
@@ -283,12 +291,8 @@ def render_sil_agreement(evaluations: list[dict]) -> list[str]:
             diff = differing_episodes(e, r)
             if diff is None:
                 continue
-            seeds = set(episode_outcomes(e))
-            same = [x for x in r["per_episode"] if x["seed"] in seeds]
-            arrived = np.concatenate([x["arrived"] for x in same]).astype(bool)
-            collided = np.concatenate([x["collisions"] for x in same]) > 0
             name = f"SIL {r['clock']}" if "clock" in r else "in-process eval"
-            compared.append((name, f"{100 * (arrived & ~collided).mean():.1f} / {100 * collided.mean():.1f}", diff))
+            compared.append((name, rates_on(r, episode_outcomes(e)), diff))
         if not compared:
             compared = [("-", "-", None)]
         for name, rates, diff in compared:
