@@ -18,7 +18,7 @@ import torch
 from swarmnav.export.onnx_export import sha256_of
 from swarmnav.runtime.actor import INPUT_NAMES
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, scenario_config
+from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, LEGACY_PLACEMENT, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import ACTOR_KIND, load_actor, save_atomic
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
@@ -63,7 +63,7 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     rng = np.random.default_rng(cfg.seed)
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
     steps_per_round = max(1, cfg.steps // cfg.rounds)
-    placement = cfg.placement or (meta.get("world") or {}).get("obstacle_placement", "separated")
+    placement = cfg.placement or (meta.get("world") or {}).get("obstacle_placement", LEGACY_PLACEMENT)
     worlds = {s: BatchedWorld(scenario_config(s, placement=placement), cfg.n_worlds, k=k,
                               seed_source=lambda _w: int(rng.integers(0, EVALUATION_SEED_START)))
               for s in SCENARIOS}  # fmt: skip

@@ -17,7 +17,7 @@ import numpy as np
 
 from swarmnav.cli import load_policy
 from swarmnav.sim_hil.metrics import COLLISION_KINDS
-from swarmnav.sim_hil.scenario import OBSTACLE_PLACEMENTS, SCENARIO_OBSTACLES, scenario_config
+from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, OBSTACLE_PLACEMENTS, SCENARIO_OBSTACLES, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 
 BATCH = 25
@@ -27,7 +27,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("policy")
     p.add_argument("--scenario", default="hard", choices=tuple(SCENARIO_OBSTACLES))
-    p.add_argument("--placement", default="separated", choices=OBSTACLE_PLACEMENTS)
+    p.add_argument("--placement", default=DEFAULT_PLACEMENT, choices=OBSTACLE_PLACEMENTS)
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=1_500_000)
     args = p.parse_args()

@@ -7,11 +7,11 @@
 #
 # Every figure lands as JSON in DEST_DIR (and results/sil/); `swarmnav table` turns them into docs/RESULTS.md.
 # EPISODES (default 1000) and SEED (default 1000000) are the paper's evaluation protocol; DISTILL_ROUNDS (default 10)
-# splits the distillation's 300k env steps into that many DAgger rounds; PLACEMENT (default separated) is the obstacle
+# splits the distillation's 300k env steps into that many DAgger rounds; PLACEMENT (default box) is the obstacle
 # placement of every world flown (docs/WORLD.md).
 set -euo pipefail
 run=${1:?run folder}; dest=${2:?destination folder}; label=${3:?results-table label}
-episodes=${EPISODES:-1000}; seed=${SEED:-1000000}; placement=${PLACEMENT:-separated}
+episodes=${EPISODES:-1000}; seed=${SEED:-1000000}; placement=${PLACEMENT:-box}
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p "$dest" results/sil
 if [ -f "$run/actor.pt" ]; then

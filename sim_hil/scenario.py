@@ -14,7 +14,10 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import squared_norm
 
 SCENARIO_OBSTACLES = {"easy": 15, "medium": 30, "hard": 45}
-OBSTACLE_PLACEMENTS = ("separated", "uniform")
+OBSTACLE_PLACEMENTS = ("box", "separated", "uniform")
+DEFAULT_PLACEMENT = "box"  # the paper's words; see WorldConfig.obstacle_placement and docs/WORLD.md
+# Evaluation JSONs and training checkpoints written before the placement was recorded (sessions 1-5) flew this one.
+LEGACY_PLACEMENT = "separated"
 # When the collision term's -100 is paid: "event" once when a contact begins (per thing touched), "contact" for
 # every step in contact (per thing touched). Evaluation counts events either way (docs/WORLD.md).
 COLLISION_REWARDS = ("event", "contact")
@@ -52,10 +55,12 @@ class WorldConfig:
     d_safe_m: float = 0.4
     min_target_distance_m: float = 2.0
     clearance_m: float = 0.2  # extra free space around starts and targets
-    # How obstacles are placed (the paper says only "randomly placed"): "separated" never lets two overlap (random
-    # sequential addition, the densest reading); "uniform" draws every centre independently and uniformly, so
-    # obstacles may overlap and cluster (InforMARL's navigation scenarios place them so). docs/WORLD.md.
-    obstacle_placement: str = "separated"
+    # How obstacles are placed. The paper: "randomly placed in a 3D bounding box of size 6 x 6 x 2". "box" (the
+    # default since session 8) reads it literally: every centre drawn uniformly anywhere in the box, so obstacles may
+    # overlap and an obstacle near a wall, the floor or the ceiling reaches through it. "uniform" keeps every
+    # obstacle fully inside the arena (overlaps allowed); "separated" (sessions 1-7's default) also never lets two
+    # overlap (random sequential addition, the densest reading). docs/WORLD.md.
+    obstacle_placement: str = DEFAULT_PLACEMENT
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)
     reward_weights: tuple[float, ...] = field(default=(1.0, 10.0, 0.5, 1.0, 1.0, 1.0, 2.5))
     collision_reward: str = "event"  # COLLISION_REWARDS; only the reward depends on it, never the metrics
@@ -151,7 +156,7 @@ def _far_from(candidates: np.ndarray, points: np.ndarray, min_distance: float) -
 
 
 def generate_scenario(config: WorldConfig, seed: int) -> Scenario:
-    """Obstacles (non-overlapping, inside the arena), then a start and a target per UAV."""
+    """Obstacles (placed as ``config.obstacle_placement`` says), then a start and a target per UAV."""
     if seed < 0:
         raise ScenarioError(f"scenario seeds are non-negative, got {seed}")
     rng = np.random.default_rng(seed)
@@ -163,6 +168,8 @@ def generate_scenario(config: WorldConfig, seed: int) -> Scenario:
     where = f"in a {size[0]:g}x{size[1]:g}x{size[2]:g} arena"
     if config.obstacle_placement == "uniform":  # independent centres, fully inside the arena; overlaps allowed
         obstacles = rng.uniform(np.full(3, r_o), size - r_o, size=(config.n_obstacles, 3))
+    elif config.obstacle_placement == "box":  # independent centres anywhere in the box; overlaps allowed
+        obstacles = rng.uniform(np.zeros(3), size, size=(config.n_obstacles, 3))
     else:
         obstacles = _sequential_fill(
             rng, config.n_obstacles, np.full(3, r_o), size - r_o, 2 * r_o,

@@ -36,7 +36,7 @@ from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The best shipped student (docs/RESULTS.md); policies/ec-informappo-cl is the 5M-step run of the paper's budget.
-DEFAULT_POLICY = REPO_ROOT / "policies" / "ec-informappo-cl20m" / "student.onnx"
+DEFAULT_POLICY = REPO_ROOT / "policies" / "ec-informappo-cl20m-ft" / "student.onnx"
 _SHUTDOWN_S = 5.0
 # Lockstep: the runtime waits this long for every vehicle's state of a world step before it ticks on what it
 # has (a partial round). The world stands still meanwhile, and the bridges' silence limit counts the

@@ -59,26 +59,41 @@ def _voxel(point: np.ndarray, cell_m: float, shape: tuple[int, ...]) -> tuple[in
     return tuple(int(i) for i in np.clip((np.asarray(point) / cell_m).astype(int), 0, np.asarray(shape) - 1))
 
 
+def free_components(free: np.ndarray) -> np.ndarray:
+    """Label the face-connected components of the free voxels: voxels share a label exactly when a UAV centre can
+    move between them through free voxels; blocked voxels get -1.
+
+    Min-label propagation with pointer jumping: every free voxel starts labelled with its own flat index, then
+    repeatedly takes the smallest label among itself and its free face neighbours and jumps to its label's label.
+    A label is always the index of a voxel in the same component, and at the fixed point neighbours agree, so each
+    component carries one label (its smallest index). Pointer jumping makes long corridors converge in far fewer
+    rounds than a flood fill one voxel per round."""
+    size = free.size
+    labels = np.where(free, np.arange(size).reshape(free.shape), size)
+    while True:
+        new = labels.copy()
+        for axis in range(free.ndim):
+            lo = [slice(None)] * free.ndim
+            hi = [slice(None)] * free.ndim
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            lo_t, hi_t = tuple(lo), tuple(hi)
+            both = free[lo_t] & free[hi_t]
+            np.minimum(new[lo_t], np.where(both, labels[hi_t], size), out=new[lo_t])
+            np.minimum(new[hi_t], np.where(both, labels[lo_t], size), out=new[hi_t])
+        flat = new.reshape(-1)
+        inside = flat < size
+        flat[inside] = flat[flat[inside]]  # pointer jumping: a voxel's label's label is in the same component
+        if np.array_equal(new, labels):
+            return np.where(free, labels, -1)
+        labels = new
+
+
 def reachable_from(free: np.ndarray, start: tuple[int, ...], goal: tuple[int, ...]) -> bool:
-    """Is ``goal`` connected to ``start`` through face-adjacent free voxels? (a flood fill, stopped once it arrives)"""
+    """Is ``goal`` connected to ``start`` through face-adjacent free voxels?"""
     if not (free[start] and free[goal]):
         return False
-    reached = np.zeros_like(free)
-    reached[start] = True
-    while True:
-        grown = reached.copy()
-        grown[1:] |= reached[:-1]
-        grown[:-1] |= reached[1:]
-        grown[:, 1:] |= reached[:, :-1]
-        grown[:, :-1] |= reached[:, 1:]
-        grown[:, :, 1:] |= reached[:, :, :-1]
-        grown[:, :, :-1] |= reached[:, :, 1:]
-        grown &= free
-        if grown[goal]:
-            return True
-        if np.array_equal(grown, reached):
-            return False
-        reached = grown
+    components = free_components(free)
+    return bool(components[start] == components[goal])
 
 
 def reachability(
@@ -94,6 +109,8 @@ def reachability(
     for s in range(seed, seed + scenarios):
         scenario = generate_scenario(config, s)
         free = free_space_grid(config, scenario.obstacles, cell_m, margin_m)
+        components = free_components(free)
         for start, target in zip(scenario.starts, scenario.targets, strict=True):
-            ok.append(reachable_from(free, _voxel(start, cell_m, free.shape), _voxel(target, cell_m, free.shape)))
+            a, b = _voxel(start, cell_m, free.shape), _voxel(target, cell_m, free.shape)
+            ok.append(bool(free[a] and free[b] and components[a] == components[b]))
     return {"uavs": len(ok), "reachable_pct": 100.0 * float(np.mean(ok))}

@@ -16,7 +16,8 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.reports import write_report_json as _write_json
 
 SCENARIOS = ("easy", "medium", "hard")
-PLACEMENTS = ("separated", "uniform")  # sim_hil.scenario.OBSTACLE_PLACEMENTS, kept here so --help imports no numpy
+PLACEMENTS = ("box", "separated", "uniform")  # sim_hil.scenario.OBSTACLE_PLACEMENTS, kept here so --help imports no numpy
+DEFAULT_PLACEMENT = "box"  # sim_hil.scenario.DEFAULT_PLACEMENT
 
 
 def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") -> None:
@@ -24,7 +25,8 @@ def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") 
     p.add_argument("--uavs", type=int, default=None, help="override the preset's number of UAVs (5)")
     p.add_argument("--obstacles", type=int, default=None, help="override the preset's number of obstacles")
     p.add_argument("--placement", choices=PLACEMENTS, default=None,
-                   help="obstacle placement: never overlapping (default) or independent uniform (docs/WORLD.md)")  # fmt: skip
+                   help="obstacle placement: centres anywhere in the box (default), fully inside and never "
+                        "overlapping, or fully inside and independent (docs/WORLD.md)")  # fmt: skip
 
 
 # -- world ---------------------------------------------------------------------------------------
@@ -469,8 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=5_000_000, help="env steps over the whole curriculum")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--uavs", type=int, default=None)
-    p.add_argument("--placement", choices=PLACEMENTS, default="separated",
-                   help="obstacle placement of the training worlds (docs/WORLD.md)")  # fmt: skip
+    p.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
+                   help="obstacle placement of the training worlds (default: %(default)s, docs/WORLD.md)")  # fmt: skip
     p.add_argument("--worlds", type=int, default=None, help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")
     p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
     p.add_argument("--lr-schedule", choices=("curriculum", "stage", "constant"), default=None,

@@ -10,7 +10,8 @@ from swarmnav.sim_hil.results import render_table, write_results_table
 
 def evaluation(label, scenario, success, steps=5_000_000):
     return {"label": label, "scenario": scenario, "episodes": 1000, "seed": 1_000_000, "success_rate": success,
-            "average_return": 1.0, "collision_rate": 2.0, "collision_frequency": 0.03, "trained_env_steps": steps}  # fmt: skip
+            "average_return": 1.0, "collision_rate": 2.0, "collision_frequency": 0.03, "trained_env_steps": steps,
+            "placement": "box"}  # fmt: skip
 
 
 def row(table, label):
@@ -83,6 +84,17 @@ def test_claims_are_judged_on_success_with_a_test_over_episodes():
     assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "- |"  # no episodes: no return test
     assert "RMATD3" not in table  # a claim appears only when both of its rows are there
     assert not any("CL-3M-2M" in k for k in claims)
+    # a claim compares two rows flown on the same obstacle placement, never across placements
+    legacy = {k: v for k, v in evaluation("InforMAPPO (5M, hard only)", "hard", 0.0).items() if k != "placement"}
+    separated = [legacy, {**evaluation("EC-InforMAPPO-CL", "hard", 30.0), "placement": "separated"}]
+    claims = [line.split(" | ")[0][2:] for line in render_table(evaluations[:1] + separated).splitlines() if " > " in line]
+    assert claims == []
+    separated.append({**evaluation("EC-InforMAPPO (5M, hard only)", "hard", 0.0), "placement": "separated"})
+    claims = [line.split(" | ")[0][2:] for line in render_table(evaluations[:1] + separated).splitlines() if " > " in line]
+    assert claims == [
+        "EC-InforMAPPO-CL [separated placement] > EC-InforMAPPO (5M, hard only) [separated placement]",
+        "EC-InforMAPPO (5M, hard only) [separated placement] > InforMAPPO (5M, hard only) [separated placement]",
+    ]
     # without per-episode records, a pooled z-test with one trial per episode: 41 % vs 44 % of 1000 is z = -1.36
     p = success_p_value(evaluation("a", "easy", 41.0), evaluation("b", "easy", 44.0))
     assert p == pytest.approx(0.1748, abs=1e-3)
@@ -150,13 +162,15 @@ def test_the_failure_split_adds_up_to_every_uav():
     assert "no-records" not in split.split("Episodes and seeds")[0]
 
 
-def test_uniform_placement_rows_are_marked_and_keep_the_papers_numbers():
-    separated = evaluation("EC-InforMAPPO-CL", "hard", 50.0)
+def test_rows_off_the_default_placement_are_marked_and_keep_the_papers_numbers():
+    box = evaluation("EC-InforMAPPO-CL", "hard", 50.0)
     uniform = {**evaluation("EC-InforMAPPO-CL", "hard", 80.0), "placement": "uniform"}
-    table = render_table([separated, uniform])
+    legacy = {k: v for k, v in evaluation("EC-InforMAPPO-CL", "hard", 30.0).items() if k != "placement"}
+    table = render_table([box, uniform, legacy])
     hard_success = 2 + 2 * 4 + 1
     assert row(table, "EC-InforMAPPO-CL")[hard_success] == "50.0 (97.0)"
     assert row(table, "EC-InforMAPPO-CL [uniform placement]")[hard_success] == "80.0 (97.0)"
+    assert row(table, "EC-InforMAPPO-CL [separated placement]")[hard_success] == "30.0 (97.0)"  # before it was recorded
 
 
 def flown(policy, label, success_by_seed, **extra):
@@ -181,7 +195,7 @@ def test_distillation_and_sil_sections_count_the_episodes_that_end_differently()
     other_world = flown("policies/run-a/student.onnx", "other", seeds, placement="uniform")
     table = render_table([teacher, student, onnx, lockstep, realtime, other_world])
     distil = table.split("## Distillation")[1].split("##")[0]
-    assert row(distil, "run-a")[1:4] == ["hard", "separated", "10"]
+    assert row(distil, "run-a")[1:4] == ["hard", "box", "10"]
     assert row(distil, "run-a")[-1] == "1 of 10 |"  # ONNX against student.pt on the same seeds
     sil = [line.split(" | ") for line in table.split("## SIL against")[1].splitlines() if line.startswith("| ")][1:]
     by = {(r[0], r[4]): r for r in sil}

@@ -14,30 +14,40 @@ def test_presets_and_overrides():
         scenario_config("extreme")
 
 
-def test_same_seed_same_scenario_and_golden_values():
-    a = generate_scenario(scenario_config("hard"), 3)
-    b = generate_scenario(scenario_config("hard"), 3)
+@pytest.mark.parametrize(
+    ("placement", "first_obstacle"),
+    [("separated", [0.845376, 1.631415, 1.361529]), ("box", [0.513895, 1.420863, 1.602549])],
+)
+def test_same_seed_same_scenario_and_golden_values(placement, first_obstacle):
+    a = generate_scenario(scenario_config("hard", placement=placement), 3)
+    b = generate_scenario(scenario_config("hard", placement=placement), 3)
     np.testing.assert_array_equal(a.obstacles, b.obstacles)
     np.testing.assert_array_equal(a.starts, b.starts)
     np.testing.assert_array_equal(a.targets, b.targets)
-    c = generate_scenario(scenario_config("hard"), 4)
+    c = generate_scenario(scenario_config("hard", placement=placement), 4)
     assert not np.allclose(a.obstacles, c.obstacles)
     # numpy's PCG64 stream is fixed across machines: pin the first obstacle of seed 3
-    np.testing.assert_allclose(a.obstacles[0], [0.845376, 1.631415, 1.361529], atol=1e-6)
+    np.testing.assert_allclose(a.obstacles[0], first_obstacle, atol=1e-6)
 
 
-@pytest.mark.parametrize("placement", ["separated", "uniform"])
+def test_the_default_placement_is_the_papers_box():
+    from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT
+
+    assert DEFAULT_PLACEMENT == "box" and scenario_config("hard").obstacle_placement == "box"
+
+
+@pytest.mark.parametrize("placement", ["separated", "uniform", "box"])
 @pytest.mark.parametrize("scenario", ["easy", "medium", "hard"])
 def test_starts_and_targets_are_collision_free_with_margin(scenario, placement):
     cfg = scenario_config(scenario, placement=placement)
-    overlapping = 0
+    overlapping = through_a_wall = 0
     for seed in range(20):
         s = generate_scenario(cfg, seed)
         size = np.array(cfg.arena_size_m)
         assert s.obstacles.shape == (cfg.n_obstacles, 3) and s.starts.shape == (5, 3)
-        assert np.all(s.obstacles >= cfg.obstacle_radius_m - 1e-9) and np.all(
-            s.obstacles <= size - cfg.obstacle_radius_m
-        )
+        inset = 0.0 if placement == "box" else cfg.obstacle_radius_m  # box: centres anywhere in the box
+        assert np.all(s.obstacles >= inset - 1e-9) and np.all(s.obstacles <= size - inset)
+        through_a_wall += int(np.any((s.obstacles < cfg.obstacle_radius_m) | (s.obstacles > size - cfg.obstacle_radius_m)))
         od = np.linalg.norm(s.obstacles[:, None] - s.obstacles[None], axis=-1) + np.eye(len(s.obstacles)) * 9
         overlapping += int(od.min() < 2 * cfg.obstacle_radius_m)
         if placement == "separated":
@@ -50,8 +60,9 @@ def test_starts_and_targets_are_collision_free_with_margin(scenario, placement):
             assert pd.min() >= 2 * cfg.uav_radius_m + cfg.clearance_m
         assert np.all(np.linalg.norm(s.targets - s.starts, axis=-1) >= cfg.min_target_distance_m)
         assert len({tuple(t) for t in s.targets}) == 5
-    if placement == "uniform":  # independent centres overlap in most scenarios of every preset
+    if placement != "separated":  # independent centres overlap in most scenarios of every preset
         assert overlapping >= 10
+    assert (through_a_wall >= 10) == (placement == "box")  # box: obstacles by a wall reach through it
 
 
 def test_uniform_placement_is_seeded_and_refuses_unknown_placements():
@@ -97,7 +108,41 @@ def test_reachability_sees_a_wall_of_obstacles_and_a_gap_in_it():
 
 
 def test_the_command_line_offers_exactly_the_worlds_placements():
+    from swarmnav.cli import DEFAULT_PLACEMENT as CLI_DEFAULT
     from swarmnav.cli import PLACEMENTS
-    from swarmnav.sim_hil.scenario import OBSTACLE_PLACEMENTS
+    from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, OBSTACLE_PLACEMENTS
 
-    assert PLACEMENTS == OBSTACLE_PLACEMENTS
+    assert PLACEMENTS == OBSTACLE_PLACEMENTS and CLI_DEFAULT == DEFAULT_PLACEMENT
+
+
+def test_free_components_match_a_breadth_first_search_on_random_grids():
+    from collections import deque
+
+    from swarmnav.sim_hil.stats import free_components
+
+    def bfs_labels(free):
+        labels, n = -np.ones(free.shape, dtype=int), 0
+        for seed in zip(*np.nonzero(free)):
+            if labels[seed] >= 0:
+                continue
+            labels[seed], queue = n, deque([seed])
+            while queue:
+                p = queue.popleft()
+                for axis in range(free.ndim):
+                    for step in (-1, 1):
+                        q = list(p)
+                        q[axis] += step
+                        q = tuple(q)
+                        if 0 <= q[axis] < free.shape[axis] and free[q] and labels[q] < 0:
+                            labels[q] = n
+                            queue.append(q)
+            n += 1
+        return labels
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        free = rng.random(tuple(rng.integers(1, 12, size=3))) < rng.uniform(0.3, 0.8)
+        ours, reference = free_components(free), bfs_labels(free)
+        assert np.all((ours >= 0) == free)
+        pairs = set(zip(ours[free].tolist(), reference[free].tolist()))  # the same partition: a bijection of labels
+        assert len(pairs) == len(set(ours[free].tolist())) == len(set(reference[free].tolist()))

@@ -19,6 +19,7 @@ from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import NeighbourGraph
+from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT
 from swarmnav.train.checkpoint import actor_payload, load_checkpoint, save_atomic
 from swarmnav.train.config import Curriculum, MAPPOConfig
 from swarmnav.train.networks import INIT_LOG_STD, GraphActor, GraphCritic, squashed_gaussian_log_prob
@@ -151,7 +152,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
         out_dir: str | Path,
         *,
         n_uavs: int | None = None,
-        placement: str = "separated",
+        placement: str = DEFAULT_PLACEMENT,
         checkpoint_every_updates: int = 10,
     ) -> None:
         super().__init__(

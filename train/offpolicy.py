@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT
 from swarmnav.train.baseline_config import RMADDPGConfig, RMATD3Config
 from swarmnav.train.checkpoint import save_atomic
 from swarmnav.train.config import Curriculum
@@ -181,7 +182,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
         out_dir: str | Path,
         *,
         n_uavs: int | None = None,
-        placement: str = "separated",
+        placement: str = DEFAULT_PLACEMENT,
         checkpoint_every_updates: int = 25,
     ) -> None:
         super().__init__(

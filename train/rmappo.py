@@ -23,6 +23,7 @@ import torch
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import NeighbourGraph
+from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT
 from swarmnav.train.baseline_config import RMAPPOConfig
 from swarmnav.train.checkpoint import save_atomic
 from swarmnav.train.config import Curriculum
@@ -66,7 +67,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         out_dir: str | Path,
         *,
         n_uavs: int | None = None,
-        placement: str = "separated",
+        placement: str = DEFAULT_PLACEMENT,
         checkpoint_every_updates: int = 10,
     ) -> None:
         super().__init__(

@@ -26,7 +26,7 @@ import torch
 
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
-from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, WorldConfig, scenario_config
+from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, EVALUATION_SEED_START, LEGACY_PLACEMENT, WorldConfig, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import read_payload, save_atomic
 from swarmnav.train.config import Curriculum, Stage
@@ -167,7 +167,7 @@ class CurriculumTrainerBase:
 
     def __init__(
         self, config, curriculum: Curriculum, seed: int, out_dir: str | Path, *, n_uavs: int | None,
-        checkpoint_every_updates: int, placement: str = "separated",
+        checkpoint_every_updates: int, placement: str = DEFAULT_PLACEMENT,
     ) -> None:  # fmt: skip
         self.config = config
         self.curriculum = curriculum
@@ -335,7 +335,7 @@ def curriculum_of(ckpt: dict) -> Curriculum:
 
 def placement_of(ckpt: dict) -> str:
     """The obstacle placement a training checkpoint's worlds use (checkpoints written before it existed: separated)."""
-    return ckpt.get("placement", "separated")
+    return ckpt.get("placement", LEGACY_PLACEMENT)
 
 
 def restore_common(trainer, ckpt: dict) -> None:
