@@ -91,11 +91,17 @@ def collect_evaluations(roots: list[str | Path] | str | Path) -> list[dict]:
 
 def paper_row(label: str) -> dict:
     """The paper's row for a label: exact, or its name before a parenthesised variant ("EC-InforMAPPO-CL (20M)")."""
-    label = PLACEMENT_MARK.sub("", label).strip()
+    label = split_mark(label)[0].strip()
     return PAPER_TABLE_2.get(label) or PAPER_TABLE_2.get(label.split(" (", 1)[0], {})
 
 
 PLACEMENT_MARK = re.compile(r"\s*\[\w+ placement\]")
+
+
+def split_mark(label: str) -> tuple[str, str]:
+    """A row label as (label without its placement mark, the mark with its leading space or "")."""
+    m = PLACEMENT_MARK.search(label)
+    return (label, "") if m is None else (label[: m.start()] + label[m.end() :], m.group(0))
 
 
 def placement_of(e: dict) -> str:
@@ -107,7 +113,7 @@ def row_label(e: dict) -> str:
     """An evaluation's row: its label, marked "[P placement]" unless its worlds used the default placement."""
     label = e.get("label") or e.get("policy", "?")
     placement = placement_of(e)
-    if placement != DEFAULT_PLACEMENT and not PLACEMENT_MARK.search(label):
+    if placement != DEFAULT_PLACEMENT and not split_mark(label)[1]:
         label = f"{label} [{placement} placement]"
     return label
 
@@ -388,12 +394,6 @@ def verdict(p: float | None, a: dict, b: dict, key: str = "success_rate") -> str
 def p_text(p: float | None) -> str:
     floor = 1 / (PERMUTATIONS + 1)  # no relabelling was as far apart: p is at most this
     return "-" if p is None else (f"<= {floor:.4f}" if p <= floor * 1.000001 else f"{p:.4f}")
-
-
-def split_mark(label: str) -> tuple[str, str]:
-    """A row label as (label without its placement mark, the mark with its leading space or "")."""
-    m = PLACEMENT_MARK.search(label)
-    return (label, "") if m is None else (label[: m.start()] + label[m.end() :], m.group(0))
 
 
 def claim_pairs(rows: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
