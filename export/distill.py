@@ -4,11 +4,16 @@ Each round the student flies the world (all three scenarios; the teacher flies t
 round), the teacher labels every observation with its deterministic action tanh(mu), the
 labelled observations join the dataset, and the student fits the whole dataset by MSE on
 the action (as rsl_rl's distillation does). Rounds continue until ``steps`` env steps
-have been flown.
+have been flown. Options (off by default; session 9 measured them no better for the shipped
+student, docs/EXPORT.md): ``scenario_mix`` flies more worlds of some scenarios, ``lr_final``
+decays the learning rate by a cosine over every epoch, and ``final_epochs`` more epochs fit
+the whole dataset after the last round.
 """
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,19 +38,36 @@ class DistillConfig:
     attention_heads: int = 1
     steps: int = 300_000  # env steps flown over all rounds
     rounds: int = 10  # better than 6 for the 20M teacher on validation episodes (docs/EXPORT.md)
-    n_worlds: int = 16
+    n_worlds: int = 16  # worlds per scenario, times scenario_mix
+    scenario_mix: tuple[int, int, int] = (1, 1, 1)  # easy, medium, hard
     epochs_per_round: int = 4
+    final_epochs: int = 0  # epochs on the whole dataset after the last round
     minibatch_size: int = 2048
     lr: float = 2e-3
+    lr_final: float | None = None  # None: constant lr; a number: cosine decay from lr to it over all epochs
     seed: int = 0
     placement: str | None = None  # the worlds' obstacle placement; None: the teacher's (its actor file's world)
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise SwarmnavError(f"distillation needs at least 1 round, got {self.rounds}")
-        if self.steps < self.rounds * self.n_worlds * len(SCENARIOS):
+        if len(self.scenario_mix) != len(SCENARIOS) or min(self.scenario_mix) < 1:
+            raise SwarmnavError(f"scenario_mix needs a positive count for each of {', '.join(SCENARIOS)}")
+        if self.steps < self.rounds * self.worlds_per_step:
             raise SwarmnavError(f"{self.steps:,} distillation steps cannot fill {self.rounds} rounds of "
-                                f"{self.n_worlds} worlds x {len(SCENARIOS)} scenarios")  # fmt: skip
+                                f"{self.worlds_per_step} worlds (all scenarios)")  # fmt: skip
+
+    @property
+    def worlds_per_step(self) -> int:
+        return self.n_worlds * sum(self.scenario_mix)
+
+    def lr_at(self, epoch: int) -> float:
+        """The learning rate of epoch ``epoch`` (0-based) of all rounds * epochs_per_round + final_epochs."""
+        if self.lr_final is None:
+            return self.lr
+        total = self.rounds * self.epochs_per_round + self.final_epochs
+        progress = epoch / max(1, total - 1)
+        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * progress))
 
 
 def _obs_tensors(inputs: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
@@ -64,15 +86,39 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
     steps_per_round = max(1, cfg.steps // cfg.rounds)
     placement = cfg.placement or (meta.get("world") or {}).get("obstacle_placement", LEGACY_PLACEMENT)
-    worlds = {s: BatchedWorld(scenario_config(s, placement=placement), cfg.n_worlds, k=k,
+    counts = dict(zip(SCENARIOS, (cfg.n_worlds * m for m in cfg.scenario_mix)))
+    worlds = {s: BatchedWorld(scenario_config(s, placement=placement), counts[s], k=k,
                               seed_source=lambda _w: int(rng.integers(0, EVALUATION_SEED_START)))
               for s in SCENARIOS}  # fmt: skip
-    graphs = {s: w.reset([int(rng.integers(0, EVALUATION_SEED_START)) for _ in range(cfg.n_worlds)])
+    graphs = {s: w.reset([int(rng.integers(0, EVALUATION_SEED_START)) for _ in range(counts[s])])
               for s, w in worlds.items()}  # fmt: skip
+    epoch = 0
+
+    def fit(epochs: int) -> tuple[int, float]:
+        """``epochs`` passes over everything labelled so far; the dataset size and the mean minibatch MSE."""
+        nonlocal epoch
+        dataset = {n: torch.from_numpy(np.concatenate(v)) for n, v in data.items()}
+        size = dataset["target"].shape[0]
+        loss_sum, batches = 0.0, 0
+        for _ in range(epochs):
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr_at(epoch)
+            perm = torch.randperm(size)
+            for start in range(0, size, cfg.minibatch_size):
+                idx = perm[start : start + cfg.minibatch_size]
+                pred = torch.tanh(student(*(dataset[n][idx] for n in INPUT_NAMES)))
+                loss = torch.nn.functional.mse_loss(pred, dataset["target"][idx])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                loss_sum, batches = loss_sum + loss.item(), batches + 1
+            epoch += 1
+        return size, loss_sum / max(1, batches)
+
     try:
         for round_ in range(cfg.rounds):
             pilot = teacher if round_ == 0 else student
-            flown = 0
+            flown, started = 0, time.perf_counter()
             while flown < steps_per_round:
                 for scenario, world in worlds.items():
                     inputs = graphs[scenario].as_inputs()
@@ -82,22 +128,17 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
                     for n in INPUT_NAMES:
                         data[n].append(inputs[n])
                     data["target"].append(label)
-                    graphs[scenario] = world.step(act.reshape(cfg.n_worlds, -1, 3)).graph
-                    flown += cfg.n_worlds
-            dataset = {n: torch.from_numpy(np.concatenate(v)) for n, v in data.items()}
-            size = dataset["target"].shape[0]
-            loss_sum, batches = 0.0, 0
-            for _ in range(cfg.epochs_per_round):
-                perm = torch.randperm(size)
-                for start in range(0, size, cfg.minibatch_size):
-                    idx = perm[start : start + cfg.minibatch_size]
-                    pred = torch.tanh(student(*(dataset[n][idx] for n in INPUT_NAMES)))
-                    loss = torch.nn.functional.mse_loss(pred, dataset["target"][idx])
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    loss_sum, batches = loss_sum + loss.item(), batches + 1
-            log(f"round {round_ + 1}/{cfg.rounds}: {size:,} labelled observations, action MSE {loss_sum / batches:.5f}")
+                    graphs[scenario] = world.step(act.reshape(counts[scenario], -1, 3)).graph
+                    flown += counts[scenario]
+            flying = time.perf_counter() - started
+            size, mse = fit(cfg.epochs_per_round)
+            log(f"round {round_ + 1}/{cfg.rounds}: {size:,} labelled observations, action MSE {mse:.5f} "
+                f"(flying {flying:.0f} s, fitting {time.perf_counter() - started - flying:.0f} s)")  # fmt: skip
+        if cfg.final_epochs:
+            started = time.perf_counter()
+            size, mse = fit(cfg.final_epochs)
+            log(f"final fit: {cfg.final_epochs} epochs on {size:,} labelled observations, action MSE {mse:.5f} "
+                f"({time.perf_counter() - started:.0f} s)")  # fmt: skip
     finally:
         for w in worlds.values():
             w.close()
@@ -119,6 +160,9 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
         "flops_per_agent": actor_flops_per_agent(cfg.hidden_dim, cfg.gnn_layers, k, heads=cfg.attention_heads),
         "distill_env_steps": cfg.steps,
         "distill_rounds": cfg.rounds,
+        "distill_scenario_mix": list(cfg.scenario_mix),
+        "distill_epochs": cfg.rounds * cfg.epochs_per_round + cfg.final_epochs,
+        "distill_lr": [cfg.lr, cfg.lr if cfg.lr_final is None else cfg.lr_final],
         "distill_placement": placement,
     }
     if "schema" not in payload:

@@ -166,6 +166,7 @@ def test_distillation_fits_the_teacher_and_records_its_rounds(fresh_actor, tmp_p
     student, meta = load_actor(student_pt)
     teacher, _ = load_actor(teacher_pt)
     assert meta["distill_rounds"] == 2 and meta["hidden_dim"] == 16
+    assert meta["distill_epochs"] == 2 * 4 and meta["distill_lr"] == [2e-3, 2e-3]
     assert meta["teacher_sha256"] == hashlib.sha256(teacher_pt.read_bytes()).hexdigest()
     assert meta["parameters"] < meta["teacher_parameters"]
     # on observations it never saw (held-out scenario seeds), the student is much closer to the teacher than
@@ -183,6 +184,17 @@ def test_distillation_fits_the_teacher_and_records_its_rounds(fresh_actor, tmp_p
         fitted = torch.nn.functional.mse_loss(torch.tanh(student(*obs)), target).item()
         fresh = torch.nn.functional.mse_loss(torch.tanh(untrained(*obs)), target).item()
     assert fitted < 0.5 * fresh
+
+
+def test_distillation_lr_follows_a_cosine_from_lr_to_lr_final():
+    from swarmnav.export.distill import DistillConfig
+
+    cfg = DistillConfig(rounds=3, epochs_per_round=2, final_epochs=3, lr=2e-3, lr_final=1e-4)
+    lrs = [cfg.lr_at(e) for e in range(3 * 2 + 3)]
+    assert lrs[0] == pytest.approx(2e-3) and lrs[-1] == pytest.approx(1e-4)
+    assert lrs[4] == pytest.approx((2e-3 + 1e-4) / 2)  # the middle epoch of 9
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert DistillConfig().lr_at(7) == DistillConfig().lr  # the default is constant
 
 
 @pytest.mark.parametrize(("steps", "rounds", "message"), [("960", "0", "at least 1 round"),
