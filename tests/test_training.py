@@ -1,16 +1,21 @@
 """Training: checkpoints, exact resume, curriculum transfer, and a real learning check."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.evaluate import evaluate
-from swarmnav.sim_hil.scenario import scenario_config
+from swarmnav.sim_hil.metrics import EpisodeResult
+from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, scenario_config
+from swarmnav.train import runner as runner_module
 from swarmnav.train.checkpoint import actor_file_from_checkpoint, load_actor, load_checkpoint
 from swarmnav.train.config import Curriculum, MAPPOConfig, Stage, curriculum_preset
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.policy import TorchPolicy
+from swarmnav.train.runner import TrainingSeeds
 
 SMALL = dict(n_worlds=4, buffer_size=4 * 10 * 5, minibatch_size=100, ppo_epochs=2)
 PER_UPDATE = 4 * 10  # env steps per update with SMALL
@@ -60,10 +65,14 @@ def test_checkpoint_round_trip(tmp_path):
     t.close()
 
 
-def test_resume_continues_exactly(tmp_path):
-    straight = small_trainer(tmp_path / "straight")
+@pytest.mark.parametrize("replay_failed", [0.0, 0.5])
+def test_resume_continues_exactly(tmp_path, monkeypatch, replay_failed):
+    if replay_failed:  # episodes of 7 steps, so that failed scenarios are replayed within the run (and across resume)
+        short = lambda *a, **kw: dataclasses.replace(scenario_config(*a, **kw), max_steps=7)  # noqa: E731
+        monkeypatch.setattr(runner_module, "scenario_config", short)
+    straight = small_trainer(tmp_path / "straight", replay_failed=replay_failed)
     straight.train(max_env_steps=3 * PER_UPDATE, progress_bar=False)
-    interrupted = small_trainer(tmp_path / "resumed")
+    interrupted = small_trainer(tmp_path / "resumed", replay_failed=replay_failed)
     interrupted.train(max_env_steps=PER_UPDATE, progress_bar=False)
     interrupted.close()
     log = tmp_path / "resumed" / "progress.csv"
@@ -76,6 +85,7 @@ def test_resume_continues_exactly(tmp_path):
     assert_same(params(resumed.critic), params(straight.critic))
     steps = [[row.split(",")[0] for row in f.read_text().splitlines()[1:]] for f in (log, tmp_path / "straight" / "progress.csv")]
     assert steps[0] == steps[1] == [str(n * PER_UPDATE) for n in (1, 2, 3)]  # the stale row is gone, none doubled
+    assert resumed.seeds.pool == straight.seeds.pool and (len(straight.seeds.pool) > 0) == (replay_failed > 0)
     straight.close()
     resumed.close()
 
@@ -186,3 +196,28 @@ def test_short_training_clearly_beats_a_random_policy(tmp_path):
     random = evaluate(RandomPolicy(), config, 40, seed=1_000_000).summary
     assert trained["average_return"] > random["average_return"] + 150, (trained, random)
     assert trained["collision_rate"] < random["collision_rate"] - 20
+
+
+def _episode(seed, arrived, collisions):
+    n = len(arrived)
+    return EpisodeResult(seed, np.zeros(n), np.array(arrived), np.array(collisions), steps=10)
+
+
+def test_training_seeds_replay_failed_scenarios_and_draw_plainly_without_replay():
+    plain = TrainingSeeds(np.random.default_rng(7))
+    plain.record([_episode(5, [False], [0])])
+    assert plain.pool == []  # nothing kept without replay
+    reference = np.random.default_rng(7)
+    assert [plain() for _ in range(5)] == [int(reference.integers(0, EVALUATION_SEED_START)) for _ in range(5)]
+
+    seeds = TrainingSeeds(np.random.default_rng(0), replay=0.9, capacity=3)
+    seeds.record([_episode(11, [True, True], [0, 0]),  # a success: not kept
+                  _episode(12, [True, False], [0, 0]),  # a timeout
+                  _episode(13, [True, True], [1, 0])])  # fmt: skip  # a collision
+    assert seeds.pool == [12, 13]
+    drawn = [seeds() for _ in range(40)]
+    assert drawn.count(12) == drawn.count(13) == 1 and seeds.pool == []  # replayed once each: they left the pool
+    seeds.record([_episode(s, [False], [0]) for s in (1, 2, 3, 4)])
+    assert seeds.pool == [2, 3, 4]  # the newest failures
+    with pytest.raises(SwarmnavError, match="replay_failed must be in"):
+        MAPPOConfig(replay_failed=1.0)

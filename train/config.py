@@ -49,6 +49,9 @@ class MAPPOConfig:
     # The training worlds' collision reward (WorldConfig.collision_reward): "event" pays -100 when a contact begins,
     # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
     collision_reward: str = "event"
+    # Probability that a new training episode replays a recent training scenario in which some UAV failed
+    # (train/runner.py TrainingSeeds, after Prioritized Level Replay); 0 draws every scenario fresh. docs/TRAINING.md.
+    replay_failed: float = 0.0
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
@@ -65,6 +68,8 @@ class MAPPOConfig:
             raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
         if self.collision_reward not in COLLISION_REWARDS:
             raise SwarmnavError(f"unknown collision_reward {self.collision_reward!r}: {' or '.join(COLLISION_REWARDS)}")
+        if not 0.0 <= self.replay_failed < 1.0:
+            raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
         if self.algo not in GRAPH_ALGORITHMS:
             raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 

@@ -208,6 +208,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
                 buf["rewards"][t] = step.rewards.reshape(-1)
                 buf["dones"][t] = np.repeat(step.done, N)
                 self.recent.extend(r for _, r in step.finished)
+                self.seeds.record(r for _, r in step.finished)
                 graph = step.graph
             buf["values"][T] = self.value_norm.denormalize(self.critic(*self._tensors(graph), n_agents=N)).cpu().numpy()
         self.graph = graph

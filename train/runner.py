@@ -16,7 +16,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, EVALUATION_SEED_START, LEGACY_PLACEMENT, WorldConfig, scenario_config
@@ -181,6 +182,8 @@ class CurriculumTrainerBase:
         self.device = torch_device(config.device)
         self.progress = Progress()
         self.seed_rng = np.random.default_rng(seed)
+        # the training scenarios' seeds; MAPPOConfig.replay_failed replays failed ones (the baselines' configs have none)
+        self.seeds = TrainingSeeds(self.seed_rng, getattr(config, "replay_failed", 0.0))
         self.action_rng = torch.Generator().manual_seed(seed + 1)
         self.world: BatchedWorld | None = None
         self.graph: NeighbourGraph | None = None
@@ -195,7 +198,7 @@ class CurriculumTrainerBase:
         """Fresh worlds of ``stage``, each on a new training scenario."""
         if self.world is not None:
             self.world.close()
-        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seed_rng)
+        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seeds)
 
     def end_stage(self) -> None:
         if self.world is not None:
@@ -254,17 +257,37 @@ def progress_row(trainer: CurriculumTrainer, scenario: str, stats: dict[str, flo
 
 
 # -- worlds ------------------------------------------------------------------------------------
-def training_seed_source(seed_rng: np.random.Generator) -> Callable[[int], int]:
-    """Training scenario seeds, drawn below the evaluation seeds."""
-    return lambda _world: int(seed_rng.integers(0, EVALUATION_SEED_START))
+class TrainingSeeds:
+    """The scenario seed of each new training episode (a BatchedWorld seed_source): a fresh draw below the
+    evaluation seeds or, with probability ``replay``, a training scenario in which some UAV recently failed
+    (collided or timed out), as Prioritized Level Replay (Jiang et al., 2021) revisits the levels with the most
+    left to learn. A replayed seed leaves the pool and comes back only if it fails again; the pool keeps the
+    ``capacity`` newest failures. With ``replay`` 0 (the default) the seeds are exactly those of the plain draw."""
+
+    def __init__(self, rng: np.random.Generator, replay: float = 0.0, capacity: int = 1024) -> None:
+        if not 0.0 <= replay < 1.0:
+            raise SwarmnavError(f"replay_failed must be in [0, 1), got {replay}")
+        self.rng, self.replay, self.capacity = rng, replay, capacity
+        self.pool: list[int] = []
+
+    def __call__(self, _world: int = 0) -> int:
+        if self.replay and self.pool and self.rng.random() < self.replay:
+            return self.pool.pop(int(self.rng.integers(len(self.pool))))
+        return int(self.rng.integers(0, EVALUATION_SEED_START))
+
+    def record(self, results: Iterable[EpisodeResult]) -> None:
+        """Remember the seeds of finished episodes in which some UAV did not succeed."""
+        if not self.replay:
+            return
+        self.pool.extend(r.seed for r in results if not r.success.all())
+        del self.pool[: max(0, len(self.pool) - self.capacity)]
 
 
 def open_training_world(
-    config: WorldConfig, n_worlds: int, k: int, seed_rng: np.random.Generator
+    config: WorldConfig, n_worlds: int, k: int, seeds: Callable[[int], int]
 ) -> tuple[BatchedWorld, NeighbourGraph]:
-    source = training_seed_source(seed_rng)
-    world = BatchedWorld(config, n_worlds, k=k, seed_source=source)
-    return world, world.reset([source(w) for w in range(n_worlds)])
+    world = BatchedWorld(config, n_worlds, k=k, seed_source=seeds)
+    return world, world.reset([seeds(w) for w in range(n_worlds)])
 
 
 # -- run files ---------------------------------------------------------------------------------
@@ -323,6 +346,7 @@ def common_checkpoint(trainer: CurriculumTrainerBase, kind: str = RECURRENT_TRAI
         "placement": trainer.placement,
         "progress": vars(trainer.progress).copy(),
         "seed_rng": trainer.seed_rng.bit_generator.state,
+        "replay_pool": list(trainer.seeds.pool),
         "action_rng": trainer.action_rng.get_state(),
         "torch_rng": torch.get_rng_state(),
         "world": None if trainer.world is None else trainer.world.state_dict(),
@@ -342,12 +366,11 @@ def restore_common(trainer, ckpt: dict) -> None:
     """Progress, every RNG and the worlds mid-episode, from a checkpoint written by common_checkpoint."""
     trainer.progress = Progress(**ckpt["progress"])
     trainer.seed_rng.bit_generator.state = ckpt["seed_rng"]
+    trainer.seeds.pool = list(ckpt.get("replay_pool", []))
     trainer.action_rng.set_state(ckpt["action_rng"])
     torch.set_rng_state(ckpt["torch_rng"])
     if ckpt["world"] is not None and trainer.progress.stage < len(trainer.curriculum.stages):
         config = trainer.world_config(trainer.progress.stage)
-        trainer.world = BatchedWorld(
-            config, trainer.config.n_worlds, k=trainer.config.k, seed_source=training_seed_source(trainer.seed_rng)
-        )
+        trainer.world = BatchedWorld(config, trainer.config.n_worlds, k=trainer.config.k, seed_source=trainer.seeds)
         trainer.world.load_state_dict(ckpt["world"])
         trainer.graph = trainer.world.observe()
