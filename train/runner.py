@@ -24,7 +24,6 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, EVALUATION_SEED_START, LEGACY_PLACEMENT, WorldConfig, scenario_config
@@ -265,8 +264,6 @@ class TrainingSeeds:
     ``capacity`` newest failures. With ``replay`` 0 (the default) the seeds are exactly those of the plain draw."""
 
     def __init__(self, rng: np.random.Generator, replay: float = 0.0, capacity: int = 1024) -> None:
-        if not 0.0 <= replay < 1.0:
-            raise SwarmnavError(f"replay_failed must be in [0, 1), got {replay}")
         self.rng, self.replay, self.capacity = rng, replay, capacity
         self.pool: list[int] = []
 
