@@ -150,15 +150,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.target == "train":
         from swarmnav.train.bench import bench_train
 
-        figures = bench_train(args.algo, seconds=args.seconds, scenario=args.scenario)
+        figures = bench_train(args.algo, args.seconds, args.scenario, compile=args.compile, threads=args.threads)
         cost = figures.get("actor_cost")  # the graph actor's; the baselines have none
         if cost:
             cost_rows = [{"form": form, **cost[form]} for form in ("factorised", "literal")]
             print_table(f"actor cost per agent (torch, {cost['torch_threads']} threads, batch {cost['batch']}, K={cost['k']})",
                         cost_rows, ["form", "forward_us_per_agent", "forward_backward_us_per_agent"])  # fmt: skip
-        rows = [figures]
+        rows = [{"form": "eager", **figures}] + ([{"form": "compiled", **figures["compiled"]}] if args.compile else [])
         print_table("training throughput (rollouts and updates together)", rows,
-                    ["algo", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
+                    ["form", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
     elif args.target == "runtime":
         from swarmnav.runtime.bench import bench_runtime
 
@@ -251,6 +251,13 @@ def parse_config_overrides(config_class, pairs: list[str]) -> dict:
     return out
 
 
+def _check_compile_applies(algo: str) -> None:
+    from swarmnav.train.config import GRAPH_ALGORITHMS
+
+    if algo not in GRAPH_ALGORITHMS:
+        raise SwarmnavError(f"--compile speeds up the updates of {' and '.join(GRAPH_ALGORITHMS)}, not {algo}")
+
+
 def train_config(args: argparse.Namespace):
     """The algorithm's config with the defaults of its dataclass, overridden only where the user said so."""
     from swarmnav.train.baseline_config import BASELINE_CONFIGS
@@ -258,6 +265,9 @@ def train_config(args: argparse.Namespace):
 
     config_class = BASELINE_CONFIGS[args.algo] if args.algo in BASELINE_ALGORITHMS else MAPPOConfig
     overrides = parse_config_overrides(config_class, args.set or [])
+    if args.compile:
+        _check_compile_applies(args.algo)
+        overrides["compile"] = True
     if args.worlds is not None:
         overrides["n_worlds"] = args.worlds
     if args.lr_schedule is not None:
@@ -295,8 +305,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise SwarmnavError(f"{out}: nothing to resume (no checkpoint.pt); drop --resume to start a run")
         from swarmnav.train.runner import checkpoint_algo
 
-        trainer = _trainer_class(checkpoint_algo(out / "checkpoint.pt")).resume(out)
-        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps")
+        algo = checkpoint_algo(out / "checkpoint.pt")
+        overrides = {"compile": True} if args.compile else {}
+        if args.compile:
+            _check_compile_applies(algo)
+        trainer = _trainer_class(algo).resume(out, **overrides)
+        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps" + (" (torch.compile on)" if args.compile else ""))
     else:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
@@ -460,6 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", choices=SCENARIOS, default="hard")
     p.add_argument("--algo", default="ec-informappo")
     p.add_argument("--seconds", type=float, default=10.0, help="rough time budget of the measurement")
+    p.add_argument("--compile", action="store_true",
+                   help="bench train: also time torch.compile with the fused Adam, side by side with eager")  # fmt: skip
+    p.add_argument("--threads", type=int, default=None, help="bench train: torch threads (default: the config's, 1)")
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
@@ -479,6 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PPO learning-rate decay to 5%%: over the whole run (default), within each stage, or none")  # fmt: skip
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the PPO updates and use the fused Adam (ec-informappo/informappo): faster after a "
+                   "compile of a minute or two at the start; also with --resume")  # fmt: skip
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a field of the algorithm's config (train/config.py), e.g. --set entropy_coef=0; "
                    "repeatable")  # fmt: skip

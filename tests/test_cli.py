@@ -89,6 +89,7 @@ def test_world_plot_and_mission(tmp_path):
         (["train", "--set", "algo=rmappo", "--out", "x"], "use --algo instead"),
         (["train", "--init-from", "missing.pt", "--out", "x"], "no such file"),
         (["train", "--algo", "rmappo", "--init-from", "missing.pt", "--out", "x"], "fine-tunes ec-informappo or informappo"),
+        (["train", "--algo", "rmatd3", "--compile", "--out", "x"], "speeds up the updates of ec-informappo"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_2(argv, message):

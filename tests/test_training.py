@@ -158,6 +158,41 @@ def test_fine_tuning_starts_from_another_runs_networks(tmp_path):
     assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["entropy_coef"] == 0.0
 
 
+def test_compiled_updates_compute_the_losses_and_gradients_of_eager_ones(tmp_path):
+    """`--compile` (torch.compile of the minibatch, fused Adam) must train the same function as eager PyTorch:
+    the same losses and gradients on a real rollout's minibatch, and a whole update that runs with them."""
+    eager, compiled = small_trainer(tmp_path / "eager"), small_trainer(tmp_path / "compiled", compile=True)
+    assert_same(params(eager.actor), params(compiled.actor))  # same seed, same initial networks
+    for trainer in (eager, compiled):
+        trainer._open_stage(0)
+    buf = eager._rollout()
+    n_agents = eager.world.config.n_uavs
+    names = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages", "values",
+             "returns")  # fmt: skip
+    rows = SMALL["minibatch_size"] // n_agents * n_agents  # the update's minibatch shape: compiled once for both uses
+    minibatch = [torch.from_numpy(buf[n]).reshape((-1,) + buf[n].shape[2:])[:rows] for n in names]
+
+    def losses_and_gradients(trainer, losses):
+        out = losses(*minibatch, n_agents=n_agents)
+        trainer.actor.zero_grad()
+        trainer.critic.zero_grad()
+        (out[0] - 0.01 * out[1] + out[2]).backward()
+        parameters = (*trainer.actor.parameters(), *trainer.critic.parameters())
+        grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in parameters]  # key.bias: no gradient
+        return [x.detach() for x in out], grads
+
+    reference = losses_and_gradients(eager, eager.minibatch_losses)
+    fast = losses_and_gradients(compiled, compiled._losses)
+    assert compiled._losses is not compiled.minibatch_losses
+    for ours, theirs in zip(reference[0] + reference[1], fast[0] + fast[1], strict=True):
+        torch.testing.assert_close(theirs, ours, rtol=1e-4, atol=1e-6)
+    assert all(group["fused"] for opt in (compiled.actor_opt, compiled.critic_opt) for group in opt.param_groups)
+    stats = compiled._update(compiled._rollout(), 1.0)
+    assert all(np.isfinite(v) for v in stats.values()), stats
+    for trainer in (eager, compiled):
+        trainer.close()
+
+
 def test_the_worlds_placement_is_trained_on_recorded_and_resumed(tmp_path):
     curriculum = Curriculum("test", (Stage("hard", 2 * PER_UPDATE),))
     t = MAPPOTrainer(MAPPOConfig(**SMALL), curriculum, 0, tmp_path, placement="uniform")

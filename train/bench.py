@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import torch
 
+from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig, curriculum_preset
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
@@ -70,54 +71,74 @@ def actor_cost_per_agent(batch: int = 1024, k: int = 24, repeats: int = 30, thre
     return out
 
 
-def bench_train(algo: str = "ec-informappo", seconds: float = 60.0, scenario: str = "hard") -> dict:
+EAGER_FIGURES = ("updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "rollout_env_steps_per_s",
+                 "projected_5m_min")  # fmt: skip
+
+
+def bench_train(
+    algo: str = "ec-informappo", seconds: float = 60.0, scenario: str = "hard", compile: bool = False,
+    threads: int | None = None,
+) -> dict:  # fmt: skip
     """Run whole updates (rollout + PPO epochs) on `scenario` for about `seconds` and time them.
 
-    The first update is a warm-up and is not counted. The baselines are timed by bench_baseline_train.
+    With ``compile`` the same updates run a second time with torch.compile and the fused Adam, alternating
+    update by update with the eager ones so that both see the same machine load; the figures of the default
+    (eager) configuration stay at the top level, the compiled ones go under "compiled". The first update of
+    each is a warm-up (the compilation is in it) and is not counted. The baselines are timed by
+    bench_baseline_train.
     """
     if algo in BASELINE_ALGORITHMS:
+        if compile:
+            raise SwarmnavError(f"bench train --compile applies to ec-informappo and informappo, not {algo}")
         return bench_baseline_train(algo, seconds, scenario)
     config = MAPPOConfig(algo=algo)
+    if threads is not None:
+        config = replace(config, torch_threads=threads)
+    configs = {"eager": config, **({"compiled": replace(config, compile=True)} if compile else {})}
+    timings = {name: {"rollout_s": 0.0, "update_s": 0.0, "env_steps": 0, "updates": 0} for name in configs}
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = MAPPOTrainer(config, curriculum_preset("none", scenario, 10**9), seed=0, out_dir=tmp)
+        trainers = {name: MAPPOTrainer(c, curriculum_preset("none", scenario, 10**9), seed=0, out_dir=f"{tmp}/{name}")
+                    for name, c in configs.items()}  # fmt: skip
         try:
-            trainer._open_stage(0)
-            rollout_s, update_s, env_steps, updates = 0.0, 0.0, 0, 0
-            t_end = None
-            while True:
+            for name, trainer in trainers.items():
+                trainer._open_stage(0)
                 t0 = time.perf_counter()
-                buf = trainer._rollout()
-                t1 = time.perf_counter()
-                trainer._update(buf, 1.0)
-                t2 = time.perf_counter()
-                if t_end is None:  # warm-up
-                    t_end = t2 + seconds
-                    continue
-                rollout_s += t1 - t0
-                update_s += t2 - t1
-                env_steps += buf["rewards"].shape[0] * trainer.world.n_worlds
-                updates += 1
-                if t2 >= t_end:
-                    break
+                trainer._update(trainer._rollout(), 1.0)
+                timings[name]["first_update_s"] = time.perf_counter() - t0
+            while min(t["rollout_s"] + t["update_s"] for t in timings.values()) < seconds:
+                for name, trainer in trainers.items():
+                    t0 = time.perf_counter()
+                    buf = trainer._rollout()
+                    t1 = time.perf_counter()
+                    trainer._update(buf, 1.0)
+                    t2 = time.perf_counter()
+                    timing = timings[name]
+                    timing["rollout_s"] += t1 - t0
+                    timing["update_s"] += t2 - t1
+                    timing["env_steps"] += buf["rewards"].shape[0] * trainer.world.n_worlds
+                    timing["updates"] += 1
         finally:
-            trainer.close()
-    rate = env_steps / (rollout_s + update_s)
-    cost = actor_cost_per_agent()
-    return {
+            for trainer in trainers.values():
+                trainer.close()
+    for timing in timings.values():
+        rate = timing["env_steps"] / (timing["rollout_s"] + timing["update_s"])
+        timing["env_steps_per_s"] = rate
+        timing["rollout_env_steps_per_s"] = timing["env_steps"] / timing["rollout_s"]
+        timing["projected_5m_min"] = 5_000_000 / rate / 60
+    eager = timings["eager"]
+    figures = {
         "algo": algo,
         "scenario": scenario,
-        "updates": updates,
-        "env_steps": env_steps,
-        "env_steps_per_s": rate,
-        "rollout_s": rollout_s,
-        "update_s": update_s,
-        "rollout_env_steps_per_s": env_steps / rollout_s,
-        "projected_5m_min": 5_000_000 / rate / 60,
+        **{key: eager[key] for key in EAGER_FIGURES},
         "torch_threads": config.torch_threads,
         "n_worlds": config.n_worlds,
         "ppo_epochs": config.ppo_epochs,
-        "actor_cost": cost,
     }
+    if compile:
+        figures["compiled"] = timings["compiled"]
+        figures["compiled_speedup"] = timings["compiled"]["env_steps_per_s"] / eager["env_steps_per_s"]
+    figures["actor_cost"] = actor_cost_per_agent()
+    return figures
 
 
 def bench_baseline_train(algo: str, seconds: float = 60.0, scenario: str = "hard") -> dict:

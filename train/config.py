@@ -55,6 +55,9 @@ class MAPPOConfig:
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
+    # torch.compile the PPO minibatch (forward, losses and backward) and use the fused Adam: faster updates after a
+    # one-time compile at the start of a process (docs/TRAINING.md "Speed"); needs a C++ compiler on CPU.
+    compile: bool = False
     # The actor's log_std at the start of the run: None is -0.5 for a fresh run and the loaded value for a
     # fine-tune (init_from); a number sets it in either case.
     init_log_std: float | None = None

@@ -165,8 +165,11 @@ class MAPPOTrainer(CurriculumTrainerBase):
         self.actor.to(self.device)
         self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
+        fused = True if config.compile else None  # the fused Adam kernel, one op per step instead of one per tensor
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5, fused=fused)
+        # The minibatch's forward pass and losses, compiled into a few fused kernels (and their backward) when asked.
+        self._losses = torch.compile(self.minibatch_losses, dynamic=False) if config.compile else self.minibatch_losses
 
     def _tensors(self, graph: NeighbourGraph) -> tuple[torch.Tensor, ...]:
         x = graph.as_inputs()
@@ -252,21 +255,26 @@ class MAPPOTrainer(CurriculumTrainerBase):
                     x = data[name][idx]
                     return x.reshape((-1,) + x.shape[2:])
 
-                obs = tuple(flat(n) for n in ("self_features", "node_features", "edge_features", "mask"))
-                mu = self.actor(*obs)
-                std = self.actor.std()
-                log_prob = squashed_gaussian_log_prob(flat("u"), mu, std)
-                policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, flat("log_prob"), flat("advantages"), cfg.clip_ratio)
-                entropy = gaussian_entropy(std)
-
-                values = self.critic(*obs, n_agents=N)
-                value_loss = clipped_value_loss(
-                    values, flat("norm_old_values"), flat("norm_returns"), cfg.value_clip, cfg.huber_delta
-                )
-
+                names = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages",
+                         "norm_old_values", "norm_returns")  # fmt: skip
+                policy_loss, entropy, value_loss, ratio, log_ratio = self._losses(*(flat(n) for n in names), n_agents=N)
                 ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
                 count += 1
         return {k: v / max(count, 1) for k, v in stats.items()}
+
+    def minibatch_losses(self, self_features, node_features, edge_features, mask, u, old_log_prob, advantages,
+                         old_values, returns, n_agents: int) -> tuple[torch.Tensor, ...]:  # fmt: skip
+        """PPO's losses on one minibatch of whole env steps (agents of a world adjacent; values and returns
+        normalised): (policy loss, entropy, value loss, ratio, log ratio)."""
+        cfg = self.config
+        obs = (self_features, node_features, edge_features, mask)
+        mu = self.actor(*obs)
+        std = self.actor.std()
+        log_prob = squashed_gaussian_log_prob(u, mu, std)
+        policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.clip_ratio)
+        values = self.critic(*obs, n_agents=n_agents)
+        value_loss = clipped_value_loss(values, old_values, returns, cfg.value_clip, cfg.huber_delta)
+        return policy_loss, gaussian_entropy(std), value_loss, ratio, log_ratio
 
     # -- the loop (CurriculumTrainerBase.train) ----------------------------------------------------
     def iterate(self) -> tuple[int, dict[str, float]]:
@@ -332,5 +340,8 @@ class MAPPOTrainer(CurriculumTrainerBase):
         trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"], placement=placement_of(ckpt))
         for name in ("actor", "critic", "value_norm", "actor_opt", "critic_opt"):
             getattr(trainer, name).load_state_dict(ckpt[name])
+        for opt in (trainer.actor_opt, trainer.critic_opt):  # the loaded state carries the saving run's kernel choice
+            for group in opt.param_groups:
+                group["fused"] = True if config.compile else None
         restore_common(trainer, ckpt)
         return trainer
