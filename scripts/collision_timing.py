@@ -70,8 +70,10 @@ def main() -> None:
               f"step median {np.median(steps):.0f} (first 10 steps {np.mean(steps <= 10) * 100:.0f} %), "
               f"speed median {np.median(speed):.2f} m/s, target {np.median(dist):.2f} m away (median)")  # fmt: skip
     print(f"  wall contacts by axis: x {wall_axes[0]}, y {wall_axes[1]}, z (floor/ceiling) {wall_axes[2]}")
-    print(f"  collision frequency {len(events) / n_uavs:.3f} events per UAV per episode; counted once per step in "
-          f"contact instead: {contact_steps / n_uavs:.3f}")
+    print(
+        f"  collision frequency {len(events) / n_uavs:.3f} events per UAV per episode; counted once per step in "
+        f"contact instead: {contact_steps / n_uavs:.3f}"
+    )
 
 
 if __name__ == "__main__":

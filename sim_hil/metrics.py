@@ -113,8 +113,11 @@ def summary_lines(s: dict) -> list[str]:
         f"  arrival rate        {s['arrival_rate']:.1f} % (collided on the way or not)",
         f"  timeout rate        {s['timeout_rate']:.1f} % (neither arrived nor collided)",
     ] + (
-        ["  collisions by kind  " + ", ".join(f"{k} {v:.3f}" for k, v in s["collision_frequency_by_kind"].items())
-         + " (events per UAV per episode)"]  # fmt: skip
+        [
+            "  collisions by kind  "
+            + ", ".join(f"{k} {v:.3f}" for k, v in s["collision_frequency_by_kind"].items())
+            + " (events per UAV per episode)"
+        ]  # fmt: skip
         if "collision_frequency_by_kind" in s
         else []
     )

@@ -46,9 +46,7 @@ def plot_scenario(
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_title(
-        title or f"{config.scenario}: seed {scenario.seed}, {config.n_obstacles} obstacles, {config.n_uavs} UAVs"
-    )
+    ax.set_title(title or f"{config.scenario}: seed {scenario.seed}, {config.n_obstacles} obstacles, {config.n_uavs} UAVs")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")

@@ -96,6 +96,7 @@ def paper_row(label: str) -> dict:
 
 
 PLACEMENT_MARK = re.compile(r"\s*\[\w+ placement\]")
+TRAINED_ON = re.compile(r" \(trained on \w+ worlds\)$")  # rows of runs trained on other worlds than the first runs
 
 
 def split_mark(label: str) -> tuple[str, str]:
@@ -208,10 +209,7 @@ def policy_key(e: dict) -> str:
 
 def episode_outcomes(e: dict) -> dict[int, tuple]:
     """Each episode's outcome by scenario seed: every UAV's (arrived, collided). Empty without per-episode records."""
-    return {
-        x["seed"]: tuple((bool(a), c > 0) for a, c in zip(x["arrived"], x["collisions"]))
-        for x in e.get("per_episode") or []
-    }
+    return {x["seed"]: tuple((bool(a), c > 0) for a, c in zip(x["arrived"], x["collisions"])) for x in e.get("per_episode") or []}
 
 
 def differing_episodes(a: dict, b: dict) -> tuple[int, int] | None:
@@ -396,22 +394,30 @@ def p_text(p: float | None) -> str:
     return "-" if p is None else (f"<= {floor:.4f}" if p <= floor * 1.000001 else f"{p:.4f}")
 
 
+def split_training_world(label: str) -> tuple[str, str]:
+    """A label (without placement mark) as (its name, its " (trained on X worlds)" suffix or "")."""
+    m = TRAINED_ON.search(label)
+    return (label, "") if m is None else (label[: m.start()], m.group(0))
+
+
 def claim_pairs(rows: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
-    """(better, worse, scenario) of every claim whose two rows are both here, on the same obstacle placement."""
-    marks = sorted({split_mark(label)[1] for label in rows})
+    """(better, worse, scenario) of every claim whose two rows are both here, flown on the same obstacle placement
+    and trained on the same worlds (the same " (trained on X worlds)" suffix, or none)."""
+    marks = sorted({(split_training_world(split_mark(label)[0])[1], split_mark(label)[1]) for label in rows})
     pairs = [
-        (a + mark, b + mark, "hard")
-        for mark in marks
+        (a + trained + mark, b + trained + mark, "hard")
+        for trained, mark in marks
         for a, b in CURRICULUM_CLAIMS
-        if "hard" in rows.get(a + mark, {}) and "hard" in rows.get(b + mark, {})
+        if "hard" in rows.get(a + trained + mark, {}) and "hard" in rows.get(b + trained + mark, {})
     ]
-    groups: dict[tuple[str, str, str], dict[str, str]] = {}
+    groups: dict[tuple[str, str, str, str], dict[str, str]] = {}
     for label in rows:
         base, mark = split_mark(label)
+        base, trained = split_training_world(base)
         m = FROM_SCRATCH.match(base)
         if m and m["scenario"] in rows[label]:
-            groups.setdefault((m["budget"], m["scenario"], mark), {})[m["algo"]] = label
-    for (_, scenario, _), by_algo in groups.items():
+            groups.setdefault((m["budget"], m["scenario"], trained, mark), {})[m["algo"]] = label
+    for (_, scenario, _, _), by_algo in groups.items():
         pairs += [(by_algo[a], by_algo[b], scenario) for a, b in ORDERING if a in by_algo and b in by_algo]
     return pairs
 

@@ -54,9 +54,7 @@ def test_features_follow_the_paper():
     np.testing.assert_allclose(g.node_features[0, j, 3:6], v[1] - v[0], rtol=1e-5)
     np.testing.assert_allclose(g.node_features[0, j, 6:9], t[1] - p[1], rtol=1e-5)
     np.testing.assert_allclose(g.node_features[0, j, 9], np.linalg.norm(p[1] - p[0]), rtol=1e-5)
-    np.testing.assert_allclose(
-        g.edge_features[0, j], np.r_[p[1] - p[0], v[1] - v[0], np.linalg.norm(p[1] - p[0])], rtol=1e-5
-    )
+    np.testing.assert_allclose(g.edge_features[0, j], np.r_[p[1] - p[0], v[1] - v[0], np.linalg.norm(p[1] - p[0])], rtol=1e-5)
     # the own target: relative position, zero velocity, no target of its own
     tgt = np.flatnonzero(g.node_features[0, :, TYPE["target"]] == 1)
     assert len(tgt) == 1

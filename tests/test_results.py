@@ -95,6 +95,18 @@ def test_claims_are_judged_on_success_with_a_test_over_episodes():
         "EC-InforMAPPO-CL [separated placement] > EC-InforMAPPO (5M, hard only) [separated placement]",
         "EC-InforMAPPO (5M, hard only) [separated placement] > InforMAPPO (5M, hard only) [separated placement]",
     ]
+    # runs trained on other worlds pair among themselves, never with the first runs
+    box = [evaluation(f"{name} (trained on box worlds)", "hard", rate) for name, rate in (
+        ("EC-InforMAPPO-CL", 70.0), ("EC-InforMAPPO-CL-3M-2M", 80.0), ("EC-InforMAPPO (5M, hard only)", 90.0),
+        ("InforMAPPO (5M, hard only)", 85.0))]  # fmt: skip
+    claims = [line.split(" | ")[0][2:] for line in render_table(evaluations[:2] + box).splitlines() if " > " in line]
+    assert claims == [
+        "EC-InforMAPPO-CL > EC-InforMAPPO (5M, hard only)",
+        "EC-InforMAPPO-CL (trained on box worlds) > EC-InforMAPPO (5M, hard only) (trained on box worlds)",
+        "EC-InforMAPPO-CL-3M-2M (trained on box worlds) > EC-InforMAPPO (5M, hard only) (trained on box worlds)",
+        "EC-InforMAPPO-CL (trained on box worlds) > EC-InforMAPPO-CL-3M-2M (trained on box worlds)",
+        "EC-InforMAPPO (5M, hard only) (trained on box worlds) > InforMAPPO (5M, hard only) (trained on box worlds)",
+    ]
     # without per-episode records, a pooled z-test with one trial per episode: 41 % vs 44 % of 1000 is z = -1.36
     p = success_p_value(evaluation("a", "easy", 41.0), evaluation("b", "easy", 44.0))
     assert p == pytest.approx(0.1748, abs=1e-3)

@@ -377,4 +377,3 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
             trainer.first = np.array(memory["first"], np.float32)
             trainer.episode_ids = np.array(memory["episode_ids"], np.int64)
         return trainer
-

@@ -254,4 +254,3 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
             trainer.critic_h = memory["critic_h"].to(trainer.device)
             trainer.first = np.array(memory["first"], np.float32)
         return trainer
-
