@@ -33,6 +33,9 @@ from swarmnav.train.runner import (
 )
 
 TRAINING_KIND = "swarmnav.training_checkpoint"
+# The buffer entries that minibatch_losses takes, in its argument order.
+MINIBATCH_INPUTS = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages",
+                    "norm_old_values", "norm_returns")  # fmt: skip
 
 
 class ValueNorm(nn.Module):
@@ -255,9 +258,8 @@ class MAPPOTrainer(CurriculumTrainerBase):
                     x = data[name][idx]
                     return x.reshape((-1,) + x.shape[2:])
 
-                names = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages",
-                         "norm_old_values", "norm_returns")  # fmt: skip
-                policy_loss, entropy, value_loss, ratio, log_ratio = self._losses(*(flat(n) for n in names), n_agents=N)
+                inputs = (flat(n) for n in MINIBATCH_INPUTS)
+                policy_loss, entropy, value_loss, ratio, log_ratio = self._losses(*inputs, n_agents=N)
                 ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
                 count += 1
         return {k: v / max(count, 1) for k, v in stats.items()}
@@ -342,6 +344,6 @@ class MAPPOTrainer(CurriculumTrainerBase):
             getattr(trainer, name).load_state_dict(ckpt[name])
         for opt in (trainer.actor_opt, trainer.critic_opt):  # the loaded state carries the saving run's kernel choice
             for group in opt.param_groups:
-                group["fused"] = True if config.compile else None
+                group["fused"] = opt.defaults["fused"]
         restore_common(trainer, ckpt)
         return trainer
