@@ -150,13 +150,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.target == "train":
         from swarmnav.train.bench import bench_train
 
-        figures = bench_train(args.algo, args.seconds, args.scenario, compile=args.compile, threads=args.threads)
+        if args.update_procs is not None and args.algo not in ("ec-informappo", "informappo"):
+            raise SwarmnavError(f"bench train --update-procs applies to ec-informappo and informappo, not {args.algo}")
+        figures = bench_train(args.algo, args.seconds, args.scenario, compile=args.compile, threads=args.threads,
+                              update_procs=args.update_procs)  # fmt: skip
         cost = figures.get("actor_cost")  # the graph actor's; the baselines have none
         if cost:
             cost_rows = [{"form": form, **cost[form]} for form in ("factorised", "literal")]
             print_table(f"actor cost per agent (torch, {cost['torch_threads']} threads, batch {cost['batch']}, K={cost['k']})",
                         cost_rows, ["form", "forward_us_per_agent", "forward_backward_us_per_agent"])  # fmt: skip
         rows = [{"form": "eager", **figures}] + ([{"form": "compiled", **figures["compiled"]}] if args.compile else [])
+        if args.update_procs is not None:
+            form = ("compiled" if args.compile else "eager") + f", update in {args.update_procs} processes"
+            rows.append({"form": form, **figures["shared"]})
         print_table("training throughput (rollouts and updates together)", rows,
                     ["form", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
     elif args.target == "runtime":
@@ -251,11 +257,25 @@ def parse_config_overrides(config_class, pairs: list[str]) -> dict:
     return out
 
 
-def _check_compile_applies(algo: str) -> None:
+def _check_compile_applies(algo: str, flag: str = "--compile") -> None:
     from swarmnav.train.config import GRAPH_ALGORITHMS
 
     if algo not in GRAPH_ALGORITHMS:
-        raise SwarmnavError(f"--compile speeds up the updates of {' and '.join(GRAPH_ALGORITHMS)}, not {algo}")
+        raise SwarmnavError(f"{flag} speeds up the updates of {' and '.join(GRAPH_ALGORITHMS)}, not {algo}")
+
+
+def _speed_overrides(args: argparse.Namespace, algo: str) -> dict:
+    """The config fields that `--compile` and `--update-procs` set: how fast a run goes, not what it learns."""
+    overrides: dict = {}
+    if args.compile:
+        _check_compile_applies(algo)
+        overrides["compile"] = True
+    if args.update_procs is not None:
+        _check_compile_applies(algo, "--update-procs")
+        if args.update_procs not in (1, 2):
+            raise SwarmnavError(f"--update-procs {args.update_procs}: 1 or 2 (the actor's and the critic's halves)")
+        overrides["update_procs"] = args.update_procs
+    return overrides
 
 
 def train_config(args: argparse.Namespace):
@@ -265,9 +285,7 @@ def train_config(args: argparse.Namespace):
 
     config_class = BASELINE_CONFIGS[args.algo] if args.algo in BASELINE_ALGORITHMS else MAPPOConfig
     overrides = parse_config_overrides(config_class, args.set or [])
-    if args.compile:
-        _check_compile_applies(args.algo)
-        overrides["compile"] = True
+    overrides.update(_speed_overrides(args, args.algo))
     if args.worlds is not None:
         overrides["n_worlds"] = args.worlds
     if args.lr_schedule is not None:
@@ -306,11 +324,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         from swarmnav.train.runner import checkpoint_algo
 
         algo = checkpoint_algo(out / "checkpoint.pt")
-        overrides = {"compile": True} if args.compile else {}
-        if args.compile:
-            _check_compile_applies(algo)
+        overrides = _speed_overrides(args, algo)
         trainer = _trainer_class(algo).resume(out, **overrides)
-        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps" + (" (torch.compile on)" if args.compile else ""))
+        notes = (["torch.compile on"] if args.compile else []) + (
+            [f"update shared by {args.update_procs} processes"] if args.update_procs else [])  # fmt: skip
+        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps" + (f" ({', '.join(notes)})" if notes else ""))
     else:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
@@ -477,6 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true",
                    help="bench train: also time torch.compile with the fused Adam, side by side with eager")  # fmt: skip
     p.add_argument("--threads", type=int, default=None, help="bench train: torch threads (default: the config's, 1)")
+    p.add_argument("--update-procs", type=int, default=None, metavar="N",
+                   help="bench train: also time the update in N processes (2: critic in a second one), side by side")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
@@ -499,6 +519,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the PPO updates and use the fused Adam (ec-informappo/informappo): faster after a "
                    "compile of a minute or two at the start; also with --resume")  # fmt: skip
+    p.add_argument("--update-procs", type=int, default=None, metavar="N",
+                   help="processes sharing each PPO update (ec-informappo/informappo, CPU): 2 updates the critic in a "
+                   "second process beside the actor, the same update on two cores; also with --resume")  # fmt: skip
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a field of the algorithm's config (train/config.py), e.g. --set entropy_coef=0; "
                    "repeatable")  # fmt: skip

@@ -90,6 +90,9 @@ def test_world_plot_and_mission(tmp_path):
         (["train", "--init-from", "missing.pt", "--out", "x"], "no such file"),
         (["train", "--algo", "rmappo", "--init-from", "missing.pt", "--out", "x"], "fine-tunes ec-informappo or informappo"),
         (["train", "--algo", "rmatd3", "--compile", "--out", "x"], "speeds up the updates of ec-informappo"),
+        (["train", "--algo", "rmappo", "--update-procs", "2", "--out", "x"], "--update-procs speeds up the updates"),
+        (["train", "--update-procs", "3", "--out", "x"], "1 or 2"),
+        (["train", "--set", "update_procs=0", "--out", "x"], "update_procs must be 1 or 2"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_2(argv, message):

@@ -193,6 +193,41 @@ def test_compiled_updates_compute_the_losses_and_gradients_of_eager_ones(tmp_pat
         trainer.close()
 
 
+def test_an_update_shared_between_processes_is_the_update_of_one_process(tmp_path):
+    """`--update-procs 2`: the critic's half of every update runs in a worker process while the actor's runs in
+    the trainer's. The same rollout must give the same networks, optimiser states and statistics as one process;
+    the next update goes on from the worker's critic; a worker that dies is one clear line."""
+    one, two = small_trainer(tmp_path / "one"), small_trainer(tmp_path / "two", update_procs=2)
+    try:
+        bufs = []
+        for trainer in (one, two):
+            trainer._open_stage(0)
+            bufs.append(trainer._rollout())
+        assert np.array_equal(bufs[0]["u"], bufs[1]["u"])  # same seed: the same experience
+        for _ in range(2):
+            stats = [trainer._update(buf, 1.0) for trainer, buf in zip((one, two), bufs, strict=True)]
+            assert two._critic_proc is not None and two._critic_proc.proc.is_alive()
+            for name in stats[0]:
+                assert stats[1][name] == pytest.approx(stats[0][name], rel=1e-6, abs=1e-9), name
+            for net in ("actor", "critic"):
+                ours, theirs = params(getattr(one, net)), params(getattr(two, net))
+                for key in ours:
+                    torch.testing.assert_close(theirs[key], ours[key], rtol=1e-6, atol=1e-8)
+            for opt in ("actor_opt", "critic_opt"):
+                ours, theirs = getattr(one, opt).state_dict()["state"], getattr(two, opt).state_dict()["state"]
+                assert ours.keys() == theirs.keys()
+                for index in ours:
+                    for moment in ("exp_avg", "exp_avg_sq"):
+                        torch.testing.assert_close(theirs[index][moment], ours[index][moment], rtol=1e-5, atol=1e-12)
+        two._critic_proc.proc.kill()
+        two._critic_proc.proc.join()
+        with pytest.raises(SwarmnavError, match="critic update process exited"):
+            two._update(bufs[1], 1.0)
+    finally:
+        for trainer in (one, two):
+            trainer.close()
+
+
 def test_the_worlds_placement_is_trained_on_recorded_and_resumed(tmp_path):
     curriculum = Curriculum("test", (Stage("hard", 2 * PER_UPDATE),))
     t = MAPPOTrainer(MAPPOConfig(**SMALL), curriculum, 0, tmp_path, placement="uniform")

@@ -77,15 +77,17 @@ EAGER_FIGURES = ("updates", "env_steps", "env_steps_per_s", "rollout_s", "update
 
 def bench_train(
     algo: str = "ec-informappo", seconds: float = 60.0, scenario: str = "hard", compile: bool = False,
-    threads: int | None = None,
+    threads: int | None = None, update_procs: int | None = None,
 ) -> dict:  # fmt: skip
     """Run whole updates (rollout + PPO epochs) on `scenario` for about `seconds` and time them.
 
     With ``compile`` the same updates run a second time with torch.compile and the fused Adam, alternating
     update by update with the eager ones so that both see the same machine load; the figures of the default
     (eager) configuration stay at the top level, the compiled ones go under "compiled". The first update of
-    each is a warm-up (the compilation is in it) and is not counted. The baselines are timed by
-    bench_baseline_train.
+    each is a warm-up (the compilation is in it) and is not counted. With ``update_procs`` a further configuration,
+    the fastest of those (compiled if asked) with its update in that many processes, alternates with them
+    (its figures under "shared", its speed-up over the same configuration in one process as "shared_speedup").
+    The baselines are timed by bench_baseline_train.
     """
     if algo in BASELINE_ALGORITHMS:
         if compile:
@@ -95,6 +97,9 @@ def bench_train(
     if threads is not None:
         config = replace(config, torch_threads=threads)
     configs = {"eager": config, **({"compiled": replace(config, compile=True)} if compile else {})}
+    single = "compiled" if compile else "eager"  # what the shared configuration is compared with
+    if update_procs is not None:
+        configs["shared"] = replace(configs[single], update_procs=update_procs)
     timings = {name: {"rollout_s": 0.0, "update_s": 0.0, "env_steps": 0, "updates": 0} for name in configs}
     with tempfile.TemporaryDirectory() as tmp:
         trainers = {name: MAPPOTrainer(c, curriculum_preset("none", scenario, 10**9), seed=0, out_dir=f"{tmp}/{name}")
@@ -137,6 +142,9 @@ def bench_train(
     if compile:
         figures["compiled"] = timings["compiled"]
         figures["compiled_speedup"] = timings["compiled"]["env_steps_per_s"] / eager["env_steps_per_s"]
+    if update_procs is not None:
+        figures["shared"] = {"update_procs": update_procs, "compiled": compile, **timings["shared"]}
+        figures["shared_speedup"] = timings["shared"]["env_steps_per_s"] / timings[single]["env_steps_per_s"]
     figures["actor_cost"] = actor_cost_per_agent()
     return figures
 

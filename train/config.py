@@ -58,6 +58,10 @@ class MAPPOConfig:
     # torch.compile the PPO minibatch (forward, losses and backward) and use the fused Adam: faster updates after a
     # one-time compile at the start of a process (docs/TRAINING.md "Speed"); needs a C++ compiler on CPU.
     compile: bool = False
+    # Processes sharing each PPO update: 1 runs it in the trainer's process; 2 runs the critic's half in a worker
+    # process at the same time as the actor's (train/parallel_update.py), the same update on both cores of a 2-core
+    # machine (docs/TRAINING.md "Speed"). CPU only.
+    update_procs: int = 1
     # The actor's log_std at the start of the run: None is -0.5 for a fresh run and the loaded value for a
     # fine-tune (init_from); a number sets it in either case.
     init_log_std: float | None = None
@@ -73,6 +77,8 @@ class MAPPOConfig:
             raise SwarmnavError(f"unknown collision_reward {self.collision_reward!r}: {' or '.join(COLLISION_REWARDS)}")
         if not 0.0 <= self.replay_failed < 1.0:
             raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
+        if self.update_procs not in (1, 2):
+            raise SwarmnavError(f"update_procs must be 1 or 2 (the actor's and the critic's halves), got {self.update_procs}")
         if self.algo not in GRAPH_ALGORITHMS:
             raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 

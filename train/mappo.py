@@ -10,6 +10,7 @@ a resumed run continues exactly where it stopped.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT
 from swarmnav.train.checkpoint import actor_payload, load_checkpoint, save_atomic
 from swarmnav.train.config import Curriculum, MAPPOConfig
 from swarmnav.train.networks import INIT_LOG_STD, GraphActor, GraphCritic, squashed_gaussian_log_prob
+from swarmnav.train.parallel_update import CRITIC_INPUTS, CriticProcess
 from swarmnav.train.runner import (
     CurriculumTrainerBase,
     Progress,
@@ -36,6 +38,8 @@ TRAINING_KIND = "swarmnav.training_checkpoint"
 # The buffer entries that minibatch_losses takes, in its argument order.
 MINIBATCH_INPUTS = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages",
                     "norm_old_values", "norm_returns")  # fmt: skip
+# Those of the actor's half alone (actor_losses), when the critic's half runs in another process (update_procs 2).
+ACTOR_INPUTS = MINIBATCH_INPUTS[:7]
 
 
 class ValueNorm(nn.Module):
@@ -122,17 +126,87 @@ def ppo_step(trainer, policy_loss, entropy, value_loss, ratio, log_ratio, stats:
     nn.utils.clip_grad_norm_(trainer.critic.parameters(), cfg.max_grad_norm)
     trainer.actor_opt.step()
     trainer.critic_opt.step()
+    add_policy_statistics(stats, policy_loss, entropy, ratio, log_ratio, cfg.clip_ratio)
+    stats["value_loss"] += float(value_loss.detach())
+
+
+def actor_step(trainer, policy_loss, entropy, ratio, log_ratio, stats: dict[str, float]) -> None:
+    """ppo_step's actor half alone (the critic's runs in a CriticProcess): the same gradient for the actor, since
+    the value loss does not depend on the actor's parameters."""
+    cfg = trainer.config
+    trainer.actor_opt.zero_grad(set_to_none=True)
+    (policy_loss - cfg.entropy_coef * entropy).backward()
+    nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.max_grad_norm)
+    trainer.actor_opt.step()
+    add_policy_statistics(stats, policy_loss, entropy, ratio, log_ratio, cfg.clip_ratio)
+
+
+def add_policy_statistics(stats: dict[str, float], policy_loss, entropy, ratio, log_ratio, clip_ratio: float) -> None:
     with torch.no_grad():
         stats["policy_loss"] += float(policy_loss)
-        stats["value_loss"] += float(value_loss)
         stats["entropy"] += float(entropy)
         stats["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
-        stats["clip_fraction"] += float(((ratio - 1).abs() > cfg.clip_ratio).float().mean())
+        stats["clip_fraction"] += float(((ratio - 1).abs() > clip_ratio).float().mean())
 
 
 def gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
     """Entropy of the diagonal Gaussian over u (before the tanh), summed over action dimensions."""
     return (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum()
+
+
+def actor_losses(actor: GraphActor, cfg: MAPPOConfig, self_features, node_features, edge_features, mask, u,
+                 old_log_prob, advantages) -> tuple[torch.Tensor, ...]:  # fmt: skip
+    """The actor's part of PPO's losses on a minibatch: (policy loss, entropy, ratio, log ratio)."""
+    mu = actor(self_features, node_features, edge_features, mask)
+    std = actor.std()
+    log_prob = squashed_gaussian_log_prob(u, mu, std)
+    policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.clip_ratio)
+    return policy_loss, gaussian_entropy(std), ratio, log_ratio
+
+
+def critic_loss(critic: GraphCritic, cfg: MAPPOConfig, self_features, node_features, edge_features, mask, old_values,
+               returns, n_agents: int) -> torch.Tensor:  # fmt: skip
+    """The critic's part: the clipped value loss on a minibatch of whole env steps (values, returns normalised)."""
+    values = critic(self_features, node_features, edge_features, mask, n_agents=n_agents)
+    return clipped_value_loss(values, old_values, returns, cfg.value_clip, cfg.huber_delta)
+
+
+def minibatch_losses(actor: GraphActor, critic: GraphCritic, cfg: MAPPOConfig, self_features, node_features,
+                     edge_features, mask, u, old_log_prob, advantages, old_values, returns,
+                     n_agents: int) -> tuple[torch.Tensor, ...]:  # fmt: skip
+    """PPO's losses on one minibatch of whole env steps (agents of a world adjacent; values and returns
+    normalised): (policy loss, entropy, value loss, ratio, log ratio)."""
+    obs = (self_features, node_features, edge_features, mask)
+    policy_loss, entropy, ratio, log_ratio = actor_losses(actor, cfg, *obs, u, old_log_prob, advantages)
+    return policy_loss, entropy, critic_loss(critic, cfg, *obs, old_values, returns, n_agents), ratio, log_ratio
+
+
+def _maybe_compiled(fn: Callable, cfg: MAPPOConfig) -> Callable:
+    """``fn`` compiled into a few fused kernels (and their backward) when ``cfg.compile``."""
+    return torch.compile(fn, dynamic=False) if cfg.compile else fn
+
+
+def losses_function(actor: GraphActor, critic: GraphCritic, cfg: MAPPOConfig) -> Callable[..., tuple[torch.Tensor, ...]]:
+    def losses(*inputs: torch.Tensor, n_agents: int) -> tuple[torch.Tensor, ...]:
+        return minibatch_losses(actor, critic, cfg, *inputs, n_agents=n_agents)
+
+    return _maybe_compiled(losses, cfg)
+
+
+def actor_losses_function(actor: GraphActor, cfg: MAPPOConfig) -> Callable[..., tuple[torch.Tensor, ...]]:
+    def losses(*inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return actor_losses(actor, cfg, *inputs)
+
+    return _maybe_compiled(losses, cfg)
+
+
+def value_loss_function(critic: GraphCritic, cfg: MAPPOConfig) -> Callable[..., torch.Tensor]:
+    """critic_loss on this critic (compiled when asked); module-level, so the CriticProcess builds it the same way."""
+
+    def loss(*inputs: torch.Tensor, n_agents: int) -> torch.Tensor:
+        return critic_loss(critic, cfg, *inputs, n_agents=n_agents)
+
+    return _maybe_compiled(loss, cfg)
 
 
 def scheduled_lr_fraction(schedule: str, progress: Progress, curriculum: Curriculum) -> float:
@@ -172,7 +246,14 @@ class MAPPOTrainer(CurriculumTrainerBase):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=fused)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5, fused=fused)
         # The minibatch's forward pass and losses, compiled into a few fused kernels (and their backward) when asked.
-        self._losses = torch.compile(self.minibatch_losses, dynamic=False) if config.compile else self.minibatch_losses
+        self._losses = losses_function(self.actor, self.critic, config)
+        # update_procs 2: the critic's half of every update runs in a worker process (started at the first update).
+        self._critic_proc: CriticProcess | None = None
+        if config.update_procs > 1:
+            if self.device.type != "cpu":
+                raise SwarmnavError(f"update_procs={config.update_procs} runs the critic's update in a second CPU "
+                                    f"process; on {self.device.type} use 1")  # fmt: skip
+            self._actor_losses = actor_losses_function(self.actor, config)
 
     def _tensors(self, graph: NeighbourGraph) -> tuple[torch.Tensor, ...]:
         x = graph.as_inputs()
@@ -247,36 +328,37 @@ class MAPPOTrainer(CurriculumTrainerBase):
                 group["lr"] = lr * lr_fraction
 
         mb_steps = max(1, cfg.minibatch_size // N)
+        # every epoch's minibatch order, drawn up front (the same draws, in the same order, as one per epoch)
+        perms = [torch.randperm(n_steps, generator=self.action_rng).to(dev) for _ in range(cfg.ppo_epochs)]
+        minibatches = [perm[s : s + mb_steps] for perm in perms for s in range(0, n_steps - mb_steps + 1, mb_steps)]
+
+        def flat(name: str, idx: torch.Tensor) -> torch.Tensor:
+            x = data[name][idx]
+            return x.reshape((-1,) + x.shape[2:])
+
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
-        count = 0
-        for _ in range(cfg.ppo_epochs):
-            perm = torch.randperm(n_steps, generator=self.action_rng).to(dev)
-            for start in range(0, n_steps - mb_steps + 1, mb_steps):
-                idx = perm[start : start + mb_steps]
-
-                def flat(name: str, idx: torch.Tensor = idx) -> torch.Tensor:
-                    x = data[name][idx]
-                    return x.reshape((-1,) + x.shape[2:])
-
-                inputs = (flat(n) for n in MINIBATCH_INPUTS)
+        count = len(minibatches)
+        if cfg.update_procs == 1:
+            for idx in minibatches:
+                inputs = (flat(n, idx) for n in MINIBATCH_INPUTS)
                 policy_loss, entropy, value_loss, ratio, log_ratio = self._losses(*inputs, n_agents=N)
                 ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
-                count += 1
+        else:  # the critic's epochs in the worker process while the actor's run here
+            if self._critic_proc is None:
+                self._critic_proc = CriticProcess(cfg, self.critic, value_loss_function)
+            critic_data = {name: data[name] for name in CRITIC_INPUTS}
+            self._critic_proc.start(critic_data, minibatches, N, cfg.critic_lr * lr_fraction, self.critic_opt.state_dict())
+            for idx in minibatches:
+                policy_loss, entropy, ratio, log_ratio = self._actor_losses(*(flat(n, idx) for n in ACTOR_INPUTS))
+                actor_step(self, policy_loss, entropy, ratio, log_ratio, stats)
+            mean_value_loss, critic_state = self._critic_proc.finish()
+            self.critic_opt.load_state_dict(critic_state)  # kept here for the checkpoints
+            stats["value_loss"] = mean_value_loss * count
         return {k: v / max(count, 1) for k, v in stats.items()}
 
-    def minibatch_losses(self, self_features, node_features, edge_features, mask, u, old_log_prob, advantages,
-                         old_values, returns, n_agents: int) -> tuple[torch.Tensor, ...]:  # fmt: skip
-        """PPO's losses on one minibatch of whole env steps (agents of a world adjacent; values and returns
-        normalised): (policy loss, entropy, value loss, ratio, log ratio)."""
-        cfg = self.config
-        obs = (self_features, node_features, edge_features, mask)
-        mu = self.actor(*obs)
-        std = self.actor.std()
-        log_prob = squashed_gaussian_log_prob(u, mu, std)
-        policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.clip_ratio)
-        values = self.critic(*obs, n_agents=n_agents)
-        value_loss = clipped_value_loss(values, old_values, returns, cfg.value_clip, cfg.huber_delta)
-        return policy_loss, gaussian_entropy(std), value_loss, ratio, log_ratio
+    def minibatch_losses(self, *inputs: torch.Tensor, n_agents: int) -> tuple[torch.Tensor, ...]:
+        """PPO's losses on one minibatch (MINIBATCH_INPUTS, in order), eager: see minibatch_losses below."""
+        return minibatch_losses(self.actor, self.critic, self.config, *inputs, n_agents=n_agents)
 
     # -- the loop (CurriculumTrainerBase.train) ----------------------------------------------------
     def iterate(self) -> tuple[int, dict[str, float]]:
@@ -287,6 +369,12 @@ class MAPPOTrainer(CurriculumTrainerBase):
         stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
         stats["action_std"] = float(self.actor.std().mean().detach())
         return buf["rewards"].shape[0] * self.world.n_worlds, stats
+
+    def close(self) -> None:
+        super().close()
+        if self._critic_proc is not None:
+            self._critic_proc.close()
+            self._critic_proc = None
 
     # -- fine-tuning ---------------------------------------------------------------------------
     def load_networks(self, path: str | Path) -> None:
