@@ -200,7 +200,7 @@ def actor_losses_function(actor: GraphActor, cfg: MAPPOConfig) -> Callable[..., 
     return _maybe_compiled(losses, cfg)
 
 
-def value_loss_function(critic: GraphCritic, cfg: MAPPOConfig) -> Callable[..., torch.Tensor]:
+def critic_loss_function(critic: GraphCritic, cfg: MAPPOConfig) -> Callable[..., torch.Tensor]:
     """critic_loss on this critic (compiled when asked); module-level, so the CriticProcess builds it the same way."""
 
     def loss(*inputs: torch.Tensor, n_agents: int) -> torch.Tensor:
@@ -345,7 +345,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
                 ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
         else:  # the critic's epochs in the worker process while the actor's run here
             if self._critic_proc is None:
-                self._critic_proc = CriticProcess(cfg, self.critic, value_loss_function)
+                self._critic_proc = CriticProcess(cfg, self.critic, critic_loss_function)
             critic_data = {name: data[name] for name in CRITIC_INPUTS}
             self._critic_proc.start(critic_data, minibatches, N, cfg.critic_lr * lr_fraction, self.critic_opt.state_dict())
             for idx in minibatches:
@@ -357,7 +357,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
         return {k: v / max(count, 1) for k, v in stats.items()}
 
     def minibatch_losses(self, *inputs: torch.Tensor, n_agents: int) -> tuple[torch.Tensor, ...]:
-        """PPO's losses on one minibatch (MINIBATCH_INPUTS, in order), eager: see minibatch_losses below."""
+        """PPO's losses on one minibatch (MINIBATCH_INPUTS, in order), eager: the module-level minibatch_losses."""
         return minibatch_losses(self.actor, self.critic, self.config, *inputs, n_agents=n_agents)
 
     # -- the loop (CurriculumTrainerBase.train) ----------------------------------------------------
