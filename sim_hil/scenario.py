@@ -124,6 +124,7 @@ def _sequential_fill(
     """
     placed = np.zeros((0, 3))
     drawn = 0
+    gap2 = min_gap * min_gap
     while len(placed) < count:
         if drawn >= _MAX_CANDIDATES:
             raise ScenarioError(
@@ -133,9 +134,11 @@ def _sequential_fill(
         pool = rng.uniform(low, high, size=(pool_size, 3))
         drawn += pool_size
         pool = pool[is_free(pool)]
-        gap2 = min_gap * min_gap
-        far_from_placed = (squared_norm(pool[:, None, :] - placed[None, :, :]) >= gap2).all(axis=1)
-        pool = pool[far_from_placed]
+        if len(placed):
+            pool = pool[(squared_norm(pool[:, None, :] - placed[None, :, :]) >= gap2).all(axis=1)]
+        if gap2 == 0.0:  # no candidate excludes another: the first live ones, in draw order
+            placed = np.vstack([placed, pool[: count - len(placed)]])
+            continue
         # Greedy in draw order: take the first live candidate, kill those too close to it.
         alive = np.ones(len(pool), dtype=bool)
         close = squared_norm(pool[:, None, :] - pool[None, :, :]) < gap2
@@ -188,16 +191,13 @@ def generate_scenario(config: WorldConfig, seed: int) -> Scenario:
     # at least min_target_distance from their own UAV's start (placed one UAV at a time).
     targets = np.zeros((0, 3))
     for i in range(config.n_uavs):
-        others = np.delete(starts, i, axis=0)
-        taken = targets
+        # Every constraint on UAV i's target is a minimum distance to a point: test them in one pass.
+        points = np.concatenate([obstacles, np.delete(starts, i, axis=0), targets, starts[i : i + 1]])
+        gaps = [obstacle_gap] * len(obstacles) + [uav_gap] * (config.n_uavs - 1 + len(targets))
+        min_d2 = np.square(np.array(gaps + [config.min_target_distance_m]))
 
-        def free(pool: np.ndarray, i: int = i, others: np.ndarray = others, taken: np.ndarray = taken) -> np.ndarray:
-            return (
-                _far_from(pool, obstacles, obstacle_gap)
-                & _far_from(pool, others, uav_gap)
-                & _far_from(pool, taken, uav_gap)
-                & _far_from(pool, starts[i : i + 1], config.min_target_distance_m)
-            )
+        def free(pool: np.ndarray, points: np.ndarray = points, min_d2: np.ndarray = min_d2) -> np.ndarray:
+            return (squared_norm(pool[:, None, :] - points[None, :, :]) >= min_d2).all(axis=1)
 
         targets = np.vstack([targets, _sequential_fill(rng, 1, low, high, 0.0, free, f"the target of UAV {i + 1} {among}")])
     return Scenario(seed=seed, obstacles=obstacles, starts=starts, targets=targets)

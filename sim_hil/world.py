@@ -2,9 +2,11 @@
 
 One class, `BatchedWorld`, steps B independent worlds at once (B = 1 is the single
 world). All worlds live in one PyBullet DIRECT client, laid out on a grid far apart,
-so one collision query answers for all of them. Each UAV is two bodies: its sphere
-(radius 0.2) for contacts, and a safety proxy (radius 0.2 + d_safe) whose contacts
-give the surface distance d_other to every obstacle or UAV within d_safe.
+so one collision query answers for all of them. Each UAV is one PyBullet body: its sphere
+(radius 0.2) grown by d_safe. A contact of that grown sphere gives the surface distance of
+the UAV itself (the contact's distance + d_safe, or + 2 d_safe between two UAVs), so one
+query answers both the collisions (surface distance < 0) and d_other (the nearest surface
+within d_safe).
 
 Walls: the arena is a closed box. A UAV whose sphere would cross a wall is stopped
 at the wall (position clamped, the velocity into the wall zeroed); touching a wall is
@@ -32,8 +34,8 @@ HOLD_REWARD = 2.5
 COLLISION_PENALTY = -100.0
 _WORLD_SPACING_M = 20.0
 _GRID_COLUMNS = 16
-_UAV, _PROXY, _OBSTACLE = 0, 1, 2
-_GROUP_UAV, _GROUP_OBSTACLE, _GROUP_PROXY = 1, 2, 4
+_UAV, _OBSTACLE = 0, 1
+_GROUP_UAV, _GROUP_OBSTACLE = 1, 2
 
 
 def reward_terms(
@@ -126,8 +128,8 @@ class BatchedWorld:
         c = self.config
         self._client = pybullet.connect(pybullet.DIRECT)
         cid = self._client
-        uav_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.uav_radius_m, physicsClientId=cid)
-        proxy_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.uav_radius_m + c.d_safe_m, physicsClientId=cid)
+        # The UAV's sphere grown by d_safe: every contact it reports is within d_safe of the UAV's own sphere.
+        uav_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.uav_radius_m + c.d_safe_m, physicsClientId=cid)
         obstacle_shape = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=c.obstacle_radius_m, physicsClientId=cid)
         kinds, worlds, indices = [], [], []
 
@@ -142,17 +144,12 @@ class BatchedWorld:
             return uid
 
         self._uav_ids = np.zeros((self.n_worlds, c.n_uavs), dtype=np.int64)
-        self._proxy_ids = np.zeros_like(self._uav_ids)
         self._obstacle_ids = np.zeros((self.n_worlds, c.n_obstacles), dtype=np.int64)
-        uav_mask = _GROUP_UAV | _GROUP_OBSTACLE | _GROUP_PROXY
         for w in range(self.n_worlds):
             for i in range(c.n_uavs):
-                u = body(uav_shape, 1.0, _GROUP_UAV, uav_mask, _UAV, w, i)
-                s = body(proxy_shape, 1.0, _GROUP_PROXY, _GROUP_UAV | _GROUP_OBSTACLE, _PROXY, w, i)
-                pybullet.setCollisionFilterPair(u, s, -1, -1, 0, physicsClientId=cid)
-                self._uav_ids[w, i], self._proxy_ids[w, i] = u, s
+                self._uav_ids[w, i] = body(uav_shape, 1.0, _GROUP_UAV, _GROUP_UAV | _GROUP_OBSTACLE, _UAV, w, i)
             for j in range(c.n_obstacles):
-                self._obstacle_ids[w, j] = body(obstacle_shape, 0.0, _GROUP_OBSTACLE, _GROUP_UAV | _GROUP_PROXY, _OBSTACLE, w, j)
+                self._obstacle_ids[w, j] = body(obstacle_shape, 0.0, _GROUP_OBSTACLE, _GROUP_UAV, _OBSTACLE, w, j)
         self._body_kind = np.asarray(kinds)
         self._body_world = np.asarray(worlds)
         self._body_index = np.asarray(indices)
@@ -163,10 +160,8 @@ class BatchedWorld:
         reset = pybullet.resetBasePositionAndOrientation
         rows = range(self.n_worlds) if worlds is None else worlds
         for w in rows:
-            pos = (self.positions[w] + self._offsets[w]).tolist()
-            for uid, sid, xyz in zip(self._uav_ids[w].tolist(), self._proxy_ids[w].tolist(), pos, strict=True):
+            for uid, xyz in zip(self._uav_ids[w].tolist(), (self.positions[w] + self._offsets[w]).tolist(), strict=True):
                 reset(uid, xyz, q, physicsClientId=cid)
-                reset(sid, xyz, q, physicsClientId=cid)
 
     def _query_contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """UAV contact matrix (B, N, N+M) and d_other (B, N) from one PyBullet collision pass."""
@@ -178,26 +173,26 @@ class BatchedWorld:
         if not points:
             return contact, d_other
         arr = np.array([(cp[1], cp[2], cp[8]) for cp in points])
-        body_a, body_b, dist = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64), arr[:, 2]
-        kind_a, kind_b = self._body_kind[body_a], self._body_kind[body_b]
-        # Put the UAV (or proxy) first in every pair; obstacles never touch obstacles.
-        swap = kind_b < kind_a
+        body_a, body_b = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)
+        # Put the UAV first in every pair; obstacles never touch obstacles.
+        swap = self._body_kind[body_b] < self._body_kind[body_a]
         body_a, body_b = np.where(swap, body_b, body_a), np.where(swap, body_a, body_b)
-        kind_a, kind_b = np.where(swap, kind_b, kind_a), np.where(swap, kind_a, kind_b)
         world = self._body_world[body_a]
         ia, ib = self._body_index[body_a], self._body_index[body_b]
-        entity_b = np.where(kind_b == _OBSTACLE, n + ib, ib)
+        both_uavs = self._body_kind[body_b] == _UAV
+        # Back from the grown spheres to the UAVs' own: each UAV in the pair was grown by d_safe.
+        surface = arr[:, 2] + np.where(both_uavs, 2.0, 1.0) * self.config.d_safe_m
+        entity_b = np.where(both_uavs, ib, n + ib)
 
-        hit = (kind_a == _UAV) & (kind_b != _PROXY) & (dist < 0.0)
+        hit = surface < 0.0
         contact[world[hit], ia[hit], entity_b[hit]] = True
-        both_uavs = hit & (kind_b == _UAV)
-        contact[world[both_uavs], ib[both_uavs], ia[both_uavs]] = True
+        hit_uavs = hit & both_uavs
+        contact[world[hit_uavs], ib[hit_uavs], ia[hit_uavs]] = True
 
-        # A proxy is d_safe larger than its UAV: its signed distance + d_safe is d_other.
-        near = (kind_a == _PROXY) & (dist < 0.0)
-        np.minimum.at(d_other, (world[near], ia[near]), dist[near] + self.config.d_safe_m)
-        near_b = (kind_a == _UAV) & (kind_b == _PROXY) & (dist < 0.0)
-        np.minimum.at(d_other, (world[near_b], ib[near_b]), dist[near_b] + self.config.d_safe_m)
+        near = surface < self.config.d_safe_m  # d_other counts what is within d_safe; two grown UAVs reach 2 d_safe
+        np.minimum.at(d_other, (world[near], ia[near]), surface[near])
+        near_uavs = near & both_uavs
+        np.minimum.at(d_other, (world[near_uavs], ib[near_uavs]), surface[near_uavs])
         return contact, d_other
 
     # -- episodes -----------------------------------------------------------------------------

@@ -187,6 +187,13 @@ def test_compiled_updates_compute_the_losses_and_gradients_of_eager_ones(tmp_pat
     for ours, theirs in zip(reference[0] + reference[1], fast[0] + fast[1], strict=True):
         torch.testing.assert_close(theirs, ours, rtol=1e-4, atol=1e-6)
     assert all(group["fused"] for opt in (compiled.actor_opt, compiled.critic_opt) for group in opt.param_groups)
+    # The rollout's forward pass (the actor's mean and std, the critic's value) is compiled too.
+    obs = eager._tensors(eager.graph)
+    with torch.no_grad():
+        reference, fast = (t._policy_and_value(*obs, n_agents=n_agents) for t in (eager, compiled))
+    assert compiled._policy_and_value is not eager._policy_and_value
+    for ours, theirs in zip(reference, fast, strict=True):
+        torch.testing.assert_close(theirs, ours, rtol=1e-4, atol=1e-6)
     stats = compiled._update(compiled._rollout(), 1.0)
     assert all(np.isfinite(v) for v in stats.values()), stats
     for trainer in (eager, compiled):

@@ -104,6 +104,18 @@ def test_d_other_from_pybullet_matches_the_geometry():
     assert not contact.any()
 
 
+@pytest.mark.parametrize("gap, expected", [(0.3, 0.3), (0.05, 0.05), (0.55, np.inf), (-0.1, -0.1)])
+def test_d_other_between_two_uavs_is_their_surface_distance(gap, expected):
+    """Both UAVs' spheres are grown by d_safe in PyBullet: their contact reaches 2 d_safe, d_other only d_safe."""
+    cfg = scenario_config("easy", uavs=2, obstacles=1)
+    x1 = 2.0 + 2 * cfg.uav_radius_m + gap
+    w = world_with([[2.0, 3, 1], [x1, 3, 1]], [[5, 1, 1], [1, 5, 1]], FAR_OBSTACLE, cfg)
+    contact, d_other = w._query_contacts()
+    np.testing.assert_allclose(d_other[0], [expected, expected], atol=1e-4)
+    assert contact[0, 0, 1] == contact[0, 1, 0] == (gap < 0)
+    assert not contact[0, :, 2:].any()  # the obstacle is far
+
+
 def test_episode_ends_early_when_every_uav_has_arrived_and_arrived_uavs_hold():
     w = world_with([[1, 1, 1], [4, 1, 1]], [[1, 1.05, 1], [4, 3.5, 1]], FAR_OBSTACLE)
     r = w.step(np.zeros((1, 2, 3)))
