@@ -84,7 +84,10 @@ class BatchedWorld:
     """B worlds of the same configuration, stepped together.
 
     seed_source(world_index) gives the scenario seed of the next episode of a world when
-    its episode ends; returning None parks the world (it stops moving and reports nothing).
+    its episode ends; returning None (or no seed_source) parks the world (it stops moving and
+    reports nothing) until load_scenario starts it again. first_world places these worlds on the
+    PyBullet grid as worlds first_world, first_world + 1, ... of a larger batch, so that a batch
+    split into parts (ParallelWorld) computes exactly what the whole batch does.
     """
 
     def __init__(
@@ -94,6 +97,7 @@ class BatchedWorld:
         *,
         k: int = DEFAULT_K,
         seed_source: Callable[[int], int | None] | None = None,
+        first_world: int = 0,
     ) -> None:
         if n_worlds < 1:
             raise ValueError(f"n_worlds must be at least 1, got {n_worlds}")
@@ -105,7 +109,8 @@ class BatchedWorld:
         self._arena = np.asarray(config.arena_size_m, dtype=np.float64)
         self._wall_low = np.full(3, config.uav_radius_m)
         self._wall_high = self._arena - config.uav_radius_m
-        col, row = np.arange(b) % _GRID_COLUMNS, np.arange(b) // _GRID_COLUMNS
+        grid = np.arange(first_world, first_world + b)
+        col, row = grid % _GRID_COLUMNS, grid // _GRID_COLUMNS
         self._offsets = np.stack([col, row, np.zeros(b)], axis=-1) * _WORLD_SPACING_M
 
         self.positions = np.zeros((b, n, 3))

@@ -150,10 +150,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.target == "train":
         from swarmnav.train.bench import bench_train
 
-        if args.update_procs is not None and args.algo not in ("ec-informappo", "informappo"):
-            raise SwarmnavError(f"bench train --update-procs applies to ec-informappo and informappo, not {args.algo}")
+        for flag, value in (("--update-procs", args.update_procs), ("--rollout-procs", args.rollout_procs)):
+            if value is not None and args.algo not in ("ec-informappo", "informappo"):
+                raise SwarmnavError(f"bench train {flag} applies to ec-informappo and informappo, not {args.algo}")
         figures = bench_train(args.algo, args.seconds, args.scenario, compile=args.compile, threads=args.threads,
-                              update_procs=args.update_procs)  # fmt: skip
+                              update_procs=args.update_procs, rollout_procs=args.rollout_procs)  # fmt: skip
         cost = figures.get("actor_cost")  # the graph actor's; the baselines have none
         if cost:
             cost_rows = [{"form": form, **cost[form]} for form in ("factorised", "literal")]
@@ -163,6 +164,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.update_procs is not None:
             form = ("compiled" if args.compile else "eager") + f", update in {args.update_procs} processes"
             rows.append({"form": form, **figures["shared"]})
+        if args.rollout_procs is not None:
+            rows.append({"form": f"{rows[-1]['form']}, worlds in {args.rollout_procs} processes", **figures["parallel"]})
         print_table("training throughput (rollouts and updates together)", rows,
                     ["form", "updates", "env_steps", "env_steps_per_s", "rollout_s", "update_s", "projected_5m_min"])  # fmt: skip
     elif args.target == "runtime":
@@ -257,15 +260,20 @@ def parse_config_overrides(config_class, pairs: list[str]) -> dict:
     return out
 
 
-def _check_compile_applies(algo: str, flag: str = "--compile") -> None:
+def _check_compile_applies(algo: str, flag: str = "--compile", what: str = "the updates") -> None:
     from swarmnav.train.config import GRAPH_ALGORITHMS
 
     if algo not in GRAPH_ALGORITHMS:
-        raise SwarmnavError(f"{flag} speeds up the updates of {' and '.join(GRAPH_ALGORITHMS)}, not {algo}")
+        raise SwarmnavError(f"{flag} speeds up {what} of {' and '.join(GRAPH_ALGORITHMS)}, not {algo}")
+
+
+def _processes(n: int) -> str:
+    return "1 process" if n == 1 else f"{n} processes"
 
 
 def _speed_overrides(args: argparse.Namespace, algo: str) -> dict:
-    """The config fields that `--compile` and `--update-procs` set: how fast a run goes, not what it learns."""
+    """The config fields that `--compile`, `--update-procs` and `--rollout-procs` set: how fast a run goes, not what
+    it learns."""
     overrides: dict = {}
     if args.compile:
         _check_compile_applies(algo)
@@ -275,6 +283,11 @@ def _speed_overrides(args: argparse.Namespace, algo: str) -> dict:
         if args.update_procs not in (1, 2):
             raise SwarmnavError(f"--update-procs {args.update_procs}: 1 or 2 (the actor's and the critic's halves)")
         overrides["update_procs"] = args.update_procs
+    if args.rollout_procs is not None:
+        _check_compile_applies(algo, "--rollout-procs", "the rollouts")
+        if args.rollout_procs not in (1, 2):
+            raise SwarmnavError(f"--rollout-procs {args.rollout_procs}: 1 or 2 (the worlds in halves)")
+        overrides["rollout_procs"] = args.rollout_procs
     return overrides
 
 
@@ -327,7 +340,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides = _speed_overrides(args, algo)
         trainer = _trainer_class(algo).resume(out, **overrides)
         notes = (["torch.compile on"] if args.compile else []) + (
-            [f"update shared by {args.update_procs} processes"] if args.update_procs else [])  # fmt: skip
+            [f"update in {_processes(args.update_procs)}"] if args.update_procs else []) + (
+            [f"worlds in {_processes(args.rollout_procs)}"] if args.rollout_procs else [])  # fmt: skip
         print(f"resuming {out} at {trainer.progress.env_steps:,} env steps" + (f" ({', '.join(notes)})" if notes else ""))
     else:
         if (out / "checkpoint.pt").exists():
@@ -497,6 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="bench train: torch threads (default: the config's, 1)")
     p.add_argument("--update-procs", type=int, default=None, metavar="N",
                    help="bench train: also time the update in N processes (2: critic in a second one), side by side")  # fmt: skip
+    p.add_argument("--rollout-procs", type=int, default=None, metavar="N",
+                   help="bench train: also time that configuration with the worlds in N processes, side by side")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
@@ -522,6 +538,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--update-procs", type=int, default=None, metavar="N",
                    help="processes sharing each PPO update (ec-informappo/informappo, CPU): 2 updates the critic in a "
                    "second process beside the actor, the same update on two cores; also with --resume")  # fmt: skip
+    p.add_argument("--rollout-procs", type=int, default=None, metavar="N",
+                   help="processes stepping the rollout's worlds (ec-informappo/informappo): 2 steps half of them in a "
+                   "second process, the same numbers on two cores; also with --resume")  # fmt: skip
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a field of the algorithm's config (train/config.py), e.g. --set entropy_coef=0; "
                    "repeatable")  # fmt: skip

@@ -93,6 +93,10 @@ def test_world_plot_and_mission(tmp_path):
         (["train", "--algo", "rmappo", "--update-procs", "2", "--out", "x"], "--update-procs speeds up the updates"),
         (["train", "--update-procs", "3", "--out", "x"], "1 or 2"),
         (["train", "--set", "update_procs=0", "--out", "x"], "update_procs must be 1 or 2"),
+        (["train", "--algo", "rmaddpg", "--rollout-procs", "2", "--out", "x"], "--rollout-procs speeds up the rollouts"),
+        (["train", "--rollout-procs", "4", "--out", "x"], "1 or 2 (the worlds in halves)"),
+        (["train", "--rollout-procs", "2", "--worlds", "1", "--out", "x"], "needs n_worlds >= 2"),
+        (["bench", "train", "--algo", "rmappo", "--rollout-procs", "2"], "--rollout-procs applies to ec-informappo"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_2(argv, message):

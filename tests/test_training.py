@@ -90,6 +90,30 @@ def test_resume_continues_exactly(tmp_path, monkeypatch, replay_failed):
     resumed.close()
 
 
+def test_worlds_stepped_by_two_processes_train_what_one_process_trains(tmp_path, monkeypatch):
+    """`--rollout-procs 2` (half of the worlds in a worker process, sim_hil/parallel_world.py): the same networks
+    bit for bit as one process over three updates, across a resume, with failed scenarios replayed (7-step episodes,
+    so that many end at once and the order of their new seeds matters)."""
+    from swarmnav.sim_hil.parallel_world import ParallelWorld
+
+    short = lambda *a, **kw: dataclasses.replace(scenario_config(*a, **kw), max_steps=7)  # noqa: E731
+    monkeypatch.setattr(runner_module, "scenario_config", short)
+    one = small_trainer(tmp_path / "one", replay_failed=0.5)
+    one.train(max_env_steps=3 * PER_UPDATE, progress_bar=False)
+    two = small_trainer(tmp_path / "two", replay_failed=0.5, rollout_procs=2)
+    two.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    assert isinstance(two.world, ParallelWorld)
+    two.close()
+    resumed = MAPPOTrainer.resume(tmp_path / "two")
+    assert isinstance(resumed.world, ParallelWorld) and resumed.config.rollout_procs == 2
+    resumed.train(max_env_steps=3 * PER_UPDATE, progress_bar=False)
+    assert_same(params(resumed.actor), params(one.actor))
+    assert_same(params(resumed.critic), params(one.critic))
+    assert resumed.seeds.pool == one.seeds.pool and len(one.seeds.pool) > 0
+    for trainer in (one, resumed):
+        trainer.close()
+
+
 def test_a_curriculum_stage_starts_from_the_previous_stages_weights(tmp_path):
     curriculum = Curriculum("two", (Stage("easy", PER_UPDATE), Stage("medium", PER_UPDATE)))
     t = small_trainer(tmp_path, curriculum)

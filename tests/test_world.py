@@ -182,3 +182,89 @@ def test_scenario_mismatch_is_refused():
     w = BatchedWorld(CFG, 1)
     with pytest.raises(ValueError, match="does not match"):
         w.load_scenario(0, generate_scenario(scenario_config("hard"), 0))
+
+
+def _controller_actions(world, rng):
+    """Towards the targets with noise: arrivals at different steps, and some contacts on the way."""
+    to = world.targets - world.positions
+    return np.clip(1.5 * to - 1.2 * world.velocities + rng.normal(0, 0.6, to.shape), -1, 1)
+
+
+def _same_step(a, b):
+    np.testing.assert_array_equal(a.rewards, b.rewards)
+    np.testing.assert_array_equal(a.done, b.done)
+    assert [(w, r.seed, r.steps) for w, r in a.finished] == [(w, r.seed, r.steps) for w, r in b.finished]
+    for (_, ra), (_, rb) in zip(a.finished, b.finished, strict=True):
+        np.testing.assert_array_equal(ra.returns, rb.returns)
+        np.testing.assert_array_equal(ra.collision_kinds, rb.collision_kinds)
+    for name in ("self_features", "node_features", "edge_features", "mask"):
+        assert getattr(a.graph, name).tobytes() == getattr(b.graph, name).tobytes(), name
+
+
+def test_worlds_split_between_two_processes_compute_what_one_batch_computes():
+    """ParallelWorld (half of the worlds in a worker process) against one BatchedWorld: the same rewards, ends,
+    graphs and states bit for bit, new episodes' seeds asked for in the same order (a seed source whose answers
+    depend on that order, and that parks worlds after a while), and a state that moves between the two."""
+    from swarmnav.sim_hil.parallel_world import ParallelWorld
+
+    cfg = scenario_config("easy")
+
+    def seed_source():
+        rng, asked = np.random.default_rng(7), [0]
+
+        def next_seed(_world):
+            asked[0] += 1
+            return None if asked[0] > 7 else int(rng.integers(0, 10**6))  # then worlds park
+
+        return next_seed
+
+    one = BatchedWorld(cfg, 5, seed_source=seed_source())
+    two = ParallelWorld(cfg, 5, seed_source=seed_source())
+    try:
+        assert two.split == 2
+        g1, g2 = one.reset([3, 4, 5, 6, 7]), two.reset([3, 4, 5, 6, 7])
+        assert g1.node_features.tobytes() == g2.node_features.tobytes()
+        rng = np.random.default_rng(0)
+        ends = []
+        for t in range(250):
+            u = _controller_actions(one, rng) if t >= 100 else np.zeros((5, 5, 3))  # hover: all time out at once
+            r1, r2 = one.step(u), two.step(u)
+            _same_step(r1, r2)
+            ends.append(len(r1.finished))
+        assert ends[99] == 5 and sum(ends) > 7 and not one.active.all()  # ends in both halves at once; some parked
+        s1, s2 = one.state_dict(), two.state_dict()
+        assert s1.keys() == s2.keys() and all(np.array_equal(s1[k], s2[k]) for k in s1)
+        # A checkpoint's world state moves between the two: continue from fresh ones of the other kind (whose
+        # seed sources, like one's by now, park every world that finishes).
+        three = ParallelWorld(cfg, 5)
+        three.load_state_dict(s1)
+        four = BatchedWorld(cfg, 5)
+        four.load_state_dict(s2)
+        for _ in range(20):
+            u = _controller_actions(one, rng)
+            r1, r3, r4 = one.step(u), three.step(u), four.step(u)
+            _same_step(r1, r3)
+            _same_step(r1, r4)
+        with pytest.raises(ValueError, match="holds 4 worlds, expected 5"):
+            three.load_state_dict({k: v[:4] for k, v in s1.items()})
+        with pytest.raises(ValueError, match="NaN"):
+            three.step(np.full((5, 5, 3), np.nan))
+        three.close()
+    finally:
+        one.close()
+        two.close()
+
+
+def test_a_world_process_that_dies_is_one_clear_error():
+    from swarmnav.runtime.errors import SwarmnavError
+    from swarmnav.sim_hil.parallel_world import ParallelWorld
+
+    world = ParallelWorld(CFG, 2, seed_source=lambda _w: 1)
+    try:
+        world.reset([1, 2])
+        world._proc.kill()
+        world._proc.join()
+        with pytest.raises(SwarmnavError, match=r"world process exited \(code -9\)"):
+            world.step(np.zeros((2, 2, 3)))
+    finally:
+        world.close()

@@ -77,7 +77,7 @@ EAGER_FIGURES = ("updates", "env_steps", "env_steps_per_s", "rollout_s", "update
 
 def bench_train(
     algo: str = "ec-informappo", seconds: float = 60.0, scenario: str = "hard", compile: bool = False,
-    threads: int | None = None, update_procs: int | None = None,
+    threads: int | None = None, update_procs: int | None = None, rollout_procs: int | None = None,
 ) -> dict:  # fmt: skip
     """Run whole updates (rollout + PPO epochs) on `scenario` for about `seconds` and time them.
 
@@ -87,6 +87,8 @@ def bench_train(
     each is a warm-up (the compilation is in it) and is not counted. With ``update_procs`` a further configuration,
     the fastest of those (compiled if asked) with its update in that many processes, alternates with them
     (its figures under "shared", its speed-up over the same configuration in one process as "shared_speedup").
+    With ``rollout_procs`` one more, the last of those with its worlds stepped in that many processes ("parallel",
+    and "parallel_speedup" over that last one).
     The baselines are timed by bench_baseline_train.
     """
     if algo in BASELINE_ALGORITHMS:
@@ -100,6 +102,9 @@ def bench_train(
     single = "compiled" if compile else "eager"  # what the shared configuration is compared with
     if update_procs is not None:
         configs["shared"] = replace(configs[single], update_procs=update_procs)
+    last = list(configs)[-1]  # what the parallel-worlds configuration is compared with
+    if rollout_procs is not None:
+        configs["parallel"] = replace(configs[last], rollout_procs=rollout_procs)
     timings = {name: {"rollout_s": 0.0, "update_s": 0.0, "env_steps": 0, "updates": 0} for name in configs}
     with tempfile.TemporaryDirectory() as tmp:
         trainers = {name: MAPPOTrainer(c, curriculum_preset("none", scenario, 10**9), seed=0, out_dir=f"{tmp}/{name}")
@@ -145,6 +150,10 @@ def bench_train(
     if update_procs is not None:
         figures["shared"] = {"update_procs": update_procs, "compiled": compile, **timings["shared"]}
         figures["shared_speedup"] = timings["shared"]["env_steps_per_s"] / timings[single]["env_steps_per_s"]
+    if rollout_procs is not None:
+        figures["parallel"] = {"rollout_procs": rollout_procs, "update_procs": configs[last].update_procs,
+                               "compiled": compile, **timings["parallel"]}  # fmt: skip
+        figures["parallel_speedup"] = timings["parallel"]["env_steps_per_s"] / timings[last]["env_steps_per_s"]
     figures["actor_cost"] = actor_cost_per_agent()
     return figures
 

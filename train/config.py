@@ -62,6 +62,9 @@ class MAPPOConfig:
     # process at the same time as the actor's (train/parallel_update.py), the same update on both cores of a 2-core
     # machine (docs/TRAINING.md "Speed"). CPU only.
     update_procs: int = 1
+    # Processes stepping the rollout's worlds: 1 steps them in the trainer's process; 2 steps half of them in a worker
+    # process at the same time (sim_hil/parallel_world.py), the same numbers on both cores (docs/TRAINING.md "Speed").
+    rollout_procs: int = 1
     # The actor's log_std at the start of the run: None is -0.5 for a fresh run and the loaded value for a
     # fine-tune (init_from); a number sets it in either case.
     init_log_std: float | None = None
@@ -79,6 +82,10 @@ class MAPPOConfig:
             raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
         if self.update_procs not in (1, 2):
             raise SwarmnavError(f"update_procs must be 1 or 2 (the actor's and the critic's halves), got {self.update_procs}")
+        if self.rollout_procs not in (1, 2):
+            raise SwarmnavError(f"rollout_procs must be 1 or 2 (the worlds in halves), got {self.rollout_procs}")
+        if self.rollout_procs == 2 and self.n_worlds < 2:
+            raise SwarmnavError(f"rollout_procs 2 splits the worlds in halves: needs n_worlds >= 2, got {self.n_worlds}")
         if self.algo not in GRAPH_ALGORITHMS:
             raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 

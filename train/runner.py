@@ -26,6 +26,7 @@ import torch
 
 from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
+from swarmnav.sim_hil.parallel_world import ParallelWorld
 from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, EVALUATION_SEED_START, LEGACY_PLACEMENT, WorldConfig, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import read_payload, save_atomic
@@ -184,9 +185,14 @@ class CurriculumTrainerBase:
         # the training scenarios' seeds; MAPPOConfig.replay_failed replays failed ones (the baselines' configs have none)
         self.seeds = TrainingSeeds(self.seed_rng, getattr(config, "replay_failed", 0.0))
         self.action_rng = torch.Generator().manual_seed(seed + 1)
-        self.world: BatchedWorld | None = None
+        self.world: BatchedWorld | ParallelWorld | None = None
         self.graph: NeighbourGraph | None = None
         self.recent: list[EpisodeResult] = []
+
+    @property
+    def rollout_procs(self) -> int:
+        """Processes that step the training worlds (MAPPOConfig.rollout_procs; the baselines' configs have none)."""
+        return getattr(self.config, "rollout_procs", 1)
 
     def world_config(self, stage: int) -> WorldConfig:
         config = scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
@@ -197,7 +203,9 @@ class CurriculumTrainerBase:
         """Fresh worlds of ``stage``, each on a new training scenario."""
         if self.world is not None:
             self.world.close()
-        self.world, self.graph = open_training_world(self.world_config(stage), self.config.n_worlds, self.config.k, self.seeds)
+        self.world, self.graph = open_training_world(
+            self.world_config(stage), self.config.n_worlds, self.config.k, self.seeds, self.rollout_procs
+        )
 
     def end_stage(self) -> None:
         if self.world is not None:
@@ -280,10 +288,18 @@ class TrainingSeeds:
         del self.pool[: max(0, len(self.pool) - self.capacity)]
 
 
+def training_world(config: WorldConfig, n_worlds: int, k: int, seeds: Callable[[int], int], procs: int = 1):
+    """The batch of training worlds: one BatchedWorld, or with ``procs`` 2 a ParallelWorld (half of the worlds
+    in a worker process; the same numbers)."""
+    if procs == 1:
+        return BatchedWorld(config, n_worlds, k=k, seed_source=seeds)
+    return ParallelWorld(config, n_worlds, k=k, seed_source=seeds)
+
+
 def open_training_world(
-    config: WorldConfig, n_worlds: int, k: int, seeds: Callable[[int], int]
-) -> tuple[BatchedWorld, NeighbourGraph]:
-    world = BatchedWorld(config, n_worlds, k=k, seed_source=seeds)
+    config: WorldConfig, n_worlds: int, k: int, seeds: Callable[[int], int], procs: int = 1
+) -> tuple[BatchedWorld | ParallelWorld, NeighbourGraph]:
+    world = training_world(config, n_worlds, k, seeds, procs)
     return world, world.reset([seeds(w) for w in range(n_worlds)])
 
 
@@ -368,6 +384,6 @@ def restore_common(trainer, ckpt: dict) -> None:
     torch.set_rng_state(ckpt["torch_rng"])
     if ckpt["world"] is not None and trainer.progress.stage < len(trainer.curriculum.stages):
         config = trainer.world_config(trainer.progress.stage)
-        trainer.world = BatchedWorld(config, trainer.config.n_worlds, k=trainer.config.k, seed_source=trainer.seeds)
+        trainer.world = training_world(config, trainer.config.n_worlds, trainer.config.k, trainer.seeds, trainer.rollout_procs)
         trainer.world.load_state_dict(ckpt["world"])
         trainer.graph = trainer.world.observe()
