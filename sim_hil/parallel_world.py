@@ -59,6 +59,18 @@ def _layout_size(layout: dict) -> int:
     return max(off + int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype, off in layout.values())
 
 
+def stop_worker(conn, proc) -> None:
+    """Ask a worker process to stop, wait for it (terminate it after 10 s) and close our end of its pipe."""
+    try:
+        conn.send(("stop",))
+    except (BrokenPipeError, OSError):
+        pass
+    proc.join(timeout=10)
+    if proc.is_alive():
+        proc.terminate()
+    conn.close()
+
+
 def _world_worker(conn, config: WorldConfig, n_worlds: int, k: int, shm_name: str, layout: dict) -> None:
     """The worker's loop: its half of the batch (worlds 0 .. n_worlds - 1), stepped on request."""
     shm = SharedMemory(name=shm_name)
@@ -232,14 +244,7 @@ class ParallelWorld:
     def close(self) -> None:
         if self._conn is None:
             return
-        try:
-            self._conn.send(("stop",))
-        except (BrokenPipeError, OSError):
-            pass
-        self._proc.join(timeout=10)
-        if self._proc.is_alive():
-            self._proc.terminate()
-        self._conn.close()
+        stop_worker(self._conn, self._proc)
         self._conn = None
         self._local.close()
         self._shared.clear()

@@ -27,6 +27,7 @@ import torch.multiprocessing as mp
 from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.sim_hil.parallel_world import stop_worker
 
 # The buffer entries the critic's half reads, in the argument order of the value-loss function.
 CRITIC_INPUTS = ("self_features", "node_features", "edge_features", "mask", "norm_old_values", "norm_returns")
@@ -127,11 +128,4 @@ class CriticProcess:
         raise SwarmnavError(f"critic update process exited (code {self.proc.exitcode}) in the middle of an update")
 
     def close(self) -> None:
-        try:
-            self.conn.send(("stop",))
-        except (BrokenPipeError, OSError):
-            pass
-        self.proc.join(timeout=10)
-        if self.proc.is_alive():
-            self.proc.terminate()
-        self.conn.close()
+        stop_worker(self.conn, self.proc)
