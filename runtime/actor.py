@@ -13,7 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import DEFAULT_K, EDGE_DIM, GRAPH_SCHEMA_VERSION, NODE_DIM, SELF_DIM, NeighbourGraph
+from swarmnav.runtime.graph import (
+    DEFAULT_K,
+    EDGE_DIM,
+    GRAPH_SCHEMA_VERSION,
+    NODE_DIM,
+    SELF_FEATURES,
+    STALL_FEATURE,
+    STALL_PROGRESS_M,
+    NeighbourGraph,
+)  # fmt: skip
 
 INPUT_NAMES = ("self_features", "node_features", "edge_features", "mask")
 OUTPUT_NAME = "acceleration"
@@ -55,7 +64,22 @@ class OnnxActor:
         inputs = {i.name: i.shape for i in self.session.get_inputs()}
         if set(inputs) != set(INPUT_NAMES):
             raise SwarmnavError(f"{path}: model inputs {sorted(inputs)} are not the graph contract {list(INPUT_NAMES)}")
-        expected = {"self_features": [SELF_DIM], "node_features": [self.k, NODE_DIM],
+        self.self_features = tuple(json.loads(self.metadata["self_features"]))
+        # The stall memory (runtime/graph.py stall_update): a model trained with it says how to keep it.
+        self.stall_horizon_s, self.stall_arrived_m = 0.0, 0.0
+        if self.self_features == SELF_FEATURES + (STALL_FEATURE,):
+            try:
+                self.stall_horizon_s = float(self.metadata["stall_horizon_s"])
+                self.stall_arrived_m = float(self.metadata["stall_arrived_m"])
+                progress_m = float(self.metadata["stall_progress_m"])
+            except (KeyError, ValueError):
+                raise SwarmnavError(f"{path}: model observes the stall memory but its metadata lacks how to keep it") from None
+            if not self.stall_horizon_s > 0 or progress_m != STALL_PROGRESS_M:
+                raise SwarmnavError(f"{path}: model's stall memory (horizon {self.stall_horizon_s} s, progress "
+                                    f"{progress_m} m) is not one this runtime keeps ({STALL_PROGRESS_M} m)")  # fmt: skip
+        elif self.self_features != SELF_FEATURES:
+            raise SwarmnavError(f"{path}: model's self features {list(self.self_features)} are not built by this runtime")
+        expected = {"self_features": [len(self.self_features)], "node_features": [self.k, NODE_DIM],
                     "edge_features": [self.k, EDGE_DIM], "mask": [self.k]}  # fmt: skip
         for name, tail in expected.items():
             if list(inputs[name][1:]) != tail:
@@ -84,6 +108,7 @@ class OnnxPolicy:
         self.actor = OnnxActor(path)
         self.name = str(path)
         self.k = self.actor.k
+        self.stall_horizon_s = self.actor.stall_horizon_s  # evaluation builds the graph the model needs
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
         return self.actor.accelerations(graph).astype(np.float64) / self.actor.a_max_mps2

@@ -15,7 +15,7 @@ import numpy as np
 
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import build_neighbour_graph
+from swarmnav.runtime.graph import build_neighbour_graph, stall_feature, stall_update
 from swarmnav.runtime.mission import Mission
 from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, clamp, geofence
 from swarmnav.runtime.wire import (
@@ -33,6 +33,16 @@ from swarmnav.runtime.wire import (
 class _Latest:
     telemetry: Telemetry
     received_s: float  # local monotonic receive time
+
+
+@dataclass
+class _Stall:
+    """An ego vehicle's stall memory (for a model that observes it): as the training world keeps it, on the
+    vehicle's own clock (telemetry time_boot_ms), from its first tick of a mission."""
+
+    closest_m: float
+    since_s: float
+    t_boot_ms: int
 
 
 class RuntimeCore:
@@ -66,6 +76,7 @@ class RuntimeCore:
         self.mission = mission
         self._targets = {vid: mission.targets[i] for i, vid in enumerate(mission.vehicle_ids)}
         self._layout_cache: dict = {}
+        self._stall: dict[int, _Stall] = {}  # a new mission is a new episode: the stall memory starts again
         arena = np.asarray(mission.arena_size_m, dtype=np.float64)
         margin = mission.uav_radius_m + self.safety.geofence_margin_m
         self._fence_low, self._fence_high = np.full(3, margin), arena - margin
@@ -120,9 +131,10 @@ class RuntimeCore:
             p = np.array([t.position for t in tel], dtype=np.float64)
             v = np.array([t.velocity for t in tel], dtype=np.float64)
             targets, ego_idx = self._layout(tuple(order), tuple(flying))
+            stall = self._stall_features(flying, ego_idx, p, targets) if self.actor.stall_horizon_s > 0 else None
             graph = build_neighbour_graph(
                 p, v, targets, self.mission.obstacles, self.mission.arena_size_m,
-                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx,
+                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, stall=stall,
             )  # fmt: skip
             accel = self.actor.accelerations(graph).astype(np.float64)
             flags = np.zeros(len(flying), dtype=np.int64)
@@ -146,6 +158,24 @@ class RuntimeCore:
                 setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, row, flag or FLAG_POLICY, wall_ns))
         c.setpoints += len(setpoints)
         return setpoints
+
+    def _stall_features(self, flying: list[int], ego_idx: list[int], p: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """The stall feature of every row of the graph (zero but at the egos'), each ego's memory advanced to its
+        latest telemetry: by the vehicle time since the telemetry of its previous tick (none if the same)."""
+        out = np.zeros(len(p))
+        horizon, arrived = self.actor.stall_horizon_s, self.actor.stall_arrived_m
+        for vid, row in zip(flying, ego_idx, strict=True):
+            t_ms = self._latest[vid].telemetry.t_boot_ms
+            d = float(np.linalg.norm(targets[row] - p[row]))
+            mem = self._stall.get(vid)
+            if mem is None or t_ms < mem.t_boot_ms:  # the mission's first tick, or the vehicle rebooted
+                mem = self._stall[vid] = _Stall(d, 0.0, t_ms)
+            elif t_ms > mem.t_boot_ms:
+                closest, since = stall_update(np.float64(mem.closest_m), np.float64(mem.since_s), np.float64(d),
+                                              (t_ms - mem.t_boot_ms) / 1000.0, arrived)  # fmt: skip
+                mem.closest_m, mem.since_s, mem.t_boot_ms = float(closest), float(since), t_ms
+            out[row] = stall_feature(mem.since_s, horizon)
+        return out
 
     def _setpoint(self, vid: int, source: Telemetry, accel, flags: int, wall_ns: int) -> Setpoint:
         self._seq += 1

@@ -7,7 +7,8 @@ so the graph that flies is the graph that was trained on.
 
 Layout (schema ``GRAPH_SCHEMA_VERSION``), all float32:
 
-- ``self_features`` (..., A, 6): ``[p_target_i - p_i, v_i]``.
+- ``self_features`` (..., A, 6): ``[p_target_i - p_i, v_i]``; (..., A, 7) with the stall memory on
+  (a model trained with it, ``stall_horizon_s`` > 0): ``[p_target_i - p_i, v_i, stall_i]``, see `stall_update`.
 - ``node_features`` (..., A, K, 14): the paper's s_other
   ``[p_j - p_i, v_j - v_i, p_target_j - p_j, d_ij]`` then a one-hot entity type
   ``[uav, obstacle, target, wall]``. Obstacles, targets and walls do not move
@@ -36,6 +37,8 @@ NODE_FEATURES = (
 EDGE_FEATURES = ("dx", "dy", "dz", "dvx", "dvy", "dvz", "distance")
 ENTITY_TYPES = ("uav", "obstacle", "target", "wall")
 SELF_DIM = len(SELF_FEATURES)
+STALL_FEATURE = "stall"
+STALL_PROGRESS_M = 0.05  # what counts as getting closer to the target (stall_update)
 NODE_DIM = len(NODE_FEATURES)
 EDGE_DIM = len(EDGE_FEATURES)
 DEFAULT_K = 24
@@ -61,11 +64,41 @@ class NeighbourGraph:
         """The graph as the exported model's named inputs (agents flattened into the batch)."""
         k = self.mask.shape[-1]
         return {
-            "self_features": self.self_features.reshape(-1, SELF_DIM),
+            "self_features": self.self_features.reshape(-1, self.self_features.shape[-1]),
             "node_features": self.node_features.reshape(-1, k, NODE_DIM),
             "edge_features": self.edge_features.reshape(-1, k, EDGE_DIM),
             "mask": self.mask.reshape(-1, k),
         }
+
+
+def self_dim(stall_horizon_s: float) -> int:
+    """Width of the self features: SELF_DIM, plus one for the stall memory when its horizon is set."""
+    return SELF_DIM + (1 if stall_horizon_s > 0 else 0)
+
+
+def self_feature_names(stall_horizon_s: float) -> tuple[str, ...]:
+    return SELF_FEATURES + ((STALL_FEATURE,) if stall_horizon_s > 0 else ())
+
+
+def stall_update(
+    best_m: np.ndarray, since_s: np.ndarray, distance_m: np.ndarray, dt_s: float | np.ndarray, arrived_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One step of each UAV's stall memory: (closest distance to the target so far, seconds since it got closer).
+
+    A UAV "gets closer" when its distance to the target falls STALL_PROGRESS_M below the closest it has been
+    this episode (start both from the starting distance and 0). Within ``arrived_m`` of the target the clock
+    stays at 0: there is nothing left to gain. The observation's memory (`stall_feature`): a UAV stopped in
+    front of an obstacle cluster sees the same graph every step and, without it, the same action.
+    """
+    closer = distance_m < best_m - STALL_PROGRESS_M
+    best = np.where(closer, distance_m, best_m)
+    since = np.where(closer | (distance_m <= arrived_m), 0.0, since_s + dt_s)
+    return best, since
+
+
+def stall_feature(since_s: np.ndarray, horizon_s: float) -> np.ndarray:
+    """The self feature ``stall``: seconds without getting closer as a fraction of the horizon, capped at 1."""
+    return np.minimum(np.asarray(since_s, dtype=np.float64) / horizon_s, 1.0)
 
 
 def _template(n: int, m: int, a: int, ego: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -104,6 +137,7 @@ def build_neighbour_graph(
     k: int = DEFAULT_K,
     sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
     ego: np.ndarray | list[int] | None = None,
+    stall: np.ndarray | None = None,
 ) -> NeighbourGraph:
     """Build the neighbour graph of every agent (or of the ``ego`` agents only).
 
@@ -111,6 +145,7 @@ def build_neighbour_graph(
     obstacles: (..., M, 3) obstacle centres (M may be 0).
     arena_size_m: the arena spans [0, size] on each axis.
     ego: indices of the agents whose graphs to build (default: all N).
+    stall: (..., N) the UAVs' `stall_feature`, for a model with the stall memory: a 7th self feature.
     """
     p = np.asarray(positions, dtype=np.float64)
     v = np.asarray(velocities, dtype=np.float64)
@@ -163,7 +198,10 @@ def build_neighbour_graph(
         node = np.concatenate([node, np.zeros(node.shape[:-2] + (k - kk, NODE_DIM), dtype=np.float32)], axis=-2)
         mask = np.concatenate([mask, np.zeros(mask.shape[:-1] + (k - kk,), dtype=bool)], axis=-1)
     edge = np.ascontiguousarray(node[..., _EDGE_COLUMNS])  # onnxruntime would copy a strided input anyway
-    self_feat = np.empty(lead + (a, SELF_DIM), dtype=np.float32)
+    self_feat = np.empty(lead + (a, SELF_DIM if stall is None else SELF_DIM + 1), dtype=np.float32)
     self_feat[..., 0:3] = t_i - p_i
     self_feat[..., 3:6] = v_i
+    if stall is not None:
+        s = np.asarray(stall, dtype=np.float64)
+        self_feat[..., 6] = s if ego is None else s[..., ego_key]
     return NeighbourGraph(self_feat, node, edge, mask)

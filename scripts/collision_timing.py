@@ -16,6 +16,7 @@ import argparse
 import numpy as np
 
 from swarmnav.cli import load_policy
+from swarmnav.sim_hil.evaluate import observed_by
 from swarmnav.sim_hil.metrics import COLLISION_KINDS
 from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, OBSTACLE_PLACEMENTS, SCENARIO_OBSTACLES, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
@@ -33,6 +34,7 @@ def main() -> None:
     args = p.parse_args()
     config = scenario_config(args.scenario, placement=args.placement)
     policy = load_policy(args.policy, config)
+    config = observed_by(policy, config)
     low, high = config.uav_radius_m, np.asarray(config.arena_size_m) - config.uav_radius_m
     events: list[tuple[int, int, bool, float, float]] = []  # kind, step, after arrival, speed, distance to target
     wall_axes = np.zeros(3, dtype=int)

@@ -12,12 +12,14 @@ import sys
 import numpy as np
 
 from swarmnav.cli import load_policy
+from swarmnav.sim_hil.evaluate import observed_by
 from swarmnav.sim_hil.scenario import scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 
 policy_spec, episodes = sys.argv[1], int(sys.argv[2])
 config = scenario_config("hard")
 policy = load_policy(policy_spec, config)
+config = observed_by(policy, config)
 B = 25
 rows = []
 for start in range(1_500_000, 1_500_000 + episodes, B):

@@ -7,7 +7,7 @@ result does not depend on how many worlds run at once.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -16,6 +16,12 @@ from swarmnav.runtime.graph import DEFAULT_K, NeighbourGraph
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.sim_hil.world import BatchedWorld
+
+
+def observed_by(policy, config: WorldConfig) -> WorldConfig:
+    """The world config with the observation the policy needs: a policy trained with the stall memory says so
+    (its ``stall_horizon_s``); the others fly the paper's memoryless observation."""
+    return replace(config, stall_horizon_s=float(getattr(policy, "stall_horizon_s", 0.0)))
 
 
 class Policy(Protocol):
@@ -56,6 +62,7 @@ def evaluate(
         next_episode += 1
         return seed + next_episode - 1
 
+    config = observed_by(policy, config)
     world = BatchedWorld(config, n_worlds, k=k, seed_source=seed_source)
     bar = None
     if progress:

@@ -64,6 +64,10 @@ class WorldConfig:
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)
     reward_weights: tuple[float, ...] = field(default=(1.0, 10.0, 0.5, 1.0, 1.0, 1.0, 2.5))
     collision_reward: str = "event"  # COLLISION_REWARDS; only the reward depends on it, never the metrics
+    # The observation's stall memory (runtime/graph.py stall_update): 0 is the paper's memoryless observation; a
+    # horizon in seconds adds the self feature "stall" (time without getting closer to the target / horizon, capped
+    # at 1). Set from the policy being flown (a model trained with it); never changes a scenario or the reward.
+    stall_horizon_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.n_uavs < 1:
@@ -80,6 +84,8 @@ class WorldConfig:
             raise ScenarioError(
                 f"unknown collision reward {self.collision_reward!r}: choose one of {', '.join(COLLISION_REWARDS)}"
             )
+        if not self.stall_horizon_s >= 0.0:
+            raise ScenarioError(f"stall_horizon_s must be 0 (off) or a positive horizon in seconds, got {self.stall_horizon_s}")
         if len(self.reward_weights) != 7:
             raise ScenarioError("reward_weights needs the paper's 7 weights")
 

@@ -23,7 +23,14 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 
-from swarmnav.runtime.graph import DEFAULT_K, NeighbourGraph, build_neighbour_graph, squared_norm
+from swarmnav.runtime.graph import (
+    DEFAULT_K,
+    NeighbourGraph,
+    build_neighbour_graph,
+    squared_norm,
+    stall_feature,
+    stall_update,
+)  # fmt: skip
 from swarmnav.sim_hil.metrics import COLLISION_KINDS, EpisodeResult
 from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario
 
@@ -121,6 +128,8 @@ class BatchedWorld:
         self.steps = np.zeros(b, dtype=np.int64)
         self.active = np.zeros(b, dtype=bool)
         self._distance = np.zeros((b, n))
+        self._closest = np.zeros((b, n))  # the stall memory (config.stall_horizon_s): closest distance so far
+        self._stall_s = np.zeros((b, n))  # and the seconds since the UAV last got closer
         self._arrived = np.zeros((b, n), dtype=bool)
         self._contacts = np.zeros((b, n, n + m + 1), dtype=bool)  # entities: UAVs, obstacles, wall
         self._returns = np.zeros((b, n))
@@ -231,6 +240,8 @@ class BatchedWorld:
         self.steps[w] = 0
         self.active[w] = True
         self._distance[w] = np.linalg.norm(scenario.targets - scenario.starts, axis=-1)
+        self._closest[w] = self._distance[w]
+        self._stall_s[w] = 0.0
         self._arrived[w] = False
         self._contacts[w] = False
         self._returns[w] = 0.0
@@ -243,6 +254,7 @@ class BatchedWorld:
         return build_neighbour_graph(
             self.positions, self.velocities, self.targets, self.obstacles, c.arena_size_m,
             k=self.k, sensor_range_m=c.sensor_range_m,
+            stall=stall_feature(self._stall_s, c.stall_horizon_s) if c.stall_horizon_s > 0 else None,
         )  # fmt: skip
 
     def step(self, actions: np.ndarray, observe: bool = True) -> StepResult:
@@ -289,6 +301,9 @@ class BatchedWorld:
         kinds = np.stack([began[..., n:-1].sum(-1), began[..., :n].sum(-1), began[..., -1]], axis=-1)
         kinds[frozen] = 0
         self._collision_kinds += kinds
+        closest, stall_s = stall_update(self._closest, self._stall_s, d, c.dt_s, c.d_min_m)
+        parked = frozen[:, None]
+        self._closest, self._stall_s = np.where(parked, self._closest, closest), np.where(parked, self._stall_s, stall_s)
         self._distance = d
         self._arrived |= at_target
         self._returns += rewards
@@ -324,7 +339,8 @@ class BatchedWorld:
         return self._collisions.copy()
 
     _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
-              "_distance", "_arrived", "_contacts", "_returns", "_collisions", "_collision_kinds")  # fmt: skip
+              "_distance", "_arrived", "_contacts", "_returns", "_collisions", "_collision_kinds",
+              "_closest", "_stall_s")  # fmt: skip
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to continue every episode exactly (for resumable training)."""
@@ -334,6 +350,8 @@ class BatchedWorld:
         state = dict(state)
         if "_collision_kinds" not in state:  # written before kinds were recorded: count them from here on
             state["_collision_kinds"] = np.zeros_like(self._collision_kinds)
+        if "_stall_s" not in state:  # written before the stall memory: its clocks start now
+            state["_closest"], state["_stall_s"] = np.array(state["_distance"]), np.zeros_like(self._stall_s)
         for name in self._STATE:
             current = getattr(self, name)
             if state[name].shape != current.shape:

@@ -73,6 +73,18 @@ def test_closed_loop_parity_on_a_fresh_actor(fresh_actor):
         assert r["torch_success_rate"] == r["onnx_success_rate"]
 
 
+def test_a_model_with_the_stall_memory_exports_with_how_to_keep_it_and_agrees_with_torch(tmp_path):
+    pt, path = make_fresh_actor(tmp_path, seed=2, stall_horizon_s=2.0)
+    meta = {p.key: p.value for p in onnx.load(path).metadata_props}
+    assert json.loads(meta["self_features"])[-1] == "stall"
+    assert (meta["stall_horizon_s"], meta["stall_progress_m"], meta["stall_arrived_m"]) == ("2.0", "0.05", "0.1")
+    assert OnnxPolicy(path).stall_horizon_s == 2.0
+    report = open_loop_parity(pt, path, observations=1500)
+    assert report["max_abs_diff"] <= 1e-5 and report["edge_case_max_abs_diff"] <= 1e-5
+    closed = closed_loop_parity(pt, path, episodes=3)
+    assert all(r["differing_episodes"] == 0 for r in closed.values())
+
+
 SHIPPED_ONNX = DEFAULT_POLICY  # the student that `swarmnav sil` and the runtime fly by default
 SHIPPED_PT = DEFAULT_POLICY.with_suffix(".pt")
 
@@ -140,7 +152,12 @@ def test_bad_input_gets_one_line_and_a_nonzero_exit(fresh_actor, tmp_path):
 def test_runtime_refuses_models_of_another_contract(fresh_actor, tmp_path):
     _, path = fresh_actor
     model = onnx.load(path)
-    for key, value, message in (("observation_schema", "swarmnav.graph/0", "schema"), ("k", "16", "K=16")):
+    for key, value, message in (
+        ("observation_schema", "swarmnav.graph/0", "schema"), ("k", "16", "K=16"),
+        ("self_features", json.dumps(["target_dx", "vx"]), "self features .* are not built by this runtime"),
+        ("self_features", json.dumps(["target_dx", "target_dy", "target_dz", "vx", "vy", "vz", "stall"]),
+         "observes the stall memory but its metadata lacks how to keep it"),
+    ):  # fmt: skip
         m = onnx.load(path)
         for p in m.metadata_props:
             if p.key == key:

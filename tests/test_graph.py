@@ -160,3 +160,41 @@ def test_fewer_entities_than_slots_pads_with_empty_slots(k):
     g = build_neighbour_graph(p, v, t, o, ARENA, k=k)
     assert g.mask.shape == (2, k)
     assert not g.node_features[~g.mask].any()
+
+
+def test_stall_memory_counts_the_time_since_the_uav_last_got_closer():
+    from swarmnav.runtime.graph import STALL_PROGRESS_M, stall_feature, stall_update
+
+    best, since = np.array([3.0, 3.0, 3.0]), np.zeros(3)
+    # 1 cm short of the progress threshold, the threshold itself, and beyond it
+    d = np.array([3.0 - STALL_PROGRESS_M + 0.01, 3.0 - STALL_PROGRESS_M, 3.0 - STALL_PROGRESS_M - 0.01])
+    best, since = stall_update(best, since, d, 0.1, arrived_m=0.1)
+    np.testing.assert_allclose(since, [0.1, 0.1, 0.0])
+    np.testing.assert_allclose(best, [3.0, 3.0, d[2]])
+    # moving away, then hovering: the clock runs; closer than ever by more than the threshold resets it
+    for _ in range(4):
+        best, since = stall_update(best, since, np.array([3.5, 3.0, d[2]]), 0.1, arrived_m=0.1)
+    np.testing.assert_allclose(since, [0.5, 0.5, 0.4])
+    best, since = stall_update(best, since, np.array([2.0, 3.0, 0.05]), 0.1, arrived_m=0.1)
+    np.testing.assert_allclose(since, [0.0, 0.6, 0.0])  # the third is at its target (within arrived_m)
+    np.testing.assert_allclose(stall_feature(np.array([0.0, 1.0, 2.0, 5.0]), 2.0), [0.0, 0.5, 1.0, 1.0])
+
+
+def test_the_stall_memory_is_a_seventh_self_feature_of_the_ego_agents():
+    from swarmnav.runtime.graph import self_dim, self_feature_names
+
+    rng = np.random.default_rng(0)
+    p, v, t = rng.uniform(0, 2, (2, 4, 3)), rng.normal(0, 1, (2, 4, 3)), rng.uniform(0, 2, (2, 4, 3))
+    obs = rng.uniform(0, 2, (2, 3, 3))
+    stall = rng.uniform(0, 1, (2, 4))
+    plain = build_neighbour_graph(p, v, t, obs, (2, 2, 2))
+    memory = build_neighbour_graph(p, v, t, obs, (2, 2, 2), stall=stall)
+    assert memory.self_features.shape == (2, 4, 7) and self_dim(2.0) == 7 and self_dim(0.0) == SELF_DIM
+    assert self_feature_names(2.0)[-1] == "stall"
+    np.testing.assert_array_equal(memory.self_features[..., :6], plain.self_features)
+    np.testing.assert_allclose(memory.self_features[..., 6], stall, rtol=1e-7)
+    for name in ("node_features", "edge_features", "mask"):
+        np.testing.assert_array_equal(getattr(memory, name), getattr(plain, name))
+    one = build_neighbour_graph(p, v, t, obs, (2, 2, 2), stall=stall, ego=[2])
+    np.testing.assert_array_equal(one.self_features[:, 0], memory.self_features[:, 2])
+    assert one.as_inputs()["self_features"].shape == (2, 7)

@@ -311,3 +311,29 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
         first = min(t for t, sp in got if sp.t_boot_ms == t_boot)
         assert first - t_sent >= 0.3  # waited for vehicle 5 (0.4 s after the round's first state)
         assert proc.counters()["partial_rounds"] == partial_before + 1
+
+
+def test_a_model_with_the_stall_memory_gets_it_kept_on_the_vehicles_clock(tmp_path, mission_file):
+    from swarmnav.runtime.graph import build_neighbour_graph, stall_feature
+
+    onnx = make_fresh_actor(tmp_path, seed=1, output_scale=0.5, stall_horizon_s=0.5)[1]
+    actor = OnnxActor(onnx)
+    assert actor.self_features[-1] == "stall" and actor.stall_horizon_s == 0.5 and actor.stall_arrived_m == 0.1
+    m = load_mission(mission_file)
+    core = RuntimeCore(actor, m, list(m.vehicle_ids), SafetyConfig(geofence=False))
+    ticks_ms = [100, 200, 200, 300, 700, 800]  # one repeated telemetry (no time passed), one 400 ms gap
+    since = np.array([0.0, 0.1, 0.1, 0.2, 0.6, 0.7])
+    for t_ms, s in zip(ticks_ms, since, strict=True):
+        for t in telemetry_for(m, t_boot_ms=t_ms):  # every vehicle hovers at its start: no closer
+            core.accept(t)
+        got = np.array([sp.acceleration for sp in core.tick()])
+        stall = np.full(5, stall_feature(np.array(s), 0.5))
+        g = build_neighbour_graph(m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=stall)
+        np.testing.assert_allclose(got, np.clip(actor.accelerations(g), -2, 2), atol=1e-6)
+    assert not np.allclose(got, np.clip(actor.accelerations(build_neighbour_graph(
+        m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=np.zeros(5))), -2, 2), atol=1e-3)  # fmt: skip
+    core.set_mission(m)  # a new mission: the memory starts again
+    for t in telemetry_for(m, t_boot_ms=900):
+        core.accept(t)
+    g = build_neighbour_graph(m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=np.zeros(5))
+    np.testing.assert_allclose([sp.acceleration for sp in core.tick()], np.clip(actor.accelerations(g), -2, 2), atol=1e-6)

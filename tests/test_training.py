@@ -182,6 +182,39 @@ def test_fine_tuning_starts_from_another_runs_networks(tmp_path):
     assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["entropy_coef"] == 0.0
 
 
+def test_a_fine_tune_with_the_stall_memory_starts_with_the_actions_of_the_run_without_it(tmp_path):
+    source = small_trainer(tmp_path / "source")
+    source.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    source.close()
+    ckpt = tmp_path / "source" / "checkpoint.pt"
+    tuned = small_trainer(tmp_path / "tuned", stall_horizon_s=2.0)
+    tuned.load_networks(ckpt)
+    tuned._open_stage(0)
+    try:
+        g = tuned.graph
+        assert g.self_features.shape[-1] == 7
+        x = {n: torch.from_numpy(v) for n, v in g.as_inputs().items()}
+        rest = (x["node_features"], x["edge_features"], x["mask"])
+        for stall in (0.0, 0.5, 1.0):  # the new input starts with zero weight: it changes nothing yet
+            self_features = x["self_features"].clone()
+            self_features[:, 6] = stall
+            with torch.no_grad():
+                assert torch.equal(tuned.actor(self_features, *rest), source.actor(self_features[:, :6], *rest))
+                assert torch.equal(
+                    tuned.critic(self_features, *rest, n_agents=5), source.critic(self_features[:, :6], *rest, n_agents=5)
+                )
+        tuned.train(max_env_steps=PER_UPDATE, progress_bar=False)
+        assert tuned.actor.encoder.embed.weight[:, 6].abs().sum() > 0  # and training gives it one
+    finally:
+        tuned.close()
+    policy = TorchPolicy(tmp_path / "tuned" / "actor.pt")
+    assert policy.stall_horizon_s == 2.0 and policy.actor.encoder.embed.in_features == 7
+    report = evaluate(policy, scenario_config("easy", uavs=5, obstacles=2), 2, EVALUATION_SEED_START)
+    assert report.summary["episodes"] == 2  # evaluation builds the graph the policy needs
+    with pytest.raises(SwarmnavError, match="it observes the stall memory"):
+        small_trainer(tmp_path / "back").load_networks(tmp_path / "tuned" / "checkpoint.pt")
+
+
 def test_compiled_updates_compute_the_losses_and_gradients_of_eager_ones(tmp_path):
     """`--compile` (torch.compile of the minibatch, fused Adam) must train the same function as eager PyTorch:
     the same losses and gradients on a real rollout's minibatch, and a whole update that runs with them."""

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
+from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, self_dim
 from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.train.config import MAPPOConfig
 from swarmnav.train.networks import GraphActor
@@ -88,7 +88,10 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
             "algo": cfg.algo, "hidden_dim": cfg.hidden_dim, "gnn_layers": cfg.gnn_layers, "k": cfg.k,
             "attention_heads": cfg.attention_heads,
             "world": dataclasses.asdict(
-                scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
+                dataclasses.replace(
+                    scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement")),
+                    stall_horizon_s=cfg.stall_horizon_s,
+                )
             ),
             "trained_env_steps": cfg.init_env_steps + payload["progress"]["env_steps"],
             "curriculum": payload["curriculum_name"],
@@ -99,14 +102,20 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
         meta = {k: v for k, v in payload.items() if k != "actor"}
         state = payload["actor"]
     actor = GraphActor(
-        meta["hidden_dim"], meta["gnn_layers"], tied_edge=meta["algo"] == "informappo", heads=int(meta.get("attention_heads", 1))
-    )
+        meta["hidden_dim"], meta["gnn_layers"], tied_edge=meta["algo"] == "informappo", heads=int(meta.get("attention_heads", 1)),
+        self_dim=self_dim(stall_horizon_of(meta)),
+    )  # fmt: skip
     try:
         actor.load_state_dict(state)
     except RuntimeError as exc:
         raise SwarmnavError(f"{path}: actor weights do not match its own description ({exc})") from None
     actor.eval()
     return actor, meta
+
+
+def stall_horizon_of(meta: dict) -> float:
+    """The stall memory's horizon of an actor file's metadata (0: none; files written before it have none)."""
+    return float(meta.get("world", {}).get("stall_horizon_s", 0.0))
 
 
 def actor_file_from_checkpoint(checkpoint: str | Path, out: str | Path) -> Path:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.graph import self_dim
 from swarmnav.sim_hil.scenario import COLLISION_REWARDS
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
@@ -52,6 +53,10 @@ class MAPPOConfig:
     # Probability that a new training episode replays a recent training scenario in which some UAV failed
     # (train/runner.py TrainingSeeds, after Prioritized Level Replay); 0 draws every scenario fresh. docs/TRAINING.md.
     replay_failed: float = 0.0
+    # The observation's stall memory (WorldConfig.stall_horizon_s, runtime/graph.py stall_update): 0 is the paper's
+    # memoryless observation; a horizon in seconds adds the self feature "stall". A fine-tune from a run without it
+    # starts with that input's weights at zero (the same actions). docs/TRAINING.md, session 13.
+    stall_horizon_s: float = 0.0
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
     device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
@@ -86,12 +91,18 @@ class MAPPOConfig:
             raise SwarmnavError(f"rollout_procs must be 1 or 2 (the worlds in halves), got {self.rollout_procs}")
         if self.rollout_procs == 2 and self.n_worlds < 2:
             raise SwarmnavError(f"rollout_procs 2 splits the worlds in halves: needs n_worlds >= 2, got {self.n_worlds}")
+        if not self.stall_horizon_s >= 0.0:
+            raise SwarmnavError(f"stall_horizon_s must be 0 (off) or a positive horizon in seconds, got {self.stall_horizon_s}")
         if self.algo not in GRAPH_ALGORITHMS:
             raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 
     @property
     def tied_edge(self) -> bool:
         return self.algo == "informappo"
+
+    @property
+    def self_dim(self) -> int:
+        return self_dim(self.stall_horizon_s)
 
     def rollout_steps(self, n_agents: int) -> int:
         return max(1, self.buffer_size // (self.n_worlds * n_agents))
