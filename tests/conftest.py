@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import pytest
 import torch
 
 from swarmnav.export.onnx_export import export_onnx
@@ -29,3 +30,9 @@ def make_fresh_actor(
     world = WorldConfig(stall_horizon_s=stall_horizon_s)
     save_atomic(actor_payload(actor, MAPPOConfig(stall_horizon_s=stall_horizon_s), world, trained_env_steps=0), pt)
     return pt, export_onnx(pt, Path(folder) / f"{name}.onnx", evaluation)
+
+
+@pytest.fixture(scope="session")
+def stall_model(tmp_path_factory):
+    """A fresh actor with the stall memory (horizon 1 s) and its ONNX export, shared by the tests that fly one."""
+    return make_fresh_actor(tmp_path_factory.mktemp("stall"), seed=4, output_scale=0.5, stall_horizon_s=1.0)

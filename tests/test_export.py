@@ -73,12 +73,12 @@ def test_closed_loop_parity_on_a_fresh_actor(fresh_actor):
         assert r["torch_success_rate"] == r["onnx_success_rate"]
 
 
-def test_a_model_with_the_stall_memory_exports_with_how_to_keep_it_and_agrees_with_torch(tmp_path):
-    pt, path = make_fresh_actor(tmp_path, seed=2, stall_horizon_s=2.0)
+def test_a_model_with_the_stall_memory_exports_with_how_to_keep_it_and_agrees_with_torch(stall_model):
+    pt, path = stall_model
     meta = {p.key: p.value for p in onnx.load(path).metadata_props}
     assert json.loads(meta["self_features"])[-1] == "stall"
-    assert (meta["stall_horizon_s"], meta["stall_progress_m"], meta["stall_arrived_m"]) == ("2.0", "0.05", "0.1")
-    assert OnnxPolicy(path).stall_horizon_s == 2.0
+    assert (meta["stall_horizon_s"], meta["stall_progress_m"], meta["stall_arrived_m"]) == ("1.0", "0.05", "0.1")
+    assert OnnxPolicy(path).stall_horizon_s == 1.0
     report = open_loop_parity(pt, path, observations=1500)
     assert report["max_abs_diff"] <= 1e-5 and report["edge_case_max_abs_diff"] <= 1e-5
     closed = closed_loop_parity(pt, path, episodes=3)

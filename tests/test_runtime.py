@@ -313,21 +313,20 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
         assert proc.counters()["partial_rounds"] == partial_before + 1
 
 
-def test_a_model_with_the_stall_memory_gets_it_kept_on_the_vehicles_clock(tmp_path, mission_file):
+def test_a_model_with_the_stall_memory_gets_it_kept_on_the_vehicles_clock(stall_model, mission_file):
     from swarmnav.runtime.graph import build_neighbour_graph, stall_feature
 
-    onnx = make_fresh_actor(tmp_path, seed=1, output_scale=0.5, stall_horizon_s=0.5)[1]
-    actor = OnnxActor(onnx)
-    assert actor.self_features[-1] == "stall" and actor.stall_horizon_s == 0.5 and actor.stall_arrived_m == 0.1
+    actor = OnnxActor(stall_model[1])
+    assert actor.self_features[-1] == "stall" and actor.stall_horizon_s == 1.0 and actor.stall_arrived_m == 0.1
     m = load_mission(mission_file)
     core = RuntimeCore(actor, m, list(m.vehicle_ids), SafetyConfig(geofence=False))
-    ticks_ms = [100, 200, 200, 300, 700, 800]  # one repeated telemetry (no time passed), one 400 ms gap
-    since = np.array([0.0, 0.1, 0.1, 0.2, 0.6, 0.7])
+    ticks_ms = [100, 200, 200, 300, 700, 1300]  # one repeated telemetry (no time passed), gaps of 400 and 600 ms
+    since = np.array([0.0, 0.1, 0.1, 0.2, 0.6, 1.2])  # the feature caps at 1 (the 1 s horizon)
     for t_ms, s in zip(ticks_ms, since, strict=True):
         for t in telemetry_for(m, t_boot_ms=t_ms):  # every vehicle hovers at its start: no closer
             core.accept(t)
         got = np.array([sp.acceleration for sp in core.tick()])
-        stall = np.full(5, stall_feature(np.array(s), 0.5))
+        stall = np.full(5, stall_feature(np.array(s), 1.0))
         g = build_neighbour_graph(m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=stall)
         np.testing.assert_allclose(got, np.clip(actor.accelerations(g), -2, 2), atol=1e-6)
     assert not np.allclose(got, np.clip(actor.accelerations(build_neighbour_graph(
