@@ -8,6 +8,7 @@ The Zenoh process around it is runtime/fly.py; benchmarks and tests drive it dir
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import build_neighbour_graph, squared_norm, stall_feature, stall_update
+from swarmnav.runtime.graph import build_neighbour_graph, stall_step
 from swarmnav.runtime.mission import Mission
 from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, clamp, geofence
 from swarmnav.runtime.wire import (
@@ -162,21 +163,19 @@ class RuntimeCore:
     def _stall_features(self, flying: list[int], ego_idx: list[int], p: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """The stall feature of every row of the graph (zero but at the egos'), each ego's memory advanced to its
         latest telemetry: by the vehicle time since the telemetry of its previous tick (none if the same)."""
-        d = np.sqrt(squared_norm(targets[ego_idx] - p[ego_idx]))
-        t_ms = np.array([self._latest[vid].telemetry.t_boot_ms for vid in flying], dtype=np.int64)
-        mems = [self._stall.get(vid) for vid in flying]
-        last = np.array([m.t_boot_ms if m else -1 for m in mems], dtype=np.int64)
-        closest = np.array([m.closest_m if m else 0.0 for m in mems])
-        since = np.array([m.since_s if m else 0.0 for m in mems])
-        first = (last < 0) | (t_ms < last)  # the mission's first tick for this vehicle, or it rebooted
-        advanced = ~first & (t_ms > last)
-        stepped = stall_update(closest, since, d, (t_ms - last) / 1000.0, self.actor.stall_arrived_m)
-        closest = np.where(first, d, np.where(advanced, stepped[0], closest))
-        since = np.where(first, 0.0, np.where(advanced, stepped[1], since))
-        for vid, c, s_, t in zip(flying, closest.tolist(), since.tolist(), np.where(first | advanced, t_ms, last).tolist()):
-            self._stall[vid] = _Stall(c, s_, t)
         out = np.zeros(len(p))
-        out[ego_idx] = stall_feature(since, self.actor.stall_horizon_s)
+        horizon, arrived = self.actor.stall_horizon_s, self.actor.stall_arrived_m
+        positions, goals = p.tolist(), targets.tolist()
+        for vid, row in zip(flying, ego_idx, strict=True):
+            t_ms = self._latest[vid].telemetry.t_boot_ms
+            d = math.dist(goals[row], positions[row])
+            mem = self._stall.get(vid)
+            if mem is None or t_ms < mem.t_boot_ms:  # the mission's first tick for this vehicle, or it rebooted
+                mem = self._stall[vid] = _Stall(d, 0.0, t_ms)
+            elif t_ms > mem.t_boot_ms:
+                mem.closest_m, mem.since_s = stall_step(mem.closest_m, mem.since_s, d, (t_ms - mem.t_boot_ms) / 1000.0, arrived)
+                mem.t_boot_ms = t_ms
+            out[row] = min(mem.since_s / horizon, 1.0)  # stall_feature of one vehicle
         return out
 
     def _setpoint(self, vid: int, source: Telemetry, accel, flags: int, wall_ns: int) -> Setpoint:

@@ -96,6 +96,14 @@ def stall_update(
     return best, since
 
 
+def stall_step(best_m: float, since_s: float, distance_m: float, dt_s: float, arrived_m: float) -> tuple[float, float]:
+    """`stall_update` for one UAV in Python floats: the onboard runtime's per-vehicle step, where numpy's per-call
+    cost on arrays of a few elements would be most of the tick (tests/test_graph.py checks that the two agree)."""
+    if distance_m < best_m - STALL_PROGRESS_M:
+        return distance_m, 0.0
+    return best_m, 0.0 if distance_m <= arrived_m else since_s + dt_s
+
+
 def stall_feature(since_s: np.ndarray, horizon_s: float) -> np.ndarray:
     """The self feature ``stall``: seconds without getting closer as a fraction of the horizon, capped at 1."""
     return np.minimum(np.asarray(since_s, dtype=np.float64) / horizon_s, 1.0)

@@ -198,3 +198,23 @@ def test_the_stall_memory_is_a_seventh_self_feature_of_the_ego_agents():
     one = build_neighbour_graph(p, v, t, obs, (2, 2, 2), stall=stall, ego=[2])
     np.testing.assert_array_equal(one.self_features[:, 0], memory.self_features[:, 2])
     assert one.as_inputs()["self_features"].shape == (2, 7)
+
+
+def test_the_runtimes_one_vehicle_stall_step_is_the_worlds_batched_update():
+    from swarmnav.runtime.graph import STALL_PROGRESS_M, stall_step, stall_update
+
+    rng = np.random.default_rng(3)
+    n, steps = 50, 200
+    # random walks toward and away from the target, some reaching it, with steps near the progress threshold
+    d = np.abs(3.0 + np.cumsum(rng.choice([-STALL_PROGRESS_M, -0.02, 0.0, 0.03, -0.2], (steps, n)), axis=0))
+    dt = rng.choice([0.1, 0.2, 0.05], steps)
+    best, since = d[0].copy(), np.zeros(n)
+    scalar = [(float(x), 0.0) for x in d[0]]
+    seen = []
+    for t in range(1, steps):
+        best, since = stall_update(best, since, d[t], dt[t], 0.1)
+        scalar = [stall_step(b, s, float(x), float(dt[t]), 0.1) for (b, s), x in zip(scalar, d[t], strict=True)]
+        assert [b for b, _ in scalar] == best.tolist() and [s for _, s in scalar] == since.tolist()
+        seen.append(since.copy())
+    seen = np.array(seen)
+    assert seen.max() > 1.0 and (seen == 0).mean() > 0.05 and (d <= 0.1).any()  # clocks ran, reset, and arrived
