@@ -301,9 +301,11 @@ class BatchedWorld:
         kinds = np.stack([began[..., n:-1].sum(-1), began[..., :n].sum(-1), began[..., -1]], axis=-1)
         kinds[frozen] = 0
         self._collision_kinds += kinds
-        closest, stall_s = stall_update(self._closest, self._stall_s, d, c.dt_s, c.d_min_m)
-        parked = frozen[:, None]
-        self._closest, self._stall_s = np.where(parked, self._closest, closest), np.where(parked, self._stall_s, stall_s)
+        if c.stall_horizon_s > 0:  # the stall memory, only for a policy that observes it
+            closest, stall_s = stall_update(self._closest, self._stall_s, d, c.dt_s, c.d_min_m)
+            parked = frozen[:, None]
+            self._closest = np.where(parked, self._closest, closest)
+            self._stall_s = np.where(parked, self._stall_s, stall_s)
         self._distance = d
         self._arrived |= at_target
         self._returns += rewards
