@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import time
@@ -12,8 +13,8 @@ from swarmnav.sim_hil.scenario import scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 
 
-def _steps_per_s(n_worlds: int, steps: int, scenario: str, repeats: int) -> float:
-    config = scenario_config(scenario)
+def _steps_per_s(n_worlds: int, steps: int, scenario: str, repeats: int, progress: str = "euclidean") -> float:
+    config = dataclasses.replace(scenario_config(scenario), progress_reward=progress)
     seeds = itertools.count(0)
     world = BatchedWorld(config, n_worlds, seed_source=lambda _w: next(seeds))
     try:
@@ -32,7 +33,8 @@ def _steps_per_s(n_worlds: int, steps: int, scenario: str, repeats: int) -> floa
 
 
 def bench_world(scenario: str = "hard", batch_worlds: int = 64, seconds: float = 10.0) -> dict:
-    """Single-world and batched env steps per second (median of 5 timed repeats each).
+    """Single-world and batched env steps per second (median of 5 timed repeats each), and the batch again with the
+    geodesic progress reward (WorldConfig.progress_reward, sim_hil/geodesic.py: a detour field per new episode).
 
     Random actions in [-1, 1]: episodes end by the time limit, and resets (scenario
     generation) are part of the figure, as they are in training.
@@ -43,7 +45,9 @@ def bench_world(scenario: str = "hard", batch_worlds: int = 64, seconds: float =
         cores = os.cpu_count()
     per_repeat = seconds / 10
     single = _steps_per_s(1, max(200, int(per_repeat * 3000)), scenario, 5)
-    batched = _steps_per_s(batch_worlds, max(10, int(per_repeat * 8000 / batch_worlds)), scenario, 5)
+    batched_steps = max(10, int(per_repeat * 8000 / batch_worlds))
+    batched = _steps_per_s(batch_worlds, batched_steps, scenario, 5)
+    geodesic = _steps_per_s(batch_worlds, batched_steps, scenario, 5, progress="geodesic")
     return {
         "scenario": scenario,
         "uavs": scenario_config(scenario).n_uavs,
@@ -51,5 +55,6 @@ def bench_world(scenario: str = "hard", batch_worlds: int = 64, seconds: float =
         "single_world_steps_per_s": single,
         "batched_worlds": batch_worlds,
         "batched_env_steps_per_s": batched,
+        "batched_geodesic_env_steps_per_s": geodesic,
         "available_cores": cores,
     }

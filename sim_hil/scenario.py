@@ -21,6 +21,7 @@ LEGACY_PLACEMENT = "separated"
 # When the collision term's -100 is paid: "event" once when a contact begins (per thing touched), "contact" for
 # every step in contact (per thing touched). Evaluation counts events either way (docs/WORLD.md).
 COLLISION_REWARDS = ("event", "contact")
+PROGRESS_REWARDS = ("euclidean", "geodesic")
 EVALUATION_SEED_START = 1_000_000  # scenario seeds at or above this are held out for evaluation
 _POOL_SIZE = 256
 _MAX_CANDIDATES = 256 * 40
@@ -64,6 +65,9 @@ class WorldConfig:
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)
     reward_weights: tuple[float, ...] = field(default=(1.0, 10.0, 0.5, 1.0, 1.0, 1.0, 2.5))
     collision_reward: str = "event"  # COLLISION_REWARDS; only the reward depends on it, never the metrics
+    # What the move and orientation terms measure progress along (PROGRESS_REWARDS): "euclidean" is the paper's
+    # straight line to the target; "geodesic" the way around the obstacles (sim_hil/geodesic.py). Reward only.
+    progress_reward: str = "euclidean"
     # The observation's stall memory (runtime/graph.py stall_update): 0 is the paper's memoryless observation; a
     # horizon in seconds adds the self feature "stall" (time without getting closer to the target / horizon, capped
     # at 1). Set from the policy being flown (a model trained with it); never changes a scenario or the reward.
@@ -84,6 +88,8 @@ class WorldConfig:
             raise ScenarioError(
                 f"unknown collision reward {self.collision_reward!r}: choose one of {', '.join(COLLISION_REWARDS)}"
             )
+        if self.progress_reward not in PROGRESS_REWARDS:
+            raise ScenarioError(f"unknown progress reward {self.progress_reward!r}: choose one of {', '.join(PROGRESS_REWARDS)}")
         if not self.stall_horizon_s >= 0.0:
             raise ScenarioError(f"stall_horizon_s must be 0 (off) or a positive horizon in seconds, got {self.stall_horizon_s}")
         if len(self.reward_weights) != 7:

@@ -114,6 +114,17 @@ def test_worlds_stepped_by_two_processes_train_what_one_process_trains(tmp_path,
         trainer.close()
 
 
+def test_a_run_with_the_geodesic_progress_reward_trains_on_it_and_keeps_it_on_resume(tmp_path):
+    """--set progress_reward=geodesic reaches the training worlds (sim_hil/geodesic.py) and the resumed run's."""
+    t = small_trainer(tmp_path, progress_reward="geodesic")
+    t.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    assert t.world_config(0).progress_reward == "geodesic" and t.world._detour is not None
+    t.close()
+    resumed = MAPPOTrainer.resume(tmp_path)
+    assert resumed.config.progress_reward == "geodesic" and resumed.world_config(0).progress_reward == "geodesic"
+    resumed.close()
+
+
 def test_a_curriculum_stage_starts_from_the_previous_stages_weights(tmp_path):
     curriculum = Curriculum("two", (Stage("easy", PER_UPDATE), Stage("medium", PER_UPDATE)))
     t = small_trainer(tmp_path, curriculum)

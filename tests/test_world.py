@@ -201,17 +201,17 @@ def _same_step(a, b):
         assert getattr(a.graph, name).tobytes() == getattr(b.graph, name).tobytes(), name
 
 
-@pytest.mark.parametrize("stall_horizon_s", [0.0, 2.0])
-def test_worlds_split_between_two_processes_compute_what_one_batch_computes(stall_horizon_s):
+@pytest.mark.parametrize(("stall_horizon_s", "progress"), [(0.0, "euclidean"), (2.0, "euclidean"), (0.0, "geodesic")])
+def test_worlds_split_between_two_processes_compute_what_one_batch_computes(stall_horizon_s, progress):
     """ParallelWorld (half of the worlds in a worker process) against one BatchedWorld: the same rewards, ends,
     graphs and states bit for bit, new episodes' seeds asked for in the same order (a seed source whose answers
     depend on that order, and that parks worlds after a while), and a state that moves between the two; with
-    and without the stall memory in the graph."""
+    and without the stall memory in the graph, and with the geodesic progress reward."""
     import dataclasses
 
     from swarmnav.sim_hil.parallel_world import ParallelWorld
 
-    cfg = dataclasses.replace(scenario_config("easy"), stall_horizon_s=stall_horizon_s)
+    cfg = dataclasses.replace(scenario_config("easy"), stall_horizon_s=stall_horizon_s, progress_reward=progress)
 
     def seed_source():
         rng, asked = np.random.default_rng(7), [0]

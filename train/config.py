@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import self_dim
-from swarmnav.sim_hil.scenario import COLLISION_REWARDS
+from swarmnav.sim_hil.scenario import COLLISION_REWARDS, PROGRESS_REWARDS
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
@@ -50,6 +50,10 @@ class MAPPOConfig:
     # The training worlds' collision reward (WorldConfig.collision_reward): "event" pays -100 when a contact begins,
     # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
     collision_reward: str = "event"
+    # What the training reward's move and orientation terms measure progress along (WorldConfig.progress_reward):
+    # "euclidean" is the paper's straight line, "geodesic" the way around the obstacles (sim_hil/geodesic.py).
+    # Evaluation is the same either way. docs/TRAINING.md, session 14.
+    progress_reward: str = "euclidean"
     # Probability that a new training episode replays a recent training scenario in which some UAV failed
     # (train/runner.py TrainingSeeds, after Prioritized Level Replay); 0 draws every scenario fresh. docs/TRAINING.md.
     replay_failed: float = 0.0
@@ -83,6 +87,8 @@ class MAPPOConfig:
             raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
         if self.collision_reward not in COLLISION_REWARDS:
             raise SwarmnavError(f"unknown collision_reward {self.collision_reward!r}: {' or '.join(COLLISION_REWARDS)}")
+        if self.progress_reward not in PROGRESS_REWARDS:
+            raise SwarmnavError(f"unknown progress_reward {self.progress_reward!r}: {' or '.join(PROGRESS_REWARDS)}")
         if not 0.0 <= self.replay_failed < 1.0:
             raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
         if self.update_procs not in (1, 2):

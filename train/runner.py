@@ -197,9 +197,11 @@ class CurriculumTrainerBase:
     def world_config(self, stage: int) -> WorldConfig:
         config = scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
         # the training reward's collision term (MAPPOConfig.collision_reward; the baselines' configs have none)
-        # and the observation's stall memory (MAPPOConfig.stall_horizon_s; the baselines observe none)
+        # and its progress terms (MAPPOConfig.progress_reward), and the observation's stall memory
+        # (MAPPOConfig.stall_horizon_s; the baselines observe none)
         return dataclasses.replace(
             config, collision_reward=getattr(self.config, "collision_reward", "event"),
+            progress_reward=getattr(self.config, "progress_reward", "euclidean"),
             stall_horizon_s=getattr(self.config, "stall_horizon_s", 0.0),
         )  # fmt: skip
 
