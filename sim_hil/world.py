@@ -133,7 +133,7 @@ class BatchedWorld:
         self.steps = np.zeros(b, dtype=np.int64)
         self.active = np.zeros(b, dtype=bool)
         self._distance = np.zeros((b, n))
-        # config.progress_reward "geodesic": each UAV's detour field (sim_hil/geodesic.py) and its potential phi
+        # config.progress_reward "geodesic" only: each UAV's detour field (sim_hil/geodesic.py) and its potential phi
         self._detour = DetourField(config.arena_size_m, config.uav_radius_m) if config.progress_reward == "geodesic" else None
         self._fields = None if self._detour is None else np.zeros((b, n, *self._detour.shape), dtype=np.float32)
         self._potential = np.zeros((b, n))
@@ -316,9 +316,8 @@ class BatchedWorld:
         at_target = d <= c.d_min_m
         first_arrival = at_target & ~self._arrived
         penalised = new_collisions if c.collision_reward == "event" else contact.sum(-1)
-        if self._detour is None:
-            potential, progress = d, None
-        else:
+        progress = None
+        if self._detour is not None:
             potential, heading = self._progress(d, to_target)
             progress = (self._potential, potential, heading)
         terms = reward_terms(self._distance, d, v, to_target, penalised, d_other, first_arrival, c, progress)
@@ -335,7 +334,8 @@ class BatchedWorld:
             self._closest = np.where(parked, self._closest, closest)
             self._stall_s = np.where(parked, self._stall_s, stall_s)
         self._distance = d
-        self._potential = np.where(frozen[:, None], self._potential, potential)
+        if self._detour is not None:  # under "euclidean" phi is d itself
+            self._potential = np.where(frozen[:, None], self._potential, potential)
         self._arrived |= at_target
         self._returns += rewards
         self._collisions += new_collisions

@@ -127,22 +127,6 @@ def test_geodesic_rewards_equal_the_papers_without_obstacles_and_differ_behind_o
     np.testing.assert_array_equal(c_geo, c_plain)
 
 
-def test_a_geodesic_world_resumes_exactly_from_its_state():
-    """The fields and phi are not stored: they are computed again from the scenario and the positions."""
-    cfg = dataclasses.replace(HARD, progress_reward="geodesic")
-    a = BatchedWorld(cfg, 2)
-    a.reset([1, 2])
-    acts = np.random.default_rng(1).uniform(-1, 1, (20, 2, 5, 3))
-    for t in range(10):
-        a.step(acts[t])
-    b = BatchedWorld(cfg, 2)
-    b.load_state_dict(a.state_dict())
-    for t in range(10, 20):
-        np.testing.assert_array_equal(a.step(acts[t]).rewards, b.step(acts[t]).rewards)
-    a.close()
-    b.close()
-
-
 def test_an_unknown_progress_reward_is_one_line():
     with pytest.raises(ScenarioError, match="unknown progress reward 'straight'"):
         dataclasses.replace(HARD, progress_reward="straight")

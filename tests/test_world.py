@@ -163,8 +163,13 @@ def test_batched_worlds_do_not_interact_and_match_single_worlds():
         np.testing.assert_array_equal(batch._collisions[b], s._collisions[0])
 
 
-def test_state_dict_round_trip_continues_identically():
-    cfg = scenario_config("medium")
+@pytest.mark.parametrize("progress", ["euclidean", "geodesic"])
+def test_state_dict_round_trip_continues_identically(progress):
+    """With the geodesic progress reward too, whose fields and phi are not stored but computed again from the
+    scenario and the positions."""
+    import dataclasses
+
+    cfg = dataclasses.replace(scenario_config("medium"), progress_reward=progress)
     a = BatchedWorld(cfg, 2)
     a.reset([1, 2])
     acts = np.random.default_rng(1).uniform(-1, 1, (20, 2, 5, 3))
