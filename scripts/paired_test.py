@@ -18,18 +18,17 @@ import sys
 
 import numpy as np
 
+from swarmnav.sim_hil.results import episode_outcomes
+
 
 def episode_success(path: str) -> tuple[dict, dict[int, float]]:
     """The evaluation's header and, per episode seed, the fraction of its UAVs that succeeded."""
     with open(path) as f:
         report = json.load(f)
-    if "per_episode" not in report:
+    outcomes = episode_outcomes(report)
+    if not outcomes:
         sys.exit(f"{path}: not a `swarmnav eval --json` report (no per_episode)")
-    by_seed = {}
-    for e in report["per_episode"]:
-        ok = [a and c == 0 for a, c in zip(e["arrived"], e["collisions"], strict=True)]
-        by_seed[int(e["seed"])] = float(np.mean(ok))
-    return report, by_seed
+    return report, {seed: float(np.mean([a and not c for a, c in uavs])) for seed, uavs in outcomes.items()}
 
 
 def sign_flip_p(diff: np.ndarray, flips: int, seed: int) -> float:
