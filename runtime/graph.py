@@ -146,6 +146,7 @@ def build_neighbour_graph(
     sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
     ego: np.ndarray | list[int] | None = None,
     stall: np.ndarray | None = None,
+    present: np.ndarray | None = None,
 ) -> NeighbourGraph:
     """Build the neighbour graph of every agent (or of the ``ego`` agents only).
 
@@ -154,6 +155,7 @@ def build_neighbour_graph(
     arena_size_m: the arena spans [0, size] on each axis.
     ego: indices of the agents whose graphs to build (default: all N).
     stall: (..., N) the UAVs' `stall_feature`, for a model with the stall memory: a 7th self feature.
+    present: (..., N) bool, False for a UAV that has left the world (crashed): it is in no other agent's graph.
     """
     p = np.asarray(positions, dtype=np.float64)
     v = np.asarray(velocities, dtype=np.float64)
@@ -196,6 +198,10 @@ def build_neighbour_graph(
 
     # Nearest first; the ego itself and out-of-range entities sort last and are masked out.
     sort_key = np.where(dist <= sensor_range_m, dist, np.inf) + self_inf
+    if present is not None:  # a UAV that left the world is no one's neighbour
+        gone = ~np.asarray(present, dtype=bool)
+        if gone.any():
+            sort_key[..., :n] += np.where(gone, np.inf, 0.0)[..., None, :]
     kk = min(k, e)
     entity = np.argsort(sort_key, axis=-1)[..., :kk]
     flat = entity + _row_offsets(entity.shape[:-1], e)

@@ -43,6 +43,7 @@ def _layout(n_worlds: int, n_uavs: int, k: int, self_width: int) -> dict[str, tu
         "node_features": ((n_worlds, n_uavs, k, NODE_DIM), "float32"),
         "edge_features": ((n_worlds, n_uavs, k, EDGE_DIM), "float32"),
         "mask": ((n_worlds, n_uavs, k), "bool"),
+        "alive": ((n_worlds, n_uavs), "bool"),
     }
     layout, offset = {}, 0
     for name, (shape, dtype) in shapes.items():
@@ -81,6 +82,7 @@ def _world_worker(conn, config: WorldConfig, n_worlds: int, k: int, shm_name: st
         graph = world.observe()
         for name in _GRAPH_FIELDS:
             shared[name][...] = getattr(graph, name)
+        shared["alive"][...] = world.alive
 
     try:
         while True:
@@ -97,6 +99,8 @@ def _world_worker(conn, config: WorldConfig, n_worlds: int, k: int, shm_name: st
                     world.load_scenario(w, generate_scenario(config, seed))
                 if message[2]:
                     publish_graph()
+                else:
+                    shared["alive"][...] = world.alive
             elif op == "reset":
                 world.reset(message[1])
                 publish_graph()
@@ -107,6 +111,7 @@ def _world_worker(conn, config: WorldConfig, n_worlds: int, k: int, shm_name: st
                 continue
             elif op == "load_state":
                 world.load_state_dict(message[1])
+                shared["alive"][...] = world.alive
             else:
                 raise ValueError(f"unknown request {op!r}")
             conn.send(("ok",))
@@ -222,7 +227,13 @@ class ParallelWorld:
             np.concatenate([rewards, local.rewards]),
             np.concatenate([done, local.done]),
             finished,
+            self.alive,
         )
+
+    @property
+    def alive(self) -> np.ndarray:
+        """(B, N) bool: BatchedWorld.alive of the whole batch (the worker's half as of its last reply)."""
+        return np.concatenate([self._shared["alive"], self._local.alive])
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The whole batch's state, as BatchedWorld.state_dict writes it."""

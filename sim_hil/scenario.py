@@ -21,6 +21,19 @@ LEGACY_PLACEMENT = "separated"
 # When the collision term's -100 is paid: "event" once when a contact begins (per thing touched), "contact" for
 # every step in contact (per thing touched). Evaluation counts events either way (docs/WORLD.md).
 COLLISION_REWARDS = ("event", "contact")
+# What a collision does to the UAV (docs/WORLD.md). "crash", the paper's world: at its first collision a UAV is out
+# for the rest of the episode (it stops, leaves every other agent's graph, gets no reward after its one penalty), so
+# every collided UAV has exactly one collision event, as the paper's Table 2 implies (collision frequency / rate = 2.0
+# in all 20 cells, counted once per UAV of a pair). "fly-on": the UAV flies on through what it touched and a
+# collision is counted whenever a contact begins (the world before crash semantics, kept for comparison).
+COLLISION_MODELS = ("crash", "fly-on")
+# What the arena's walls are: "collision" (touching one is a collision like an obstacle, crash or fly-on) or "stop"
+# (the UAV is stopped at the wall, position clamped and the velocity into it zeroed, no penalty, not counted: the
+# paper never mentions walls).
+BOUNDARIES = ("collision", "stop")
+# What the safety term's d_other measures: "surface" the gap between the UAV's sphere and the nearest obstacle or
+# UAV sphere, "centre" the paper's d_ij between centres. Reward only.
+D_OTHER_MEASURES = ("surface", "centre")
 PROGRESS_REWARDS = ("euclidean", "geodesic")
 EVALUATION_SEED_START = 1_000_000  # scenario seeds at or above this are held out for evaluation
 _POOL_SIZE = 256
@@ -65,6 +78,9 @@ class WorldConfig:
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)
     reward_weights: tuple[float, ...] = field(default=(1.0, 10.0, 0.5, 1.0, 1.0, 1.0, 2.5))
     collision_reward: str = "event"  # COLLISION_REWARDS; only the reward depends on it, never the metrics
+    collision_model: str = "crash"  # COLLISION_MODELS: what a collision does to the UAV (and so the metrics)
+    boundary: str = "collision"  # BOUNDARIES: what touching the arena's walls is
+    d_other: str = "surface"  # D_OTHER_MEASURES: the safety term's distance (reward only)
     # What the move and orientation terms measure progress along (PROGRESS_REWARDS): "euclidean" is the paper's
     # straight line to the target; "geodesic" the way around the obstacles (sim_hil/geodesic.py). Reward only.
     progress_reward: str = "euclidean"
@@ -88,6 +104,10 @@ class WorldConfig:
             raise ScenarioError(
                 f"unknown collision reward {self.collision_reward!r}: choose one of {', '.join(COLLISION_REWARDS)}"
             )
+        for name, allowed in (("collision_model", COLLISION_MODELS), ("boundary", BOUNDARIES),
+                              ("d_other", D_OTHER_MEASURES)):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ScenarioError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
         if self.progress_reward not in PROGRESS_REWARDS:
             raise ScenarioError(f"unknown progress reward {self.progress_reward!r}: choose one of {', '.join(PROGRESS_REWARDS)}")
         if not self.stall_horizon_s >= 0.0:

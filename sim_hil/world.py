@@ -41,6 +41,7 @@ TIME_PENALTY = -0.05
 HOLD_REWARD = 2.5
 COLLISION_PENALTY = -100.0
 _WORLD_SPACING_M = 20.0
+_PARKING_DEPTH_M = 100.0  # where crashed UAVs' bodies go: far below every world, 2 m apart (grown radius 0.6)
 _GRID_COLUMNS = 16
 _UAV, _OBSTACLE = 0, 1
 _GROUP_UAV, _GROUP_OBSTACLE = 1, 2
@@ -90,6 +91,7 @@ class StepResult:
     rewards: np.ndarray  # (B, N)
     done: np.ndarray  # (B,) bool: the world's episode ended at this step
     finished: list[tuple[int, EpisodeResult]]  # (world index, result) of the episodes that ended
+    alive: np.ndarray | None = None  # (B, N) bool: the UAVs flying in the observed state (False once crashed)
 
 
 class BatchedWorld:
@@ -124,6 +126,7 @@ class BatchedWorld:
         grid = np.arange(first_world, first_world + b)
         col, row = grid % _GRID_COLUMNS, grid // _GRID_COLUMNS
         self._offsets = np.stack([col, row, np.zeros(b)], axis=-1) * _WORLD_SPACING_M
+        self._parking = np.stack([np.zeros(n), np.zeros(n), -_PARKING_DEPTH_M - 2.0 * np.arange(n)], axis=-1)
 
         self.positions = np.zeros((b, n, 3))
         self.velocities = np.zeros((b, n, 3))
@@ -140,6 +143,7 @@ class BatchedWorld:
         self._closest = np.zeros((b, n))  # the stall memory (config.stall_horizon_s): closest distance so far
         self._stall_s = np.zeros((b, n))  # and the seconds since the UAV last got closer
         self._arrived = np.zeros((b, n), dtype=bool)
+        self._crashed = np.zeros((b, n), dtype=bool)  # collision_model "crash": out for the rest of the episode
         self._contacts = np.zeros((b, n, n + m + 1), dtype=bool)  # entities: UAVs, obstacles, wall
         self._returns = np.zeros((b, n))
         self._collisions = np.zeros((b, n), dtype=np.int64)
@@ -183,8 +187,11 @@ class BatchedWorld:
         reset = pybullet.resetBasePositionAndOrientation
         rows = range(self.n_worlds) if worlds is None else worlds
         for w in rows:
-            for uid, xyz in zip(self._uav_ids[w].tolist(), (self.positions[w] + self._offsets[w]).tolist(), strict=True):
-                reset(uid, xyz, q, physicsClientId=cid)
+            xyz = self.positions[w] + self._offsets[w]
+            if self._crashed[w].any():  # a crashed UAV leaves the physics: parked below its world, apart from the others
+                xyz[self._crashed[w]] = self._parking[self._crashed[w]] + self._offsets[w]
+            for uid, point in zip(self._uav_ids[w].tolist(), xyz.tolist(), strict=True):
+                reset(uid, point, q, physicsClientId=cid)
 
     def _query_contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """UAV contact matrix (B, N, N+M) and d_other (B, N) from one PyBullet collision pass."""
@@ -213,6 +220,9 @@ class BatchedWorld:
         contact[world[hit_uavs], ib[hit_uavs], ia[hit_uavs]] = True
 
         near = surface < self.config.d_safe_m  # d_other counts what is within d_safe; two grown UAVs reach 2 d_safe
+        c = self.config
+        if c.d_other == "centre":  # the paper's d_ij between centres: the surface gap plus both radii
+            surface = surface + c.uav_radius_m + np.where(both_uavs, c.uav_radius_m, c.obstacle_radius_m)
         np.minimum.at(d_other, (world[near], ia[near]), surface[near])
         near_uavs = near & both_uavs
         np.minimum.at(d_other, (world[near_uavs], ib[near_uavs]), surface[near_uavs])
@@ -256,6 +266,7 @@ class BatchedWorld:
         self._closest[w] = self._distance[w]
         self._stall_s[w] = 0.0
         self._arrived[w] = False
+        self._crashed[w] = False
         self._contacts[w] = False
         self._returns[w] = 0.0
         self._collisions[w] = 0
@@ -278,70 +289,85 @@ class BatchedWorld:
             self.positions, self.velocities, self.targets, self.obstacles, c.arena_size_m,
             k=self.k, sensor_range_m=c.sensor_range_m,
             stall=stall_feature(self._stall_s, c.stall_horizon_s) if c.stall_horizon_s > 0 else None,
+            present=self.alive,
         )  # fmt: skip
 
     def step(self, actions: np.ndarray, observe: bool = True) -> StepResult:
         """Apply actions u in [-1, 1]^3 (B, N, 3) as accelerations u * a_max for one dt.
 
         observe=False skips building the graph (StepResult.graph is None): for callers that only
-        need the physics, such as the simulated MAVLink vehicles."""
+        need the physics, such as the simulated MAVLink vehicles. The actions of crashed UAVs are ignored."""
         c = self.config
         u = np.asarray(actions, dtype=np.float64).reshape(self.positions.shape)
         if not np.isfinite(u).all():
             raise ValueError("actions contain NaN or inf")
         active = self.active
+        frozen = ~active
+        still = self._crashed | frozen[:, None]  # UAVs that do not move: crashed ones, every UAV of a parked world
         accel = np.clip(u, -1.0, 1.0) * c.a_max_mps2
         v = self.velocities + accel * c.dt_s
         speed = np.sqrt(squared_norm(v))[..., None]
         v *= np.minimum(1.0, c.v_max_mps / np.maximum(speed, 1e-12))
         p = self.positions + v * c.dt_s
-        # The walls stop the UAV; touching one is a collision.
+        # The walls stop the UAV; touching one is a collision unless config.boundary is "stop".
         outside = (p < self._wall_low) | (p > self._wall_high)
         p = np.clip(p, self._wall_low, self._wall_high)
         v[outside] = 0.0
-        frozen = ~active
-        if frozen.any():
-            p[frozen], v[frozen] = self.positions[frozen], self.velocities[frozen]
-            outside[frozen] = False
+        if still.any():
+            p[still], v[still] = self.positions[still], self.velocities[still]
+            outside[still] = False
         self.positions, self.velocities = p, v
         self._place_uavs()
 
         contact, d_other = self._query_contacts()
-        contact = np.concatenate([contact, outside.any(-1)[..., None]], axis=-1)
-        began = contact & ~self._contacts  # (B, N, N + M + 1): UAVs, obstacles, the walls
-        new_collisions = began.sum(-1)
+        wall = outside.any(-1) if c.boundary == "collision" else np.zeros(still.shape, dtype=bool)
+        contact = np.concatenate([contact, wall[..., None]], axis=-1)  # (B, N, N + M + 1): UAVs, obstacles, the walls
+        contact[still] = False
+        n = c.n_uavs
+        if c.collision_model == "crash":  # the first contact is the UAV's one collision: it is out from now on
+            crashing = contact.any(-1)
+            began = contact & crashing[..., None]
+            new_collisions = crashing.astype(np.int64)
+            kinds = np.stack([began[..., n:-1].any(-1), began[..., :n].any(-1), began[..., -1]], axis=-1)
+            kinds &= np.cumsum(kinds, axis=-1) == 1  # one kind per crash: the first of COLLISION_KINDS it touched
+            kinds = kinds.astype(np.int64)
+            penalised = new_collisions
+        else:
+            crashing = np.zeros(still.shape, dtype=bool)
+            began = contact & ~self._contacts
+            new_collisions = began.sum(-1)
+            kinds = np.stack([began[..., n:-1].sum(-1), began[..., :n].sum(-1), began[..., -1]], axis=-1)
+            penalised = new_collisions if c.collision_reward == "event" else contact.sum(-1)
         self._contacts = contact
         to_target = self.targets - p
         d = np.sqrt(squared_norm(to_target))
         at_target = d <= c.d_min_m
-        first_arrival = at_target & ~self._arrived
-        penalised = new_collisions if c.collision_reward == "event" else contact.sum(-1)
+        can_arrive = ~(still | crashing)  # a UAV that crashes on reaching its target has not arrived
+        first_arrival = at_target & ~self._arrived & can_arrive
         progress = None
         if self._detour is not None:
             potential, heading = self._progress(d, to_target)
             progress = (self._potential, potential, heading)
         terms = reward_terms(self._distance, d, v, to_target, penalised, d_other, first_arrival, c, progress)
         rewards = terms @ np.asarray(c.reward_weights)
-        rewards[frozen] = 0.0
-        new_collisions[frozen] = 0
-        n = c.n_uavs
-        kinds = np.stack([began[..., n:-1].sum(-1), began[..., :n].sum(-1), began[..., -1]], axis=-1)
-        kinds[frozen] = 0
+        rewards[still] = 0.0  # nothing after the one collision penalty, nothing in a parked world
         self._collision_kinds += kinds
         if c.stall_horizon_s > 0:  # the stall memory, only for a policy that observes it
             closest, stall_s = stall_update(self._closest, self._stall_s, d, c.dt_s, c.d_min_m)
-            parked = frozen[:, None]
-            self._closest = np.where(parked, self._closest, closest)
-            self._stall_s = np.where(parked, self._stall_s, stall_s)
+            self._closest = np.where(still, self._closest, closest)
+            self._stall_s = np.where(still, self._stall_s, stall_s)
         self._distance = d
         if self._detour is not None:  # under "euclidean" phi is d itself
-            self._potential = np.where(frozen[:, None], self._potential, potential)
-        self._arrived |= at_target
+            self._potential = np.where(still, self._potential, potential)
+        if crashing.any():  # it stops where it crashed and leaves the physics
+            self.velocities[crashing] = 0.0
+            self._crashed |= crashing  # its body is parked at the next step's placement
+        self._arrived |= at_target & can_arrive
         self._returns += rewards
         self._collisions += new_collisions
         self.steps += active
 
-        done = active & (self._arrived.all(-1) | (self.steps >= c.max_steps))
+        done = active & ((self._arrived | self._crashed).all(-1) | (self.steps >= c.max_steps))
         finished = []
         for w in np.flatnonzero(done).tolist():
             finished.append(
@@ -362,7 +388,12 @@ class BatchedWorld:
                 self.active[w] = False
             else:
                 self._start_episode(w, generate_scenario(c, int(seed)))
-        return StepResult(self.observe() if observe else None, rewards, done, finished)
+        return StepResult(self.observe() if observe else None, rewards, done, finished, self.alive)
+
+    @property
+    def alive(self) -> np.ndarray:
+        """(B, N) bool: the UAVs still flying in each world's current episode (False once crashed)."""
+        return ~self._crashed
 
     @property
     def episode_collisions(self) -> np.ndarray:
@@ -371,7 +402,7 @@ class BatchedWorld:
 
     _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
               "_distance", "_arrived", "_contacts", "_returns", "_collisions", "_collision_kinds",
-              "_closest", "_stall_s")  # fmt: skip
+              "_closest", "_stall_s", "_crashed")  # fmt: skip
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to continue every episode exactly (for resumable training)."""
@@ -381,6 +412,8 @@ class BatchedWorld:
         state = dict(state)
         if "_collision_kinds" not in state:  # written before kinds were recorded: count them from here on
             state["_collision_kinds"] = np.zeros_like(self._collision_kinds)
+        if "_crashed" not in state:  # written before crash semantics: nothing had crashed
+            state["_crashed"] = np.zeros_like(self._crashed)
         if "_stall_s" not in state:  # written before the stall memory: its clocks start now
             state["_closest"], state["_stall_s"] = np.array(state["_distance"]), np.zeros_like(self._stall_s)
         for name in self._STATE:

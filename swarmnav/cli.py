@@ -17,6 +17,8 @@ from swarmnav.runtime.reports import write_report_json as _write_json
 
 SCENARIOS = ("easy", "medium", "hard")
 PLACEMENTS = ("box", "separated", "uniform")  # sim_hil.scenario.OBSTACLE_PLACEMENTS, kept here so --help imports no numpy
+COLLISION_MODELS = ("crash", "fly-on")  # sim_hil.scenario.COLLISION_MODELS
+BOUNDARIES = ("collision", "stop")  # sim_hil.scenario.BOUNDARIES
 DEFAULT_PLACEMENT = "box"  # sim_hil.scenario.DEFAULT_PLACEMENT
 
 
@@ -100,6 +102,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from swarmnav.sim_hil.scenario import scenario_config
 
     config = scenario_config(args.scenario, args.uavs, args.obstacles, args.placement)
+    config = dataclasses.replace(config, collision_model=args.collision_model, boundary=args.boundary)
     if args.max_steps is not None:
         config = dataclasses.replace(config, max_steps=args.max_steps)
     policy = load_policy(args.policy, config)
@@ -118,9 +121,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.json,
         report.to_json(
             policy=args.policy, scenario=config.scenario, seed=args.seed, uavs=config.n_uavs,
-            obstacles=config.n_obstacles, placement=config.obstacle_placement, max_steps=config.max_steps, **extra,
+            obstacles=config.n_obstacles, placement=config.obstacle_placement, max_steps=config.max_steps,
+            collision_model=config.collision_model, boundary=config.boundary, **extra,
         ),
     )  # fmt: skip
+    return 0
+
+
+# -- gate ----------------------------------------------------------------------------------------
+def cmd_gate(args: argparse.Namespace) -> int:
+    from swarmnav.train.gate import gate_rows, gate_table, plot_gate, run_gate
+
+    if not args.report:
+        print(f"gate: the winning collision model is {run_gate(args.out)}")
+    table = gate_table(gate_rows(args.out))
+    if args.table:
+        Path(args.table).write_text(table)
+        print(f"wrote {args.table}")
+    else:
+        print(table, end="")
+    if args.plot:
+        print(f"wrote {plot_gate(args.out, args.plot)}")
     return 0
 
 
@@ -493,6 +514,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_world_args(p)
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--max-steps", type=int, help="episode length in steps (the paper's, and the default: 100); a diagnostic")
+    p.add_argument("--collision-model", choices=COLLISION_MODELS, default="crash",
+                   help="crash: a UAV is out at its first collision (the paper's world); fly-on: it flies on (docs/WORLD.md)")
+    p.add_argument("--boundary", choices=BOUNDARIES, default="collision",
+                   help="the arena walls: a collision (default) or a stop without penalty")
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
     p.add_argument("--worlds", type=int, default=32, help="worlds stepped in parallel (does not change results)")
     p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")
@@ -640,6 +665,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fly without the runtime's geofence, to compare step by step with `swarmnav eval`")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sil)
+
+    p = sub.add_parser("gate", help="the training world's A/B (crash vs fly-on, then three variants), resumable")
+    p.add_argument("--out", default="runs/gate", help="folder of the gate's runs and validations")
+    p.add_argument("--report", action="store_true", help="only write the table and the curves of what has finished")
+    p.add_argument("--table", metavar="MD", help="--report: write the markdown table here (default: print it)")
+    p.add_argument("--plot", metavar="PNG", help="--report: the curves of every arm, easy and hard side by side")
+    p.set_defaults(func=cmd_gate)
 
     p = sub.add_parser("curves", help="plot training curves (return, success vs env steps) of runs")
     p.add_argument("runs", nargs="+", help="run folders (each with progress.csv)")

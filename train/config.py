@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import self_dim
-from swarmnav.sim_hil.scenario import COLLISION_REWARDS, PROGRESS_REWARDS
+from swarmnav.sim_hil.scenario import BOUNDARIES, COLLISION_MODELS, COLLISION_REWARDS, D_OTHER_MEASURES, PROGRESS_REWARDS
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
@@ -50,6 +50,11 @@ class MAPPOConfig:
     # The training worlds' collision reward (WorldConfig.collision_reward): "event" pays -100 when a contact begins,
     # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
     collision_reward: str = "event"
+    # The training world's collision model, walls and safety distance (WorldConfig.collision_model, boundary,
+    # d_other; docs/TRAINING.md "The gate"). "crash" ends a UAV's flight at its first collision, as the paper's world.
+    collision_model: str = "crash"
+    boundary: str = "collision"
+    d_other: str = "surface"
     # What the training reward's move and orientation terms measure progress along (WorldConfig.progress_reward):
     # "euclidean" is the paper's straight line, "geodesic" the way around the obstacles (sim_hil/geodesic.py).
     # Evaluation is the same either way. docs/TRAINING.md, session 14.
@@ -87,6 +92,10 @@ class MAPPOConfig:
             raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
         if self.collision_reward not in COLLISION_REWARDS:
             raise SwarmnavError(f"unknown collision_reward {self.collision_reward!r}: {' or '.join(COLLISION_REWARDS)}")
+        for name, allowed in (("collision_model", COLLISION_MODELS), ("boundary", BOUNDARIES),
+                              ("d_other", D_OTHER_MEASURES)):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise SwarmnavError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
         if self.progress_reward not in PROGRESS_REWARDS:
             raise SwarmnavError(f"unknown progress_reward {self.progress_reward!r}: {' or '.join(PROGRESS_REWARDS)}")
         if not 0.0 <= self.replay_failed < 1.0:
@@ -122,6 +131,8 @@ class MAPPOConfig:
         data = dict(data)
         if "anneal_lr" in data:
             data["lr_schedule"] = "stage" if data.pop("anneal_lr") else "constant"
+        if "collision_model" not in data:  # written before crash semantics: trained in the fly-on world
+            data["collision_model"] = "fly-on"
         return cls(**data)
 
 

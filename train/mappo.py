@@ -36,10 +36,12 @@ from swarmnav.train.runner import (
 
 TRAINING_KIND = "swarmnav.training_checkpoint"
 # The buffer entries that minibatch_losses takes, in its argument order.
+# "alive" is 1 where the agent was flying when it acted, 0 for a crashed one (death masking, as MAPPO's reference
+# masks dead agents): a crashed agent's steps count in neither loss nor the advantages' normalisation.
 MINIBATCH_INPUTS = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages",
-                    "norm_old_values", "norm_returns")  # fmt: skip
+                    "alive", "norm_old_values", "norm_returns")  # fmt: skip
 # Those of the actor's half alone (actor_losses), when the critic's half runs in another process (update_procs 2).
-ACTOR_INPUTS = MINIBATCH_INPUTS[:7]
+ACTOR_INPUTS = MINIBATCH_INPUTS[:8]
 
 
 class ValueNorm(nn.Module):
@@ -78,7 +80,8 @@ def compute_gae(
     """Generalised advantage estimation.
 
     rewards (T, ...), values (T + 1, ...) with values[T] the bootstrap, dones (T, ...) True where
-    the episode ended at step t (values[t + 1] then belongs to the next episode and is not used).
+    the episode ended at step t, or the agent crashed at it (values[t + 1] is then not used: nothing is
+    bootstrapped past a crash).
     Returns (advantages, returns), both (T, ...).
     """
     T = rewards.shape[0]
@@ -92,26 +95,37 @@ def compute_gae(
     return advantages, advantages + values[:T]
 
 
+def masked_mean(x: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """The mean of x over the entries whose weight is 1 (all of them without weights)."""
+    if weights is None:
+        return x.mean()
+    return (x * weights).sum() / weights.sum().clamp(min=1.0)
+
+
 def ppo_policy_loss(
-    log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_ratio: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """PPO's clipped surrogate loss; returns (loss, ratio, log_ratio) for the statistics."""
+    log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_ratio: float,
+    alive: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """PPO's clipped surrogate loss (over the alive agents' steps); returns (loss, ratio, log_ratio)."""
     log_ratio = log_prob - old_log_prob
     ratio = log_ratio.exp()
-    loss = -torch.min(ratio * advantages, ratio.clamp(1 - clip_ratio, 1 + clip_ratio) * advantages).mean()
-    return loss, ratio, log_ratio
+    surrogate = torch.min(ratio * advantages, ratio.clamp(1 - clip_ratio, 1 + clip_ratio) * advantages)
+    return -masked_mean(surrogate, alive), ratio, log_ratio
 
 
 def clipped_value_loss(
-    values: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor, value_clip: float, huber_delta: float
-) -> torch.Tensor:
-    """MAPPO's value loss: the larger of the Huber losses of the value and of its clipped change (normalised units)."""
+    values: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor, value_clip: float, huber_delta: float,
+    alive: torch.Tensor | None = None,
+) -> torch.Tensor:  # fmt: skip
+    """MAPPO's value loss: the larger of the Huber losses of the value and of its clipped change (normalised units),
+    over the alive agents' steps."""
     clipped = old_values + (values - old_values).clamp(-value_clip, value_clip)
     huber = nn.functional.huber_loss
-    return torch.max(
+    loss = torch.max(
         huber(values, targets, reduction="none", delta=huber_delta),
         huber(clipped, targets, reduction="none", delta=huber_delta),
-    ).mean()
+    )
+    return masked_mean(loss, alive)
 
 
 def ppo_step(trainer, policy_loss, entropy, value_loss, ratio, log_ratio, stats: dict[str, float]) -> None:
@@ -155,30 +169,32 @@ def gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
 
 
 def actor_losses(actor: GraphActor, cfg: MAPPOConfig, self_features, node_features, edge_features, mask, u,
-                 old_log_prob, advantages) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                 old_log_prob, advantages, alive) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """The actor's part of PPO's losses on a minibatch: (policy loss, entropy, ratio, log ratio)."""
     mu = actor(self_features, node_features, edge_features, mask)
     std = actor.std()
     log_prob = squashed_gaussian_log_prob(u, mu, std)
-    policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.clip_ratio)
+    policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.clip_ratio, alive)
     return policy_loss, gaussian_entropy(std), ratio, log_ratio
 
 
 def critic_loss(critic: GraphCritic, cfg: MAPPOConfig, self_features, node_features, edge_features, mask, old_values,
-               returns, n_agents: int) -> torch.Tensor:  # fmt: skip
+               returns, alive, n_agents: int) -> torch.Tensor:  # fmt: skip
     """The critic's part: the clipped value loss on a minibatch of whole env steps (values, returns normalised)."""
     values = critic(self_features, node_features, edge_features, mask, n_agents=n_agents)
-    return clipped_value_loss(values, old_values, returns, cfg.value_clip, cfg.huber_delta)
+    return clipped_value_loss(values, old_values, returns, cfg.value_clip, cfg.huber_delta, alive)
 
 
 def minibatch_losses(actor: GraphActor, critic: GraphCritic, cfg: MAPPOConfig, self_features, node_features,
-                     edge_features, mask, u, old_log_prob, advantages, old_values, returns,
+                     edge_features, mask, u, old_log_prob, advantages, alive, old_values, returns,
                      n_agents: int) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """PPO's losses on one minibatch of whole env steps (agents of a world adjacent; values and returns
-    normalised): (policy loss, entropy, value loss, ratio, log ratio)."""
+    normalised; alive 1 for a flying agent's step, 0 for a crashed one's): (policy loss, entropy, value loss,
+    ratio, log ratio)."""
     obs = (self_features, node_features, edge_features, mask)
-    policy_loss, entropy, ratio, log_ratio = actor_losses(actor, cfg, *obs, u, old_log_prob, advantages)
-    return policy_loss, entropy, critic_loss(critic, cfg, *obs, old_values, returns, n_agents), ratio, log_ratio
+    policy_loss, entropy, ratio, log_ratio = actor_losses(actor, cfg, *obs, u, old_log_prob, advantages, alive)
+    value_loss = critic_loss(critic, cfg, *obs, old_values, returns, alive, n_agents)
+    return policy_loss, entropy, value_loss, ratio, log_ratio
 
 
 def _maybe_compiled(fn: Callable, cfg: MAPPOConfig) -> Callable:
@@ -291,10 +307,13 @@ class MAPPOTrainer(CurriculumTrainerBase):
             "values": np.zeros((T + 1, B * N), np.float32),
             "rewards": np.zeros((T, B * N), np.float32),
             "dones": np.zeros((T, B * N), np.float32),
+            "alive": np.zeros((T, B * N), np.float32),
         }
         graph = self.graph
+        alive = world.alive.reshape(-1)
         with torch.no_grad():
             for t in range(T):
+                buf["alive"][t] = alive
                 inputs = graph.as_inputs()
                 for name in ("self_features", "node_features", "edge_features", "mask"):
                     buf[name][t] = inputs[name]
@@ -306,7 +325,9 @@ class MAPPOTrainer(CurriculumTrainerBase):
                 buf["values"][t] = self.value_norm.denormalize(value).cpu().numpy()
                 step = world.step(torch.tanh(u).cpu().numpy().reshape(B, N, 3))
                 buf["rewards"][t] = step.rewards.reshape(-1)
-                buf["dones"][t] = np.repeat(step.done, N)
+                alive = step.alive.reshape(-1)
+                # an agent's trajectory ends with its episode or at its crash: no bootstrap past either
+                buf["dones"][t] = np.repeat(step.done, N) | (buf["alive"][t] > 0) & ~alive
                 self.recent.extend(r for _, r in step.finished)
                 self.seeds.record(r for _, r in step.finished)
                 graph = step.graph
@@ -331,12 +352,14 @@ class MAPPOTrainer(CurriculumTrainerBase):
         data = {name: env_step_view(name) for name in buf if name not in ("values", "rewards", "dones")}
         data["old_values"] = torch.from_numpy(buf["values"][:T]).reshape(n_steps, N).to(dev)
         returns = data["returns"]
-        self.value_norm.update(returns)
+        flying = data["alive"] > 0  # death masking: a crashed agent's steps inform neither the statistics nor the losses
+        self.value_norm.update(returns[flying] if flying.any() else returns)
         data["norm_returns"] = self.value_norm.normalize(returns)
         data["norm_old_values"] = self.value_norm.normalize(data["old_values"])
         adv = data["advantages"]
         if cfg.advantage_norm:
-            data["advantages"] = (adv - adv.mean()) / (adv.std() + 1e-8)
+            live = adv[flying] if flying.sum() > 1 else adv
+            data["advantages"] = (adv - live.mean()) / (live.std() + 1e-8)
         for opt, lr in ((self.actor_opt, cfg.actor_lr), (self.critic_opt, cfg.critic_lr)):
             for group in opt.param_groups:
                 group["lr"] = lr * lr_fraction

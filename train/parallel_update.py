@@ -30,7 +30,7 @@ from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.parallel_world import stop_worker
 
 # The buffer entries the critic's half reads, in the argument order of the value-loss function.
-CRITIC_INPUTS = ("self_features", "node_features", "edge_features", "mask", "norm_old_values", "norm_returns")
+CRITIC_INPUTS = ("self_features", "node_features", "edge_features", "mask", "norm_old_values", "norm_returns", "alive")
 
 
 def _critic_worker(conn, config, critic: nn.Module, value_loss_of: Callable) -> None:

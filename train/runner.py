@@ -203,6 +203,8 @@ class CurriculumTrainerBase:
             config, collision_reward=getattr(self.config, "collision_reward", "event"),
             progress_reward=getattr(self.config, "progress_reward", "euclidean"),
             stall_horizon_s=getattr(self.config, "stall_horizon_s", 0.0),
+            collision_model=getattr(self.config, "collision_model", "crash"),
+            boundary=getattr(self.config, "boundary", "collision"), d_other=getattr(self.config, "d_other", "surface"),
         )  # fmt: skip
 
     def _open_stage(self, stage: int) -> None:
