@@ -176,7 +176,7 @@ def gate_rows(out: str | Path) -> list[dict]:
 
 def gate_table(rows: list[dict]) -> str:
     lines = [
-        f"| arm | what it changes | trained | validation: success / collision / timeout % | collision freq. | "
+        "| arm | what it changes | trained | validation: success / collision / timeout % | collision freq. | "
         "against its baseline (success, points) |",
         "| --- | --- | --- | --- | --- | --- |",
     ]

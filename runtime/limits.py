@@ -1,0 +1,169 @@
+"""The vehicle's envelope: limits its operator sets, enforced whatever the model or the runtime says.
+
+A limits file (JSON, schema ``swarmnav.limits/1``) belongs to the airframe and its operator, never to a model:
+
+    {
+      "schema": "swarmnav.limits/1",
+      "a_max_mps2": 2.0,                      # norm of the commanded acceleration
+      "a_max_axis_mps2": [2.0, 2.0, 2.0],     # each world axis (x, y, z up)
+      "v_max_mps": 1.5,                       # speed the geofence and the runtime plan with
+      "geofence_min_m": [0.0, 0.0, 0.0],      # the box the UAV's centre stays in (world frame, ENU)
+      "geofence_max_m": [6.0, 6.0, 2.0],
+      "min_altitude_m": 0.2,                  # floor of the box for the UAV's centre (z up)
+      "offboard_loss_action": "hold",         # what the vehicle does when setpoints stop: hold, land or return
+      "offboard_loss_timeout_s": 1.0          # PX4 COM_OF_LOSS_T
+    }
+
+Missing keys take the defaults below: those of the simulated vehicles and the paper's arena. Every value is
+checked where it enters (finite, positive, ordered) and a bad file is refused in one line.
+
+`enforce_acceleration` is the one function that puts a setpoint inside the envelope: the bridge calls it on every
+setpoint before it becomes MAVLink (the last hop), the runtime on every setpoint before it is sent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from swarmnav.runtime.errors import SwarmnavError
+
+LIMITS_SCHEMA = "swarmnav.limits/1"
+OFFBOARD_LOSS_ACTIONS = ("hold", "land", "return")
+_MAX_ACCELERATION_MPS2 = 50.0  # no multirotor airframe commands more; a larger number is a typo
+_MAX_SPEED_MPS = 50.0
+_MAX_FENCE_M = 10_000.0
+
+
+class LimitsError(SwarmnavError, ValueError):
+    """A limits file or value that cannot describe a vehicle's envelope."""
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    a_max_mps2: float = 2.0
+    a_max_axis_mps2: tuple[float, float, float] = (2.0, 2.0, 2.0)
+    v_max_mps: float = 1.5
+    geofence_min_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    geofence_max_m: tuple[float, float, float] = (6.0, 6.0, 2.0)
+    min_altitude_m: float = 0.2
+    offboard_loss_action: str = "hold"
+    offboard_loss_timeout_s: float = 1.0
+    source: str = field(default="defaults", compare=False)  # where these limits came from (a path, or "defaults")
+
+    def __post_init__(self) -> None:
+        where = f"{self.source}: " if self.source != "defaults" else ""
+
+        def positive(name: str, value: float, upper: float) -> None:
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+                raise LimitsError(f"{where}{name} must be a finite number, got {value!r}")
+            if not 0.0 < value <= upper:
+                raise LimitsError(f"{where}{name} must be in (0, {upper:g}], got {value!r}")
+
+        positive("a_max_mps2", self.a_max_mps2, _MAX_ACCELERATION_MPS2)
+        positive("v_max_mps", self.v_max_mps, _MAX_SPEED_MPS)
+        positive("offboard_loss_timeout_s", self.offboard_loss_timeout_s, 60.0)
+        for name in ("a_max_axis_mps2", "geofence_min_m", "geofence_max_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (tuple, list)) and len(value) == 3):
+                raise LimitsError(f"{where}{name} must be a list of 3 numbers, got {value!r}")
+        for i, a in enumerate(self.a_max_axis_mps2):
+            positive(f"a_max_axis_mps2[{i}]", a, _MAX_ACCELERATION_MPS2)
+        for name in ("geofence_min_m", "geofence_max_m"):
+            for i, x in enumerate(getattr(self, name)):
+                if not (isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)) or abs(x) > _MAX_FENCE_M:
+                    raise LimitsError(f"{where}{name}[{i}] must be a finite number within ±{_MAX_FENCE_M:g} m, got {x!r}")
+        if not all(lo < hi for lo, hi in zip(self.geofence_min_m, self.geofence_max_m)):
+            raise LimitsError(f"{where}geofence_min_m {list(self.geofence_min_m)} must be below geofence_max_m "
+                              f"{list(self.geofence_max_m)} on every axis")  # fmt: skip
+        m = self.min_altitude_m
+        if not (isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m)):
+            raise LimitsError(f"{where}min_altitude_m must be a finite number, got {m!r}")
+        if not m < self.geofence_max_m[2]:
+            raise LimitsError(f"{where}min_altitude_m {m} must be below the geofence's top {self.geofence_max_m[2]}")
+        if self.offboard_loss_action not in OFFBOARD_LOSS_ACTIONS:
+            raise LimitsError(f"{where}offboard_loss_action must be one of {', '.join(OFFBOARD_LOSS_ACTIONS)}, "
+                              f"got {self.offboard_loss_action!r}")  # fmt: skip
+
+    # -- derived -------------------------------------------------------------------------------------------
+    @property
+    def fence_low(self) -> np.ndarray:
+        """The lowest corner the UAV's centre may reach: the geofence box raised to the minimum altitude."""
+        low = np.array(self.geofence_min_m, dtype=np.float64)
+        low[2] = max(low[2], self.min_altitude_m)
+        return low
+
+    @property
+    def fence_high(self) -> np.ndarray:
+        return np.array(self.geofence_max_m, dtype=np.float64)
+
+    def contains_box(self, low: np.ndarray, high: np.ndarray) -> bool:
+        """Whether the box [low, high] lies inside the geofence (a mission may narrow the fence, never widen it)."""
+        return bool(np.all(np.asarray(low) >= np.asarray(self.geofence_min_m) - 1e-9)
+                    and np.all(np.asarray(high) <= np.asarray(self.geofence_max_m) + 1e-9))  # fmt: skip
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d.pop("source")
+        return {"schema": LIMITS_SCHEMA, **{k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}}
+
+
+_FIELDS = tuple(f for f in VehicleLimits.__dataclass_fields__ if f != "source")
+
+
+def limits_from_dict(data: object, source: str = "limits") -> VehicleLimits:
+    """Limits from a parsed JSON object: known keys only, the schema named, defaults for what is missing."""
+    if not isinstance(data, dict):
+        raise LimitsError(f"{source}: a limits file is a JSON object, got {type(data).__name__}")
+    schema = data.get("schema", LIMITS_SCHEMA)
+    if schema != LIMITS_SCHEMA:
+        raise LimitsError(f"{source}: schema {schema!r} is not {LIMITS_SCHEMA!r}")
+    unknown = sorted(set(data) - set(_FIELDS) - {"schema"})
+    if unknown:
+        raise LimitsError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; known: {', '.join(_FIELDS)}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k != "schema"}
+    return VehicleLimits(**values, source=source)
+
+
+def load_limits(path: str | Path | None) -> VehicleLimits:
+    """The limits file at ``path`` (None: the defaults), refused in one line if it cannot be read or is invalid."""
+    if path is None:
+        return VehicleLimits()
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise LimitsError(f"{path}: cannot read the limits file ({exc.strerror or exc})") from None
+    if len(text) > 65536:
+        raise LimitsError(f"{path}: a limits file is a few hundred bytes, this one is {len(text)}")
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise LimitsError(f"{path}: not valid JSON ({exc})") from None
+    return limits_from_dict(data, str(path))
+
+
+def write_limits(limits: VehicleLimits, path: str | Path) -> Path:
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps(limits.to_json(), indent=2) + "\n")
+    tmp.replace(p)
+    return p
+
+
+def enforce_acceleration(limits: VehicleLimits, acceleration: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Put accelerations (..., 3) inside the envelope: non-finite -> 0, each axis clamped, then the norm scaled
+    down to a_max_mps2 (the direction kept). Returns (the accelerations, which rows changed)."""
+    a = np.asarray(acceleration, dtype=np.float64)
+    finite = np.isfinite(a).all(axis=-1, keepdims=True)
+    out = np.where(finite, a, 0.0)
+    axis = np.asarray(limits.a_max_axis_mps2, dtype=np.float64)
+    out = np.clip(out, -axis, axis)
+    norm = np.sqrt((out * out).sum(-1, keepdims=True))
+    out = out * np.minimum(1.0, limits.a_max_mps2 / np.maximum(norm, 1e-12))
+    changed = ~finite[..., 0] | np.any(np.abs(out - np.where(finite, a, 0.0)) > 1e-9, axis=-1)
+    return out, changed
