@@ -4,17 +4,18 @@ A limits file (JSON, schema ``swarmnav.limits/1``) belongs to the airframe and i
 
     {
       "schema": "swarmnav.limits/1",
-      "a_max_mps2": 2.0,                      # norm of the commanded acceleration
+      "a_max_mps2": 3.4642,                   # norm of the commanded acceleration (the corner of the axis box)
       "a_max_axis_mps2": [2.0, 2.0, 2.0],     # each world axis (x, y, z up)
       "v_max_mps": 1.5,                       # speed the geofence and the runtime plan with
-      "geofence_min_m": [0.0, 0.0, 0.0],      # the box the UAV's centre stays in (world frame, ENU)
-      "geofence_max_m": [6.0, 6.0, 2.0],
+      "geofence_min_m": [0.2, 0.2, 0.2],      # the box the UAV's centre stays in (world frame, ENU)
+      "geofence_max_m": [5.8, 5.8, 1.8],
       "min_altitude_m": 0.2,                  # floor of the box for the UAV's centre (z up)
       "offboard_loss_action": "hold",         # what the vehicle does when setpoints stop: hold, land or return
       "offboard_loss_timeout_s": 1.0          # PX4 COM_OF_LOSS_T
     }
 
-Missing keys take the defaults below: those of the simulated vehicles and the paper's arena. Every value is
+Missing keys take the defaults below: those of the simulated vehicles and the paper's arena (6 x 6 x 2 m, a UAV of
+radius 0.2 m, so its centre stays 0.2 m inside each wall; each axis at most 2 m/s^2, as the world's u * a_max). Every value is
 checked where it enters (finite, positive, ordered) and a bad file is refused in one line.
 
 `enforce_acceleration` is the one function that puts a setpoint inside the envelope: the bridge calls it on every
@@ -45,11 +46,11 @@ class LimitsError(SwarmnavError, ValueError):
 
 @dataclass(frozen=True)
 class VehicleLimits:
-    a_max_mps2: float = 2.0
+    a_max_mps2: float = 3.4642  # 2 * sqrt(3), rounded up: the norm never binds before the per-axis limits do
     a_max_axis_mps2: tuple[float, float, float] = (2.0, 2.0, 2.0)
     v_max_mps: float = 1.5
-    geofence_min_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    geofence_max_m: tuple[float, float, float] = (6.0, 6.0, 2.0)
+    geofence_min_m: tuple[float, float, float] = (0.2, 0.2, 0.2)
+    geofence_max_m: tuple[float, float, float] = (5.8, 5.8, 1.8)
     min_altitude_m: float = 0.2
     offboard_loss_action: str = "hold"
     offboard_loss_timeout_s: float = 1.0
