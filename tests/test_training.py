@@ -235,8 +235,8 @@ def test_compiled_updates_compute_the_losses_and_gradients_of_eager_ones(tmp_pat
         trainer._open_stage(0)
     buf = eager._rollout()
     n_agents = eager.world.config.n_uavs
-    names = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages", "values",
-             "returns")  # fmt: skip
+    names = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages", "alive",
+             "values", "returns")  # fmt: skip
     rows = SMALL["minibatch_size"] // n_agents * n_agents  # the update's minibatch shape: compiled once for both uses
     minibatch = [torch.from_numpy(buf[n]).reshape((-1,) + buf[n].shape[2:])[:rows] for n in names]
 
@@ -301,6 +301,50 @@ def test_an_update_shared_between_processes_is_the_update_of_one_process(tmp_pat
     finally:
         for trainer in (one, two):
             trainer.close()
+
+
+def test_death_masking_a_crashed_agents_steps_move_neither_loss(tmp_path):
+    """A crashed agent's steps (its action, log-prob, advantage, old value and return) are excluded from the actor
+    and value losses: perturbing them leaves both losses and all gradients unchanged, while perturbing a flying
+    agent's step changes them. The rollout of the crash world marks crashed agents and ends their GAE at the crash."""
+    hard = Curriculum("test", (Stage("hard", 10 * PER_UPDATE),))
+    trainer = small_trainer(tmp_path, hard, buffer_size=4 * 40 * 5, minibatch_size=4 * 40 * 5)
+    trainer._open_stage(0)
+    buf = trainer._rollout()
+    alive, dones = buf["alive"], buf["dones"]
+    assert (alive == 0).any(), "the rollout should see some crashes"
+    crashed_at = (alive[:-1] > 0) & (alive[1:] == 0)
+    assert (dones[:-1][crashed_at] == 1).all()  # no bootstrap past a crash
+    n_agents = trainer.world.config.n_uavs
+    names = ("self_features", "node_features", "edge_features", "mask", "u", "log_prob", "advantages", "alive",
+             "values", "returns")  # fmt: skip
+    batch = {n: torch.from_numpy(buf[n][: alive.shape[0]]).reshape((-1,) + buf[n].shape[2:]).clone() for n in names}
+
+    def losses_and_gradients(data):
+        out = trainer.minibatch_losses(*(data[n] for n in names), n_agents=n_agents)
+        trainer.actor.zero_grad()
+        trainer.critic.zero_grad()
+        (out[0] + out[2]).backward()
+        parameters = (*trainer.actor.parameters(), *trainer.critic.parameters())
+        return [out[0].detach(), out[2].detach()] + [torch.zeros_like(p) if p.grad is None else p.grad.clone()
+                                                     for p in parameters]  # fmt: skip
+
+    def perturbed(rows):
+        data = {n: t.clone() for n, t in batch.items()}
+        gen = torch.Generator().manual_seed(1)
+        for name in ("u", "log_prob", "advantages", "values", "returns"):
+            data[name][rows] += 3.0 * torch.randn(data[name][rows].shape, generator=gen)
+        return data
+
+    reference = losses_and_gradients(batch)
+    dead = batch["alive"] == 0
+    for ours, theirs in zip(reference, losses_and_gradients(perturbed(dead)), strict=True):
+        torch.testing.assert_close(theirs, ours, rtol=0, atol=0)
+    flying = torch.zeros_like(dead)
+    flying[int(torch.nonzero(~dead)[0])] = True
+    changed = losses_and_gradients(perturbed(flying))
+    assert not torch.equal(changed[0], reference[0]) and not torch.equal(changed[1], reference[1])
+    trainer.close()
 
 
 def test_the_worlds_placement_is_trained_on_recorded_and_resumed(tmp_path):

@@ -1,12 +1,15 @@
-"""The world: the paper's dynamics, PyBullet contacts, collisions counted once, episodes."""
+"""The world: the paper's dynamics, PyBullet contacts, the crash model (and fly-on), episodes."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from swarmnav.sim_hil.scenario import Scenario, generate_scenario, scenario_config
-from swarmnav.sim_hil.world import BatchedWorld
+from swarmnav.sim_hil.world import COLLISION_PENALTY, BatchedWorld
 
 CFG = scenario_config("easy", uavs=2, obstacles=1)
+FLY_ON = replace(CFG, collision_model="fly-on")  # the world before crash semantics, kept for comparison
 
 
 def world_with(starts, targets, obstacles, cfg=CFG, **kw):
@@ -39,8 +42,8 @@ def test_speed_is_limited_and_actions_are_clipped():
         w.step(np.full((1, 2, 3), np.nan))
 
 
-def test_wall_stops_the_uav_and_counts_one_collision():
-    w = world_with([[0.5, 3, 1], [4, 3, 1]], [[3, 3, 1], [4, 5.5, 1]], FAR_OBSTACLE)
+def test_fly_on_wall_stops_the_uav_and_counts_one_collision():
+    w = world_with([[0.5, 3, 1], [4, 3, 1]], [[3, 3, 1], [4, 5.5, 1]], FAR_OBSTACLE, FLY_ON)
     for _ in range(10):
         r = w.step(np.array([[[-1.0, 0, 0], [0, 0, 0]]]))
     assert w.positions[0, 0, 0] == pytest.approx(CFG.uav_radius_m)
@@ -51,9 +54,9 @@ def test_wall_stops_the_uav_and_counts_one_collision():
     assert r.rewards.shape == (1, 2)
 
 
-def test_obstacle_contact_is_counted_once_when_it_begins_and_again_after_leaving():
+def test_fly_on_obstacle_contact_is_counted_once_when_it_begins_and_again_after_leaving():
     # UAV 0 flies through an obstacle at (2, 3, 1)
-    w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]])
+    w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], FLY_ON)
     counts = []
     for _ in range(25):
         w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]]))
@@ -63,14 +66,12 @@ def test_obstacle_contact_is_counted_once_when_it_begins_and_again_after_leaving
     assert w._collision_kinds[0, 0].tolist() == [1, 0, 0]
 
 
-def test_collision_reward_per_event_or_per_step_in_contact_counts_the_same_events():
+def test_fly_on_collision_reward_per_event_or_per_step_in_contact_counts_the_same_events():
     """collision_reward "contact" pays -100 for every step UAV 0 spends inside the obstacle; "event" once.
     The same flight, so every other reward term is equal, and the collision counts are the same."""
-    from dataclasses import replace
-
     flights = {}
     for mode in ("event", "contact"):
-        w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], replace(CFG, collision_reward=mode))
+        w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], replace(FLY_ON, collision_reward=mode))
         rewards, in_contact = [], []
         for _ in range(25):
             rewards.append(w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]])).rewards[0, 0])
@@ -86,12 +87,114 @@ def test_collision_reward_per_event_or_per_step_in_contact_counts_the_same_event
         replace(CFG, collision_reward="often")
 
 
-def test_uav_uav_contact_is_a_collision_for_both():
-    w = world_with([[1, 3, 1], [2, 3, 1]], [[4, 1, 1], [4, 5, 1]], FAR_OBSTACLE)
+@pytest.mark.parametrize("cfg", [CFG, FLY_ON], ids=["crash", "fly-on"])
+def test_uav_uav_contact_is_a_collision_for_both(cfg):
+    w = world_with([[1, 3, 1], [2, 3, 1]], [[4, 1, 1], [4, 5, 1]], FAR_OBSTACLE, cfg)
     for _ in range(6):
         w.step(np.array([[[1.0, 0, 0], [-1.0, 0, 0]]]))
     assert list(w._collisions[0]) == [1, 1]
     assert w._collision_kinds[0].tolist() == [[0, 1, 0], [0, 1, 0]]
+
+
+# -- the crash model (the default, the paper's world) ------------------------------------------------------------
+def fly_into_obstacle(cfg=CFG, steps=25):
+    """UAV 0 flies at full thrust into an obstacle at (2, 3, 1); UAV 1 hovers far away."""
+    w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], cfg)
+    results = [w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]])) for _ in range(steps)]
+    return w, results
+
+
+def test_crash_stops_the_uav_at_its_first_collision_and_it_stays_out():
+    w, results = fly_into_obstacle()
+    alive = np.array([r.alive[0, 0] for r in results])
+    crash_step = int(np.argmin(alive))
+    assert not alive[crash_step:].any() and alive[:crash_step].all()
+    where = w.positions[0, 0].copy()
+    assert np.linalg.norm(where - [2.0, 3.0, 1.0]) < CFG.obstacle_radius_m + CFG.uav_radius_m  # stopped in contact
+    assert (w.velocities[0, 0] == 0).all()
+    w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]]))  # its actions are ignored from now on
+    np.testing.assert_array_equal(w.positions[0, 0], where)
+    assert w._collisions[0].tolist() == [1, 0]  # exactly one event, however long it sits there
+    assert w._collision_kinds[0, 0].tolist() == [1, 0, 0]
+    assert not w._arrived[0, 0]
+
+
+def test_a_crashed_uav_gets_its_one_penalty_and_no_reward_after_it():
+    _, results = fly_into_obstacle()
+    rewards = np.array([r.rewards[0, 0] for r in results])
+    crash_step = int(np.argmin([r.alive[0, 0] for r in results]))
+    assert rewards[crash_step] < COLLISION_PENALTY * CFG.reward_weights[5] + 20  # the -100 is in that step
+    assert (rewards[crash_step + 1 :] == 0.0).all()
+    assert (rewards[:crash_step] > -20).all()  # no penalty before it
+
+
+def test_one_collision_event_per_collided_uav_even_touching_several_things():
+    """UAV 0 runs into two overlapping obstacles at once; UAV 1 into the wall: one event each."""
+    cfg = scenario_config("easy", uavs=2, obstacles=2)
+    w = world_with([[1, 3, 1], [0.5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[1.8, 3.0, 1.0], [1.8, 3.1, 1.0]], cfg)
+    for _ in range(10):
+        w.step(np.array([[[1.0, 0, 0], [-1.0, 0, 0]]]))
+    assert w._collisions[0].tolist() == [1, 1]
+    assert w._collision_kinds[0].tolist() == [[1, 0, 0], [0, 0, 1]]
+
+
+def test_a_crashed_uav_leaves_every_other_agents_graph():
+    w = world_with([[1, 3, 1], [1.0, 4.5, 1]], [[4.5, 3, 1], [5, 5, 1]], [[2.0, 3.0, 1.0]])
+    graph = w.observe()
+    sees_uav = lambda g: bool((g.node_features[0, 1, :, 10] * g.mask[0, 1]).any())  # noqa: E731 - is_uav of UAV 1's slots
+    assert sees_uav(graph)  # 1.5 m apart: in sensor range
+    for _ in range(10):
+        r = w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]]))
+    assert not r.alive[0, 0] and r.alive[0, 1]
+    assert not sees_uav(r.graph)
+
+
+def test_the_episode_ends_when_every_uav_has_arrived_or_crashed():
+    # UAV 1 starts next to its target; UAV 0 crashes into the obstacle
+    w = world_with([[1, 3, 1], [4, 1, 1]], [[4.5, 3, 1], [4, 1.05, 1]], [[2.0, 3.0, 1.0]])
+    for step in range(100):
+        r = w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]]))
+        if r.done[0]:
+            break
+    assert r.done[0] and step < 20
+    (_, result), = r.finished
+    assert result.arrived.tolist() == [False, True] and result.collisions.tolist() == [1, 0]
+    assert result.success.tolist() == [False, True]
+
+
+def test_walls_that_stop_are_no_collision():
+    w = world_with([[0.5, 3, 1], [4, 3, 1]], [[3, 3, 1], [4, 5.5, 1]], FAR_OBSTACLE, replace(CFG, boundary="stop"))
+    for _ in range(10):
+        r = w.step(np.array([[[-1.0, 0, 0], [0, 0, 0]]]))
+    assert w.positions[0, 0, 0] == pytest.approx(CFG.uav_radius_m) and w.velocities[0, 0, 0] == 0.0
+    assert r.alive[0].all() and w._collisions[0].tolist() == [0, 0]
+
+
+def test_d_other_between_centres_is_the_surface_gap_plus_both_radii():
+    cfg = replace(CFG, d_other="centre")
+    gap = 0.1
+    w = world_with([[2.0 + 0.4 + 0.2 + gap, 3, 1], [5, 5, 1]], [[5, 1, 1], [1, 5, 1]], [[2.0, 3.0, 1.0]], cfg)
+    _, d_other = w._query_contacts()
+    assert d_other[0, 0] == pytest.approx(gap + 0.6, abs=1e-4)
+
+
+@pytest.mark.parametrize("model", ["crash", "fly-on"])
+def test_random_flight_collision_frequency_over_rate_is_one_only_under_crash(model):
+    """The paper's Table 2 has 100 x collision frequency = 2 x collision rate (InforMARL counts a UAV-UAV collision
+    once per UAV of the pair as a half): here, one event per collided UAV under crash, many under fly-on."""
+    from swarmnav.sim_hil.metrics import summarise
+
+    cfg = replace(scenario_config("hard"), collision_model=model)
+    left = iter(range(40, 80))
+    w = BatchedWorld(cfg, 8, seed_source=lambda _w: next(left, None))
+    w.reset(list(range(8)))
+    rng = np.random.default_rng(0)
+    results = []
+    while w.active.any():
+        results += [r for _, r in w.step(rng.uniform(-1, 1, (8, 5, 3))).finished]
+    s = summarise(results)
+    ratio = 100 * s["collision_frequency"] / s["collision_rate"]
+    assert ratio == pytest.approx(1.0) if model == "crash" else ratio > 2.0
 
 
 def test_d_other_from_pybullet_matches_the_geometry():
