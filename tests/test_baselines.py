@@ -204,7 +204,9 @@ def fill_synthetic(replay, steps, episode_lengths):
         obs[:, :, 1] = np.arange(W)[:, None]
         hidden = np.zeros((W, N, replay.hidden.shape[3]), np.float32)
         hidden[..., 0] = np.where(first, 0.0, a)[:, None]
-        replay.add(obs, hidden, first, episode, np.zeros((W, N, 3)), np.zeros((W, N)), done)
+        alive = np.ones((W, N), bool)
+        alive[:, 1:] = a < 50  # the other agents crashed at step 50 and stay out: their steps are never trained on
+        replay.add(obs, hidden, first, episode, np.zeros((W, N, 3)), np.zeros((W, N)), np.repeat(done[:, None], N, 1), alive)
         ended = done | cut
         age = np.where(ended, 0, age + 1)
         for w in np.flatnonzero(ended):
@@ -218,7 +220,10 @@ def test_sequence_sampling_gives_contiguous_windows_with_their_hidden_state_and_
     burn, chunk = 3, 4
     s = replay.sample(np.random.default_rng(0), 400, burn, chunk)
     assert s["obs"].shape == (400, burn + chunk + 1, 2, 4) and s["hidden"].shape == (400, 2, 3)
-    assert s["action"].shape == (400, chunk, 2, 3) and s["mask"].shape == (400, chunk)
+    assert s["action"].shape == (400, chunk, 2, 3) and s["mask"].shape == (400, chunk, 2)
+    chunk_steps = s["obs"][:, burn : burn + chunk, 0, 0]
+    assert not s["mask"][..., 1][chunk_steps >= 50].any()  # a crashed agent's steps: masked (death masking)
+    np.testing.assert_array_equal(s["mask"][..., 1], s["mask"][..., 0] & (chunk_steps < 50))
     steps = s["obs"][:, :, 0, 0]
     np.testing.assert_array_equal(steps, (s["start"] - burn)[:, None] + np.arange(burn + chunk + 1))  # contiguous
     assert steps.min() >= replay.oldest and steps.max() <= replay.written - 1  # never older than the ring holds
@@ -228,7 +233,7 @@ def test_sequence_sampling_gives_contiguous_windows_with_their_hidden_state_and_
     episode = s["episode"]
     np.testing.assert_array_equal(s["first"][:, 1:], episode[:, 1:] != episode[:, :-1])  # resets where episodes start
     in_chunk = episode[:, burn : burn + chunk]
-    mask = s["mask"]
+    mask = s["mask"][..., 0]
     assert (in_chunk[mask] == np.broadcast_to(in_chunk[:, :1], mask.shape)[mask]).all()  # one episode per chunk
     assert (np.diff(mask.astype(int), axis=1) <= 0).all()  # kept steps are a prefix: contiguous from the start
     assert mask[:, 0].mean() > 0.5 and (~mask).any()
@@ -238,8 +243,8 @@ def test_sequence_sampling_gives_contiguous_windows_with_their_hidden_state_and_
     s = young.sample(np.random.default_rng(1), 2000, 0, 1)
     last_of_cut = (s["world"] == 1) & (s["start"] == 20)
     assert last_of_cut.any() and not s["mask"][last_of_cut].any()
-    ended = s["done"][:, 0]
-    assert s["mask"][ended, 0].all()  # an episode's end is kept: its target needs no next step
+    ended = s["done"][:, 0, 0]
+    assert s["mask"][ended, 0, 0].all()  # an episode's end is kept: its target needs no next step
 
 
 def test_off_policy_resume_continues_exactly(tmp_path, short_episodes):
@@ -381,6 +386,8 @@ def test_short_training_clearly_beats_random_and_the_untrained_actor(tmp_path, s
                           for p in (actor_path, untrained_path))  # fmt: skip
     random = evaluate(RandomPolicy(), world, 40, seed=1_000_000, k=LEARN_K).summary
     margin = 60 if algo == "rmappo" else 30  # PPO learns to reach the target here; DDPG first learns to stay clear
-    assert trained["average_return"] > random["average_return"] + 300, (trained, random)
+    # a random UAV crashes into a wall in every episode (one -100 and out): the trained one must not
+    assert trained["collision_rate"] < random["collision_rate"] - 50, (trained, random)
+    assert trained["average_return"] > random["average_return"] + 100, (trained, random)
     assert trained["average_return"] > untrained["average_return"] + margin, (trained, untrained)
     assert trained["collision_rate"] < untrained["collision_rate"] - 20, (trained, untrained)

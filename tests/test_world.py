@@ -71,7 +71,9 @@ def test_fly_on_collision_reward_per_event_or_per_step_in_contact_counts_the_sam
     The same flight, so every other reward term is equal, and the collision counts are the same."""
     flights = {}
     for mode in ("event", "contact"):
-        w = world_with([[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], replace(FLY_ON, collision_reward=mode))
+        w = world_with(
+            [[1, 3, 1], [5, 5, 1]], [[4.5, 3, 1], [5, 1, 1]], [[2.0, 3.0, 1.0]], replace(FLY_ON, collision_reward=mode)
+        )
         rewards, in_contact = [], []
         for _ in range(25):
             rewards.append(w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]])).rewards[0, 0])
@@ -157,7 +159,7 @@ def test_the_episode_ends_when_every_uav_has_arrived_or_crashed():
         if r.done[0]:
             break
     assert r.done[0] and step < 20
-    (_, result), = r.finished
+    ((_, result),) = r.finished
     assert result.arrived.tolist() == [False, True] and result.collisions.tolist() == [1, 0]
     assert result.success.tolist() == [False, True]
 

@@ -4,8 +4,9 @@ One deterministic GRU actor shared by all agents, a = tanh(.) in [-1, 1]^3, expl
 noise (exploration_noise) after a warm-up of uniform random actions. Centralised Q critics, shared
 too, score agent i from every agent's flat observation and action in i's own-first order
 (train/recurrent.py). Targets: y = r + gamma (1 - done) Q'(s', a'), a' from the target actor.
-Target networks follow by soft updates (tau). Only arrival is terminal (done = 1, no bootstrap):
-the 100-step limit is a truncation, as in TD3's reference code, so the critic, which cannot see the
+Target networks follow by soft updates (tau). An episode that ends before its step limit (every UAV
+arrived or crashed) is terminal (done = 1, no bootstrap), and so is an agent's crash for that agent, whose
+later steps (it is out of the world) are left out of every loss (death masking); the 100-step limit is a truncation, as in TD3's reference code, so the critic, which cannot see the
 step count, does not have to guess when time runs out; the last step before a truncation has no
 stored next observation (the world resets) and is left out of the loss.
 
@@ -87,11 +88,13 @@ class SequenceReplay:
 
     Stored per world and step: every agent's flat observation, the hidden state the actor entered
     the step with, whether the step starts an episode, the episode's id, the actions, rewards and
-    whether the episode ended there terminally (`done`: no bootstrap). A step that is not terminal
-    and whose next step belongs to another episode (a truncation) has no target and is never trained on.
+    whether the agent's trajectory ended there terminally (`done`: no bootstrap; the episode ended early or the
+    agent crashed) and whether the agent was flying when it acted (`alive`). A step that is not terminal and whose
+    next step belongs to another episode (a truncation) has no target and is never trained on, nor is a step of a
+    crashed agent.
     """
 
-    FIELDS = ("obs", "hidden", "first", "episode", "action", "reward", "done")
+    FIELDS = ("obs", "hidden", "first", "episode", "action", "reward", "done", "alive")
 
     def __init__(self, capacity_env_steps: int, n_worlds: int, n_agents: int, obs_dim: int, hidden_dim: int) -> None:
         self.slots = capacity_env_steps // n_worlds
@@ -103,7 +106,8 @@ class SequenceReplay:
         self.episode = np.full((s, w), -1, np.int64)
         self.action = np.zeros((s, w, n, ACTION_DIM), np.float32)
         self.reward = np.zeros((s, w, n), np.float32)
-        self.done = np.zeros((s, w), bool)
+        self.done = np.zeros((s, w, n), bool)
+        self.alive = np.zeros((s, w, n), bool)
         self.written = 0  # steps written so far (all worlds step together)
 
     @property
@@ -114,11 +118,11 @@ class SequenceReplay:
     def env_steps(self) -> int:
         return (self.written - self.oldest) * self.n_worlds
 
-    def add(self, obs, hidden, first, episode, action, reward, done) -> None:
+    def add(self, obs, hidden, first, episode, action, reward, done, alive) -> None:
         """One step of every world: obs (W, N, D), hidden (W, N, H), first (W,), episode (W,), action (W, N, 3),
-        reward (W, N), done (W,) terminal."""
+        reward (W, N), done (W, N) terminal, alive (W, N) flying when it acted."""
         slot = self.written % self.slots
-        for name, value in zip(self.FIELDS, (obs, hidden, first, episode, action, reward, done), strict=True):
+        for name, value in zip(self.FIELDS, (obs, hidden, first, episode, action, reward, done, alive), strict=True):
             getattr(self, name)[slot] = value
         self.written += 1
 
@@ -129,9 +133,9 @@ class SequenceReplay:
         """n windows of burn_in + chunk + 1 consecutive steps, each of one world.
 
         obs (n, W, N, D) and first (n, W) over the window; hidden (n, N, H) entering its first step;
-        action, reward (n, chunk, N, ...), done, mask (n, chunk) for the chunk. mask keeps the steps of the
-        episode the chunk starts in whose target is defined (the episode ended there, or its next step
-        is stored); episode (n, W) and start (n,) are returned for inspection."""
+        action, reward, done, mask (n, chunk, N, ...) for the chunk. mask keeps the steps of the episode the chunk
+        starts in whose target is defined (the trajectory ended there, or its next step is stored) and whose agent
+        was flying; episode (n, W) and start (n,) are returned for inspection."""
         if not self.can_sample(burn_in, chunk):
             raise ValueError(f"the replay holds {self.written} steps per world: too few for a window of {burn_in + chunk + 1}")
         start = rng.integers(self.oldest + burn_in, self.written - chunk, size=n)  # first chunk step
@@ -142,7 +146,8 @@ class SequenceReplay:
         episode = self.episode[slots, w]
         in_chunk, after = episode[:, burn_in : burn_in + chunk], episode[:, burn_in + 1 :]
         done = self.done[train, w]
-        mask = (in_chunk == in_chunk[:, :1]) & (done | (after == in_chunk))
+        same = (in_chunk == in_chunk[:, :1])[:, :, None]
+        mask = same & (done | (after == in_chunk)[:, :, None]) & self.alive[train, w]
         return {
             "obs": self.obs[slots, w],
             "first": self.first[slots, w],
@@ -233,14 +238,20 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
             noise = torch.randn(action.shape, generator=self.action_rng).to(self.device)
             action = (action + cfg.exploration_noise * noise).clamp(-1.0, 1.0)
         action = action.cpu().numpy().reshape(W, N, ACTION_DIM)
+        alive_before = world.alive.copy()
         step = world.step(action)
-        # Only arrival ends an episode for the value: the step limit is a truncation (TD3's convention), and
-        # the last step before it, whose next observation is gone with the reset, is left out of the loss.
-        arrived = np.zeros(W, bool)
+        # An episode that ends early (everyone arrived or crashed) is terminal; the step limit is a truncation
+        # (TD3's convention), and the last step before it, whose next observation is gone with the reset, is left
+        # out of the loss. An agent's crash is terminal for it (its later steps are masked: alive).
+        terminal = np.zeros((W, N), bool)
+        crash = world.config.collision_model == "crash"
+        terminal |= alive_before & ~step.alive
         for w, result in step.finished:
-            arrived[w] = result.arrived.all()
+            terminal[w] = result.steps < world.config.max_steps
+            if crash:  # it crashed at this last step (the new episode's alive says nothing of it)
+                terminal[w] |= alive_before[w] & (result.collisions > 0)
         self.replay.add(obs, hidden_in.cpu().numpy().reshape(W, N, H), self.first > 0, self.episode_ids, action,
-                        step.rewards, arrived)  # fmt: skip
+                        step.rewards, terminal, alive_before)  # fmt: skip
         self.first = step.done.astype(np.float32)
         ended = np.flatnonzero(step.done)
         self.episode_ids[ended] = self._new_episode_ids(len(ended))
@@ -270,7 +281,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
         def per_step(x: torch.Tensor) -> torch.Tensor:  # (S * N, T, 3) -> (S, T, N, 3)
             return x.reshape(S, N, x.shape[1], ACTION_DIM).transpose(1, 2)
 
-        mask = batch["mask"][:, :, None].expand(S, L, N)
+        mask = batch["mask"]
         count = mask.sum().clamp(min=1.0)
         central_obs = centralised(batch["obs"][:, burn : burn + L])  # (S, L, N, N * D)
         with torch.no_grad():
@@ -280,7 +291,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
                 next_actions = smoothed_target_actions(next_actions, cfg.policy_noise, cfg.noise_clip, self.action_rng)
             next_obs, next_joint = centralised(batch["obs"][:, burn + 1 :]), centralised(next_actions)
             next_q = [critic(next_obs, next_joint) for critic in self.critics_target]
-            target = td_targets(batch["reward"], batch["done"][:, :, None], next_q[0], next_q[1] if self.td3 else None,
+            target = td_targets(batch["reward"], batch["done"], next_q[0], next_q[1] if self.td3 else None,
                                 cfg.gamma)  # fmt: skip
         joint = centralised(batch["action"])
         q = [critic(central_obs, joint) for critic in self.critics]

@@ -112,10 +112,13 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
             "values": np.zeros((T + 1, B, N), np.float32),
             "rewards": np.zeros((T, B, N), np.float32),
             "dones": np.zeros((T, B, N), np.float32),
+            "alive": np.zeros((T, B, N), np.float32),  # death masking, as MAPPOTrainer (train/mappo.py)
         }
         graph = self.graph
+        alive = world.alive
         with torch.no_grad():
             for t in range(T):
+                buf["alive"][t] = alive
                 x, central = self._observe(graph)
                 first = torch.from_numpy(np.repeat(self.first, N)).to(self.device)
                 keep = (1.0 - first)[:, None]
@@ -133,7 +136,8 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
                 buf["values"][t] = self.value_norm.denormalize(value).cpu().numpy().reshape(B, N)
                 step = world.step(torch.tanh(u).cpu().numpy().reshape(B, N, 3))
                 buf["rewards"][t] = step.rewards
-                buf["dones"][t] = step.done[:, None]
+                alive = step.alive
+                buf["dones"][t] = step.done[:, None] | (buf["alive"][t] > 0) & ~alive  # no bootstrap past a crash
                 self.first = step.done.astype(np.float32)
                 self.recent.extend(r for _, r in step.finished)
                 graph = step.graph
@@ -152,12 +156,14 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         cfg, dev = self.config, self.device
         data = {name: torch.from_numpy(buf[name]).to(dev) for name in buf if name not in ("values", "rewards", "dones")}
         data["old_values"] = torch.from_numpy(buf["values"][:-1]).to(dev)
-        self.value_norm.update(data["returns"])
+        flying = data["alive"] > 0  # a crashed agent's steps inform neither the statistics nor the losses
+        self.value_norm.update(data["returns"][flying] if flying.any() else data["returns"])
         data["norm_returns"] = self.value_norm.normalize(data["returns"])
         data["norm_old_values"] = self.value_norm.normalize(data["old_values"])
         if cfg.advantage_norm:
             adv = data["advantages"]
-            data["advantages"] = (adv - adv.mean()) / (adv.std() + 1e-8)
+            live = adv[flying] if flying.sum() > 1 else adv
+            data["advantages"] = (adv - live.mean()) / (live.std() + 1e-8)
         return data
 
     def _chunk_forward(self, data: dict[str, torch.Tensor], chunks: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -179,7 +185,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         values, _ = self.critic.sequence(everyone.flatten(-2), data["critic_h"][t0, world, agent], first)
         picked = {
             name: data[name][times, w, agent[:, None]]
-            for name in ("u", "log_prob", "advantages", "norm_returns", "norm_old_values")
+            for name in ("u", "log_prob", "advantages", "norm_returns", "norm_old_values", "alive")
         }
         return {"mu": mu, "values": values, **picked}
 
@@ -200,10 +206,12 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
                 out = self._chunk_forward(data, perm[begin : begin + mb_chunks])
                 std = self.actor.std()
                 log_prob = squashed_gaussian_log_prob(out["u"], out["mu"], std)
-                policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, out["log_prob"], out["advantages"], cfg.clip_ratio)
+                policy_loss, ratio, log_ratio = ppo_policy_loss(
+                    log_prob, out["log_prob"], out["advantages"], cfg.clip_ratio, out["alive"]
+                )
                 entropy = gaussian_entropy(std)
                 value_loss = clipped_value_loss(
-                    out["values"], out["norm_old_values"], out["norm_returns"], cfg.value_clip, cfg.huber_delta
+                    out["values"], out["norm_old_values"], out["norm_returns"], cfg.value_clip, cfg.huber_delta, out["alive"]
                 )
                 ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
                 count += 1
