@@ -2,7 +2,9 @@
 
 Agents are ``uav_0 .. uav_{N-1}``; each observation is the agent's graph as a dict of
 arrays (self_features, node_features, edge_features, mask), actions are u in [-1, 1]^3.
-An episode ends for every agent at once (all arrived, or the time limit).
+Under the world's crash model (the default) a UAV that collides terminates at that step and leaves
+``agents``, as PettingZoo's parallel API has agents leave; the others fly on. The episode ends for the
+rest when every UAV has arrived or crashed (terminated) or at the time limit (truncated).
 """
 
 from __future__ import annotations
@@ -63,22 +65,28 @@ class SwarmNavParallelEnv(ParallelEnv):
         return self._observations(graph), {a: {"scenario_seed": seed} for a in self.agents}
 
     def step(self, actions: dict[str, np.ndarray]):
-        u = np.stack([np.asarray(actions[a], dtype=np.float64) for a in self.possible_agents])[None]
+        """Actions of the live agents (a crashed agent's, if given, are ignored)."""
+        live = list(self.agents)
+        u = np.stack([np.asarray(actions.get(a, np.zeros(3)), dtype=np.float64) for a in self.possible_agents])[None]
         result = self._world.step(u)
         ended = bool(result.done[0])
-        arrived_all = bool(self._world._arrived[0].all())
+        early = ended and int(self._world.steps[0]) < self.config.max_steps
         # Without a seed source the world does not start a new episode by itself, so after the
         # last step its state (and this observation) is still the final state of this episode.
-        obs = self._observations(result.graph)
-        rewards = {a: float(result.rewards[0, i]) for i, a in enumerate(self.possible_agents)}
-        terminations = {a: ended and arrived_all for a in self.possible_agents}
-        truncations = {a: ended and not arrived_all for a in self.possible_agents}
-        infos = {a: {} for a in self.possible_agents}
+        alive = result.alive[0]
+        index = {a: i for i, a in enumerate(self.possible_agents)}
+        every = self._observations(result.graph)
+        obs = {a: every[a] for a in live}
+        rewards = {a: float(result.rewards[0, index[a]]) for a in live}
+        terminations = {a: bool(not alive[index[a]]) or early for a in live}
+        truncations = {a: ended and not terminations[a] for a in live}
+        infos = {a: {} for a in live}
         if ended:
             episode = result.finished[0][1]
-            for i, a in enumerate(self.possible_agents):
+            for a in live:
+                i = index[a]
                 infos[a] = {"arrived": bool(episode.arrived[i]), "collisions": int(episode.collisions[i])}
-            self.agents = []
+        self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return obs, rewards, terminations, truncations, infos
 
     def close(self) -> None:

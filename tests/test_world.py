@@ -154,11 +154,11 @@ def test_a_crashed_uav_leaves_every_other_agents_graph():
 def test_the_episode_ends_when_every_uav_has_arrived_or_crashed():
     # UAV 1 starts next to its target; UAV 0 crashes into the obstacle
     w = world_with([[1, 3, 1], [4, 1, 1]], [[4.5, 3, 1], [4, 1.05, 1]], [[2.0, 3.0, 1.0]])
-    for step in range(100):
+    for _ in range(100):
         r = w.step(np.array([[[1.0, 0, 0], [0, 0, 0]]]))
         if r.done[0]:
             break
-    assert r.done[0] and step < 20
+    assert r.done[0] and w.steps[0] < 20
     ((_, result),) = r.finished
     assert result.arrived.tolist() == [False, True] and result.collisions.tolist() == [1, 0]
     assert result.success.tolist() == [False, True]
@@ -411,3 +411,23 @@ def test_the_stall_memory_runs_while_a_uav_gets_no_closer_and_restarts_with_each
     again.load_state_dict(old)
     np.testing.assert_array_equal(again.observe().self_features[0, :, 6], 0.0)
     assert BatchedWorld(CFG, 1).observe().self_features.shape[-1] == 6  # off by default: the paper's observation
+
+
+def test_the_pettingzoo_env_passes_pettingzoos_own_api_test_and_crashed_agents_leave():
+    from pettingzoo.test import parallel_api_test
+
+    from swarmnav.sim_hil.pettingzoo_env import SwarmNavParallelEnv
+
+    env = SwarmNavParallelEnv(scenario_config("hard"))
+    parallel_api_test(env, num_cycles=200)
+    obs, _ = env.reset(seed=3)
+    assert len(obs) == 5
+    left, rng = [], np.random.default_rng(0)
+    while env.agents:
+        live = list(env.agents)
+        _, rewards, terminations, truncations, infos = env.step({a: rng.uniform(-1, 1, 3) for a in live})
+        assert set(rewards) == set(live)
+        left += [a for a in live if terminations[a] and not infos[a]]  # crashed before the episode's end
+        assert all(a not in env.agents for a in left)
+    env.close()
+    assert left  # random flight in the hard scenario: someone crashes before the end

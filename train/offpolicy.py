@@ -6,7 +6,8 @@ too, score agent i from every agent's flat observation and action in i's own-fir
 (train/recurrent.py). Targets: y = r + gamma (1 - done) Q'(s', a'), a' from the target actor.
 Target networks follow by soft updates (tau). An episode that ends before its step limit (every UAV
 arrived or crashed) is terminal (done = 1, no bootstrap), and so is an agent's crash for that agent, whose
-later steps (it is out of the world) are left out of every loss (death masking); the 100-step limit is a truncation, as in TD3's reference code, so the critic, which cannot see the
+later steps (it is out of the world) are left out of every loss (death masking); the 100-step limit is a
+truncation, as in TD3's reference code, so the critic, which cannot see the
 step count, does not have to guess when time runs out; the last step before a truncation has no
 stored next observation (the world resets) and is left out of the loss.
 
