@@ -1,13 +1,19 @@
 """The exported actor onboard: load an ONNX file, check its contract, run it.
 
 numpy + onnxruntime only. A model is refused, with one line saying why, when its file is
-not ONNX, when its metadata is missing, or when its observation schema or K differ from
-this runtime's graph builder.
+not ONNX; when its metadata is missing, not a number, non-finite or non-positive; when its
+observation schema or K differ from this runtime's graph builder; when its inputs and output
+are not the graph contract (names, shapes, dtypes), checked by one dry-run inference on an
+empty graph at load; and, given the vehicle's limits (runtime/limits.py), when the model was
+trained for more than the vehicle may do: a larger per-axis acceleration or speed, or a step
+longer than the vehicle's offboard-loss timeout. The metadata describes the model; the limits
+decide what flies.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -23,19 +29,65 @@ from swarmnav.runtime.graph import (
     STALL_PROGRESS_M,
     NeighbourGraph,
 )  # fmt: skip
+from swarmnav.runtime.limits import VehicleLimits
 
 INPUT_NAMES = ("self_features", "node_features", "edge_features", "mask")
+INPUT_TYPES = {"self_features": "tensor(float)", "node_features": "tensor(float)", "edge_features": "tensor(float)",
+               "mask": "tensor(bool)"}  # fmt: skip
 OUTPUT_NAME = "acceleration"
+OUTPUT_TYPE = "tensor(float)"
 REQUIRED_METADATA = (
-    "observation_schema", "k", "sensor_range_m", "a_max_mps2", "dt_s", "arena_size_m",
+    "observation_schema", "k", "sensor_range_m", "a_max_mps2", "v_max_mps", "dt_s", "arena_size_m",
     "self_features", "node_features", "edge_features", "algorithm", "source_sha256", "evaluation",
 )  # fmt: skip
+_MAX_METADATA_NUMBER = 1e4  # no metadata quantity of a swarmnav actor (m, m/s, m/s^2, s) comes near it
+_DRY_RUN_AGENTS = 2
+
+
+def _positive_number(metadata: dict, name: str, where: str) -> float:
+    """A metadata value that must be a finite positive number (a model's a_max, speed, step, range)."""
+    text = metadata[name]
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise SwarmnavError(f"{where}: metadata {name} = {text[:40]!r} is not a number") from None
+    if not math.isfinite(value) or not 0.0 < value <= _MAX_METADATA_NUMBER:
+        raise SwarmnavError(f"{where}: metadata {name} = {text[:40]!r} must be a finite number in (0, {_MAX_METADATA_NUMBER:g}]")
+    return value
+
+
+def _json_metadata(metadata: dict, name: str, where: str, kind: type):
+    try:
+        value = json.loads(metadata[name] or ("{}" if kind is dict else "null"))
+    except (ValueError, RecursionError):
+        raise SwarmnavError(f"{where}: metadata {name} is not valid JSON ({metadata[name][:40]!r})") from None
+    if not isinstance(value, kind):
+        raise SwarmnavError(f"{where}: metadata {name} must be a JSON {kind.__name__}, got {metadata[name][:40]!r}")
+    return value
+
+
+def check_model_within_limits(actor: OnnxActor, limits: VehicleLimits) -> None:
+    """Refuse, in one line, a model trained for more than the vehicle may do (see the module docstring).
+
+    The world's action is u * a_max on each axis, so a model's a_max_mps2 is a per-axis acceleration."""
+    where = f"{actor.path}"
+    source = "" if limits.source == "defaults" else f" (limits {limits.source})"
+    for axis, limit in zip("xyz", limits.a_max_axis_mps2):
+        if actor.a_max_mps2 > limit + 1e-9:
+            raise SwarmnavError(f"{where}: the model commands up to {actor.a_max_mps2:g} m/s^2 per axis, the vehicle's "
+                                f"{axis} limit is {limit:g}{source}")  # fmt: skip
+    if actor.v_max_mps > limits.v_max_mps + 1e-9:
+        raise SwarmnavError(f"{where}: the model was trained to fly at up to {actor.v_max_mps:g} m/s, the vehicle's "
+                            f"limit is {limits.v_max_mps:g}{source}")  # fmt: skip
+    if actor.dt_s > limits.offboard_loss_timeout_s:
+        raise SwarmnavError(f"{where}: the model's step dt_s {actor.dt_s:g} s is longer than the vehicle's offboard-loss "
+                            f"timeout {limits.offboard_loss_timeout_s:g} s{source}")  # fmt: skip
 
 
 class OnnxActor:
     """An exported actor: graph in, acceleration setpoints (m/s^2, world axes) out."""
 
-    def __init__(self, path: str | Path, *, k: int = DEFAULT_K, threads: int = 1) -> None:
+    def __init__(self, path: str | Path, *, k: int = DEFAULT_K, threads: int = 1, limits: VehicleLimits | None = None) -> None:
         import onnxruntime as ort
 
         path = Path(path)
@@ -57,38 +109,75 @@ class OnnxActor:
             raise SwarmnavError(f"{path}: not a swarmnav actor (metadata lacks {', '.join(missing)})")
         schema = self.metadata["observation_schema"]
         if schema != GRAPH_SCHEMA_VERSION:
-            raise SwarmnavError(f"{path}: observation schema {schema!r}, this runtime builds {GRAPH_SCHEMA_VERSION!r}")
-        self.k = int(self.metadata["k"])
-        if self.k != k:
-            raise SwarmnavError(f"{path}: model expects K={self.k} graph slots, this runtime builds K={k}")
-        inputs = {i.name: i.shape for i in self.session.get_inputs()}
-        if set(inputs) != set(INPUT_NAMES):
-            raise SwarmnavError(f"{path}: model inputs {sorted(inputs)} are not the graph contract {list(INPUT_NAMES)}")
-        self.self_features = tuple(json.loads(self.metadata["self_features"]))
+            raise SwarmnavError(f"{path}: observation schema {schema[:40]!r}, this runtime builds {GRAPH_SCHEMA_VERSION!r}")
+        text_k = self.metadata["k"]
+        if not (text_k.isdigit() and int(text_k) == k):
+            raise SwarmnavError(f"{path}: model expects K={text_k[:20]} graph slots, this runtime builds K={k}")
+        self.k = k
+        self.a_max_mps2 = _positive_number(self.metadata, "a_max_mps2", str(path))
+        self.v_max_mps = _positive_number(self.metadata, "v_max_mps", str(path))
+        self.dt_s = _positive_number(self.metadata, "dt_s", str(path))
+        self.sensor_range_m = _positive_number(self.metadata, "sensor_range_m", str(path))
+        arena = _json_metadata(self.metadata, "arena_size_m", str(path), list)
+        if len(arena) != 3 or not all(isinstance(x, (int, float)) and 0 < x < _MAX_METADATA_NUMBER for x in arena):
+            raise SwarmnavError(f"{path}: metadata arena_size_m must be three positive numbers, got {arena!r}"[:200])
+        self.arena_size_m = tuple(float(x) for x in arena)
+        self.self_features = tuple(_json_metadata(self.metadata, "self_features", str(path), list))
+        self.evaluation = _json_metadata(self.metadata, "evaluation", str(path), dict)
         # The stall memory (runtime/graph.py stall_update): a model trained with it says how to keep it.
         self.stall_horizon_s, self.stall_arrived_m = 0.0, 0.0
         if self.self_features == SELF_FEATURES + (STALL_FEATURE,):
-            try:
-                self.stall_horizon_s = float(self.metadata["stall_horizon_s"])
-                self.stall_arrived_m = float(self.metadata["stall_arrived_m"])
-                progress_m = float(self.metadata["stall_progress_m"])
-            except (KeyError, ValueError):
-                raise SwarmnavError(f"{path}: model observes the stall memory but its metadata lacks how to keep it") from None
-            if not self.stall_horizon_s > 0 or progress_m != STALL_PROGRESS_M:
-                raise SwarmnavError(f"{path}: model's stall memory (horizon {self.stall_horizon_s} s, progress "
-                                    f"{progress_m} m) is not one this runtime keeps ({STALL_PROGRESS_M} m)")  # fmt: skip
+            if not {"stall_horizon_s", "stall_arrived_m", "stall_progress_m"} <= self.metadata.keys():
+                raise SwarmnavError(f"{path}: model observes the stall memory but its metadata lacks how to keep it")
+            self.stall_horizon_s = _positive_number(self.metadata, "stall_horizon_s", str(path))
+            self.stall_arrived_m = _positive_number(self.metadata, "stall_arrived_m", str(path))
+            progress_m = _positive_number(self.metadata, "stall_progress_m", str(path))
+            if progress_m != STALL_PROGRESS_M:
+                raise SwarmnavError(f"{path}: model's stall memory (progress {progress_m} m) is not one this runtime "
+                                    f"keeps ({STALL_PROGRESS_M} m)")  # fmt: skip
         elif self.self_features != SELF_FEATURES:
-            raise SwarmnavError(f"{path}: model's self features {list(self.self_features)} are not built by this runtime")
+            raise SwarmnavError(f"{path}: model's self features {list(self.self_features)} are not built by this runtime"[:200])
+        self._check_contract()
+        if limits is not None:
+            check_model_within_limits(self, limits)
+
+    def _check_contract(self) -> None:
+        """The inputs and the output are the graph contract: names, shapes and dtypes declared, then one dry run."""
+        path = self.path
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        if set(inputs) != set(INPUT_NAMES):
+            raise SwarmnavError(f"{path}: model inputs {sorted(inputs)} are not the graph contract {list(INPUT_NAMES)}")
         expected = {"self_features": [len(self.self_features)], "node_features": [self.k, NODE_DIM],
                     "edge_features": [self.k, EDGE_DIM], "mask": [self.k]}  # fmt: skip
         for name, tail in expected.items():
-            if list(inputs[name][1:]) != tail:
-                raise SwarmnavError(f"{path}: input {name} has shape {inputs[name]}, expected [agents, {tail}]")
-        self.a_max_mps2 = float(self.metadata["a_max_mps2"])
-        self.sensor_range_m = float(self.metadata["sensor_range_m"])
-        self.dt_s = float(self.metadata["dt_s"])
-        self.arena_size_m = tuple(json.loads(self.metadata["arena_size_m"]))
-        self.evaluation = json.loads(self.metadata["evaluation"] or "{}")
+            shape, dtype = inputs[name].shape, inputs[name].type
+            if len(shape) != len(tail) + 1 or list(shape[1:]) != tail:
+                raise SwarmnavError(f"{path}: input {name} has shape {shape}, expected [agents, {', '.join(map(str, tail))}]")
+            if dtype != INPUT_TYPES[name]:
+                raise SwarmnavError(f"{path}: input {name} is {dtype}, expected {INPUT_TYPES[name]}")
+        outputs = self.session.get_outputs()
+        if [o.name for o in outputs] != [OUTPUT_NAME]:
+            raise SwarmnavError(f"{path}: model outputs {[o.name for o in outputs]} are not the contract's [{OUTPUT_NAME!r}]")
+        shape, dtype = outputs[0].shape, outputs[0].type
+        if len(shape) != 2 or shape[1] != 3:
+            raise SwarmnavError(f"{path}: output {OUTPUT_NAME} has shape {shape}, expected [agents, 3]")
+        if dtype != OUTPUT_TYPE:
+            raise SwarmnavError(f"{path}: output {OUTPUT_NAME} is {dtype}, expected {OUTPUT_TYPE}")
+        # Declared shapes may be symbolic or wrong: one inference on an empty graph proves what comes out.
+        a, k = _DRY_RUN_AGENTS, self.k
+        dry = {"self_features": np.zeros((a, len(self.self_features)), np.float32),
+               "node_features": np.zeros((a, k, NODE_DIM), np.float32),
+               "edge_features": np.zeros((a, k, EDGE_DIM), np.float32), "mask": np.zeros((a, k), bool)}  # fmt: skip
+        try:
+            (out,) = self.session.run([OUTPUT_NAME], dry)
+        except Exception as exc:  # onnxruntime's own exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise SwarmnavError(f"{path}: the model fails a dry run on an empty graph ({first[:160]})") from None
+        if not isinstance(out, np.ndarray) or out.shape != (a, 3) or out.dtype != np.float32:
+            got = f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}"
+            raise SwarmnavError(f"{path}: the model's dry run gave {got}, expected float32 ({a}, 3)")
+        if not np.isfinite(out).all():
+            raise SwarmnavError(f"{path}: the model's output on an empty graph is not finite")
 
     def accelerations(self, graph: NeighbourGraph) -> np.ndarray:
         """Accelerations (..., A, 3) for every agent of the graph, in one onnxruntime call."""

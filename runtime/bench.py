@@ -36,7 +36,8 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000) -> dict:
             now = time.monotonic()
             for j, vid in enumerate(mission.vehicle_ids):
                 p = mission.starts[j] + 0.001 * (i % 100)
-                core.accept(Telemetry(vid, i, time.time_ns(), i * 100, tuple(p), (0.3, -0.2, 0.1)), received_s=now)
+                telemetry = Telemetry(vid, i, time.time_ns(), i * 100, tuple(p), (0.3, -0.2, 0.1), armed=True, landed_state=2)
+                core.accept(telemetry, received_s=now)
             t0 = time.perf_counter()
             core.tick(now)
             if i >= 200:

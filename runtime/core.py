@@ -3,6 +3,11 @@
 `RuntimeCore` keeps the latest accepted telemetry of every vehicle of the mission, and on
 each tick builds the neighbour graph of its ego vehicles (one vehicle onboard, or the whole
 swarm batched into one onnxruntime call), runs the actor and applies the safety layer.
+The vehicle's limits (runtime/limits.py), never the model's metadata, set the clamp, the
+braking and the geofence; the mission may narrow the fence, never widen it.
+A vehicle whose latest telemetry says it is disarmed or on the ground (a crashed UAV: the
+simulated vehicles disarm it, as the training world takes it out) is absent from every
+graph, and an ego in that state gets no setpoint.
 The Zenoh process around it is runtime/fly.py; benchmarks and tests drive it directly.
 """
 
@@ -14,11 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmnav.runtime.actor import OnnxActor
+from swarmnav.runtime.actor import OnnxActor, check_model_within_limits
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import build_neighbour_graph, stall_step
-from swarmnav.runtime.mission import Mission
-from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, clamp, geofence
+from swarmnav.runtime.graph import build_neighbour_graph, squared_norm, stall_step
+from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration
+from swarmnav.runtime.mission import SENSOR_RANGE_TOLERANCE_M, Mission, check_mission_within_limits, mission_fence
+from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, geofence
 from swarmnav.runtime.wire import (
     FLAG_CLAMPED,
     FLAG_GEOFENCE,
@@ -28,6 +34,13 @@ from swarmnav.runtime.wire import (
     Setpoint,
     Telemetry,
 )
+
+MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink EXTENDED_SYS_STATE landed_state (0 undefined, 2 in air, 3 takeoff, 4 landing)
+
+
+def is_flying(telemetry: Telemetry) -> bool:
+    """Armed and not on the ground: a vehicle that takes part in the swarm (a crashed one is disarmed)."""
+    return telemetry.armed and telemetry.landed_state != MAV_LANDED_STATE_ON_GROUND
 
 
 @dataclass
@@ -53,36 +66,52 @@ class RuntimeCore:
         mission: Mission,
         egos: list[int],
         safety: SafetyConfig | None = None,
+        limits: VehicleLimits | None = None,
     ) -> None:
         self.actor = actor
-        self.mission = mission
         self.safety = safety or SafetyConfig()
-        for vid in egos:
-            mission.index_of(vid)  # raises for a vehicle not in the mission
-        if abs(mission.sensor_range_m - actor.sensor_range_m) > 1e-9:
-            raise SwarmnavError(
-                f"mission sensor range {mission.sensor_range_m} m differs from the model's {actor.sensor_range_m} m"
-            )
+        self.limits = limits or VehicleLimits()
+        check_model_within_limits(actor, self.limits)
+        self._a_axis = np.asarray(self.limits.a_max_axis_mps2, dtype=np.float64)
+        self._a_norm_sq = self.limits.a_max_mps2**2
         self.egos = list(egos)
+        if len(set(self.egos)) != len(self.egos):
+            raise SwarmnavError(f"ego vehicles {self.egos} are not unique")
         self.counters = SafetyCounters()
         self._latest: dict[int, _Latest] = {}
         self._seq = 0
         self.set_mission(mission)
 
-    def set_mission(self, mission: Mission) -> None:
-        """Fly a new mission (new targets and obstacle map) from the next tick on; telemetry is kept."""
+    def check_mission(self, mission: Mission, source: str = "mission") -> None:
+        """Whether this runtime can fly ``mission``: its egos in it, the model's sensor range, inside the limits."""
         missing = [vid for vid in self.egos if vid not in mission.vehicle_ids]
         if missing:
-            raise SwarmnavError(f"the new mission lacks vehicle(s) {missing} that this runtime flies")
+            raise SwarmnavError(f"{source}: lacks vehicle(s) {missing} that this runtime flies")
+        if abs(mission.sensor_range_m - self.actor.sensor_range_m) > SENSOR_RANGE_TOLERANCE_M:
+            raise SwarmnavError(f"{source}: sensor range {mission.sensor_range_m} m differs from the model's "
+                                f"{self.actor.sensor_range_m} m")  # fmt: skip
+        check_mission_within_limits(mission, self.limits, source)
+
+    def set_mission(self, mission: Mission, source: str = "mission") -> None:
+        """Fly a new mission (new targets and obstacle map) from the next tick on; telemetry is kept.
+        Checked whole before anything changes: a mission that fails is refused and the old one flies on."""
+        self.check_mission(mission, source)
+        low, high = mission_fence(mission)
+        low, high = low + self.safety.geofence_margin_m, high - self.safety.geofence_margin_m
+        low = np.maximum(low, self.limits.fence_low)  # the limits' box, raised to the minimum altitude
+        high = np.minimum(high, self.limits.fence_high)
         self.mission = mission
         self._targets = {vid: mission.targets[i] for i, vid in enumerate(mission.vehicle_ids)}
         self._layout_cache: dict = {}
         self._stall: dict[int, _Stall] = {}  # a new mission is a new episode: the stall memory starts again
-        arena = np.asarray(mission.arena_size_m, dtype=np.float64)
-        margin = mission.uav_radius_m + self.safety.geofence_margin_m
-        self._fence_low, self._fence_high = np.full(3, margin), arena - margin
+        self._fence_low, self._fence_high = low, high
         # telemetry of vehicles that left the mission is forgotten
         self._latest = {vid: item for vid, item in self._latest.items() if vid in self._targets}
+
+    @property
+    def fence(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box each UAV's centre is kept in: the mission's arena less the UAV radius, inside the limits."""
+        return self._fence_low.copy(), self._fence_high.copy()
 
     # -- input ---------------------------------------------------------------------------------
     def accept(self, telemetry: Telemetry, received_s: float | None = None) -> None:
@@ -104,11 +133,12 @@ class RuntimeCore:
 
     # -- the tick ------------------------------------------------------------------------------
     def tick(self, now_s: float | None = None) -> list[Setpoint]:
-        """Setpoints for every ego vehicle that has telemetry (a brake-and-hold for stale ones)."""
+        """Setpoints for every flying ego vehicle that has telemetry (a brake-and-hold for stale ones); none for an
+        ego with no telemetry yet, or one that is disarmed or on the ground."""
         now_s = time.monotonic() if now_s is None else now_s
         cfg, c = self.safety, self.counters
         c.ticks += 1
-        a_max = self.actor.a_max_mps2
+        a_axis = self._a_axis
         fresh = self.live_vehicles(now_s)
         stale = len(self._latest) - len(fresh)
         c.neighbours_dropped_stale += stale
@@ -120,10 +150,13 @@ class RuntimeCore:
             if item is None:
                 c.hold_no_telemetry += 1
                 continue  # nothing known about ourselves: nothing to command
+            if not is_flying(item.telemetry):
+                c.grounded_no_setpoint += 1
+                continue  # disarmed or on the ground (crashed): not ours to command
             if now_s - item.received_s > cfg.stale_self_s:
                 c.hold_stale_self += 1
-                setpoints.append(self._setpoint(vid, item.telemetry, brake(item.telemetry.velocity, a_max,
-                                                cfg.hold_time_constant_s), FLAG_HOLD_STALE_SELF, wall_ns))  # fmt: skip
+                hold = enforce_acceleration(self.limits, brake(item.telemetry.velocity, a_axis, cfg.hold_time_constant_s))[0]
+                setpoints.append(self._setpoint(vid, item.telemetry, hold, FLAG_HOLD_STALE_SELF, wall_ns))
                 continue
             flying.append(vid)
         if flying:
@@ -131,34 +164,48 @@ class RuntimeCore:
             tel = [self._latest[v].telemetry for v in order]
             p = np.array([t.position for t in tel], dtype=np.float64)
             v = np.array([t.velocity for t in tel], dtype=np.float64)
+            present = np.array([is_flying(t) for t in tel])
+            if present.all():
+                present = None  # the common tick: nobody grounded
+            else:
+                c.neighbours_absent_grounded += int((~present).sum())
             targets, ego_idx = self._layout(tuple(order), tuple(flying))
             stall = self._stall_features(flying, ego_idx, p, targets) if self.actor.stall_horizon_s > 0 else None
             graph = build_neighbour_graph(
                 p, v, targets, self.mission.obstacles, self.mission.arena_size_m,
-                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, stall=stall,
+                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, stall=stall, present=present,
             )  # fmt: skip
             accel = self.actor.accelerations(graph).astype(np.float64)
+            # every array below is in the egos' order (`flying`): p and v are in sorted-id order, hence ego_idx
+            p_ego, v_ego = p[ego_idx], v[ego_idx]
             flags = np.zeros(len(flying), dtype=np.int64)
             # The common tick takes none of these branches: each check is one whole-array test first.
             if not np.isfinite(accel).all():
                 bad = ~np.isfinite(accel).all(axis=-1)
                 c.hold_bad_output += int(bad.sum())
-                accel[bad] = brake(v[ego_idx][bad], a_max, cfg.hold_time_constant_s)
+                accel[bad] = brake(v_ego[bad], a_axis, cfg.hold_time_constant_s)
                 flags[bad] |= FLAG_HOLD_BAD_OUTPUT
-            if np.abs(accel).max() > a_max:
-                accel, clamped = clamp(accel, a_max)
+            if not self._within_limits(accel):
+                accel, clamped = enforce_acceleration(self.limits, accel)
                 c.clamped += int(clamped.sum())
                 flags[clamped] |= FLAG_CLAMPED
             if cfg.geofence:
-                p_ego, v_ego = (p, v) if len(ego_idx) == len(order) else (p[ego_idx], v[ego_idx])  # swarm: all rows
-                accel, fenced = geofence(p_ego, v_ego, accel, self._fence_low, self._fence_high, a_max)
+                accel, fenced = geofence(p_ego, v_ego, accel, self._fence_low, self._fence_high, a_axis)
                 if fenced.any():
                     c.geofence += int(fenced.sum())
                     flags[fenced] |= FLAG_GEOFENCE
+                    if not self._within_limits(accel):  # the braking inside the norm limit too
+                        accel, clamped = enforce_acceleration(self.limits, accel)
+                        c.clamped += int(clamped.sum())
+                        flags[clamped] |= FLAG_CLAMPED
             for vid, row, flag in zip(flying, accel.tolist(), flags.tolist()):
                 setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, row, flag or FLAG_POLICY, wall_ns))
         c.setpoints += len(setpoints)
         return setpoints
+
+    def _within_limits(self, accel: np.ndarray) -> bool:
+        """The common case, checked in two whole-array tests: every row already inside the limits."""
+        return bool((np.abs(accel) <= self._a_axis).all() and squared_norm(accel).max() <= self._a_norm_sq)
 
     def _stall_features(self, flying: list[int], ego_idx: list[int], p: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """The stall feature of every row of the graph (zero but at the egos'), each ego's memory advanced to its

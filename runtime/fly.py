@@ -11,6 +11,13 @@ or every vehicle's newest state in real time), or ``round_timeout_s`` after the 
 state when some vehicle has not (default: one tick period; lockstep SIL waits longer, see
 docs/FLIGHT.md), or ``round_timeout_s`` after the last tick when no state came at all.
 A tick on the timeout with an incomplete round counts in the ``partial_rounds`` counter.
+
+Missions: before its first setpoint the runtime asks the swarm's mission store (runtime/mission_store.py) for the
+current mission and flies that; only when no store answers within ``mission_wait_s`` does it fly the mission file.
+Until it has its mission it sends nothing. Every mission, from the file, the store or an update on
+``swarmnav/<swarm>/mission``, goes through the one validator (runtime/mission.py parse_mission) against the model's
+sensor range and the vehicle's limits; an update that fails is rejected whole, counted (``missions_rejected``) and
+reported on stderr, and the mission before it flies on.
 The vehicles of a round are the live ones (telemetry fresher than ``stale_neighbour_s``) and
 those that were live or reported at the last tick that anyone reported to; before the first
 such tick and after a new mission, all of the mission's vehicles. So a swarm that was silent
@@ -22,7 +29,8 @@ its telemetry is stale.
 from __future__ import annotations
 
 import json
-import signal
+import math
+import sys
 import threading
 import time
 from pathlib import Path
@@ -30,8 +38,11 @@ from pathlib import Path
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.core import RuntimeCore
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.mission import load_mission, parse_mission
+from swarmnav.runtime.limits import VehicleLimits, load_limits
+from swarmnav.runtime.mission import load_mission, parse_mission_bytes
+from swarmnav.runtime.mission_store import fetch_current_mission
 from swarmnav.runtime.safety import SafetyConfig
+from swarmnav.runtime.stopping import stop_on_signals
 from swarmnav.runtime.wire import (
     WireError,
     counters_key,
@@ -44,6 +55,7 @@ from swarmnav.runtime.wire import (
 from swarmnav.runtime.zenoh_session import open_session
 
 MAX_RATE_HZ = 50.0
+MISSION_WAIT_S = 1.0  # how long a starting runtime asks the swarm's mission store before it flies the mission file
 ROUND_TIMEOUT_SHARE_OF_STALE_SELF = 0.9  # a waiting round stays below stale_self_s: no vehicle goes stale
 
 
@@ -60,16 +72,22 @@ class FlyProcess:
         zenoh_config: str | None = None,
         zenoh_port: int | None = None,
         safety: SafetyConfig | None = None,
+        limits: VehicleLimits | None = None,
+        mission_wait_s: float = MISSION_WAIT_S,
         name: str | None = None,
     ) -> None:
         if not 0 < rate_hz <= MAX_RATE_HZ:
             raise SwarmnavError(f"--rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
         if trigger not in ("timer", "telemetry"):
             raise SwarmnavError(f"unknown trigger {trigger!r}: timer or telemetry")
-        self.mission = load_mission(mission_path)
-        self.actor = OnnxActor(onnx_path)
+        if not 0 <= mission_wait_s <= 60:
+            raise SwarmnavError(f"--mission-wait must be in [0, 60] s, got {mission_wait_s:g}")
+        self.limits = limits or VehicleLimits()
+        self.actor = OnnxActor(onnx_path, limits=self.limits)
+        self._checks = {"sensor_range_m": self.actor.sensor_range_m, "limits": self.limits}
+        self.mission = load_mission(mission_path, **self._checks)
         egos = list(self.mission.vehicle_ids) if vehicle is None else [vehicle]
-        self.core = RuntimeCore(self.actor, self.mission, egos, safety)
+        self.core = RuntimeCore(self.actor, self.mission, egos, safety, self.limits)
         self.period_s = 1.0 / rate_hz
         self.round_timeout_s = self.period_s if round_timeout_s is None else float(round_timeout_s)
         limit = ROUND_TIMEOUT_SHARE_OF_STALE_SELF * self.core.safety.stale_self_s
@@ -79,9 +97,12 @@ class FlyProcess:
         self.trigger = trigger
         self.name = name or ("swarm" if vehicle is None else f"vehicle{vehicle}")
         self.swarm = self.mission.swarm
+        self.mission_wait_s = mission_wait_s
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
+        self._have_mission = threading.Event()  # the current mission is known: from the store, an update or the file
+        self._stop_fetching = threading.Event()  # set when the mission is known or the process closes
         self._reported: set[int] = set()  # vehicles heard from since the last tick
         self._round_started_at: float | None = None  # when the first of them was heard
         self._last_round: set[int] = set(self.mission.vehicle_ids)  # who reported in the last round (see top)
@@ -101,6 +122,28 @@ class FlyProcess:
         }
         self._counter_pub = self.session.declare_publisher(counters_key(self.swarm, self.name))
         self._closed = False
+        self._fetcher = threading.Thread(target=self._fetch_mission, name="mission-fetch", daemon=True)
+        self._fetcher.start()
+
+    def _count(self, name: str, n: int = 1) -> None:
+        extra = self.core.counters.extra
+        extra[name] = extra.get(name, 0) + n
+
+    def _fetch_mission(self) -> None:
+        """Ask the swarm's mission store for the current mission; fly the file's when no store answers."""
+        payload = fetch_current_mission(self.session, self.swarm, self.mission_wait_s, self._stop_fetching)
+        if self._closed:
+            return
+        if payload is not None and not self._have_mission.is_set():
+            self._take_mission(payload, "the swarm's current mission")
+        if not self._have_mission.is_set():
+            if payload is None:
+                print(f"no mission store answered on {mission_key(self.swarm)} within {self.mission_wait_s:g} s: "
+                      "flying the mission file", file=sys.stderr, flush=True)  # fmt: skip
+            with self._lock:
+                self._have_mission.set()
+            self._mission_ack.put(json.dumps(self.core.mission.scenario))
+        self._wake.set()
 
     def _on_telemetry(self, sample) -> None:
         try:
@@ -118,17 +161,29 @@ class FlyProcess:
 
     def _on_mission(self, sample) -> None:
         """A new mission (next SIL episode, or a re-plan): swap it in and acknowledge with its scenario."""
+        self._take_mission(sample.payload.to_bytes(), "mission update")
+
+    def _take_mission(self, payload: bytes, source: str) -> bool:
+        """Validate a mission whole and swap it in, or reject it (counted, reported) and keep the one flying."""
         try:
-            mission = parse_mission(json.loads(sample.payload.to_bytes()), "mission update")
+            mission = parse_mission_bytes(payload, source, **self._checks)
+            if mission.swarm != self.swarm:
+                raise SwarmnavError(f"{source}: it is swarm {mission.swarm!r}'s mission, this runtime flies {self.swarm!r}")
             with self._lock:
-                self.core.set_mission(mission)
+                self.core.set_mission(mission, source)
                 self._last_round = set(mission.vehicle_ids)
-        except (SwarmnavError, ValueError, UnicodeDecodeError) as exc:
+                self._count("missions_accepted")
+                self._have_mission.set()
+                self._stop_fetching.set()
+        except Exception as exc:  # a Zenoh callback: whatever a payload does, it is rejected and reported, never raised
+            message = str(exc) if isinstance(exc, SwarmnavError) else f"{source}: {type(exc).__name__}: {exc}"
             with self._lock:
-                self.core.counters.extra["missions_rejected"] = self.core.counters.extra.get("missions_rejected", 0) + 1
-            print(f"rejected mission update: {exc}", flush=True)
-            return
+                self._count("missions_rejected")
+            print(f"rejected {message[:300]}", file=sys.stderr, flush=True)
+            return False
         self._mission_ack.put(json.dumps(mission.scenario))
+        self._wake.set()
+        return True
 
     def _round_complete(self) -> bool:
         """Telemetry trigger: every vehicle of the round has reported since the last tick (in lockstep: one
@@ -142,6 +197,11 @@ class FlyProcess:
         return self._publish(setpoints)
 
     def _tick_locked(self) -> list:
+        if not self._have_mission.is_set():  # no setpoint before the current mission is known
+            self._count("ticks_awaiting_mission")
+            self._reported.clear()
+            self._round_started_at = None
+            return []
         setpoints = self.core.tick()
         if self._reported:  # an idle tick (nobody heard) keeps the last round's vehicles
             # (_reported may hold vehicles the mission does not know: the core dropped their telemetry)
@@ -207,6 +267,8 @@ class FlyProcess:
         if self._closed:
             return
         self._closed = True
+        self._stop_fetching.set()
+        self._fetcher.join(timeout=2.0)
         try:
             self._counter_pub.put(json.dumps(self.counters()))
         except Exception:
@@ -231,20 +293,27 @@ def run_fly(
     duration_s: float | None,
     geofence: bool = True,
     round_timeout_s: float | None = None,
+    limits_path: str | None = None,
+    mission_wait_s: float = MISSION_WAIT_S,
 ) -> int:
+    """`swarmnav fly`: run until SIGINT/SIGTERM (exit 128 + the signal's number) or ``duration_s`` (exit 0)."""
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise SwarmnavError(f"--duration must be a positive number of seconds, got {duration_s}")
+    limits = load_limits(limits_path)
     proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, round_timeout_s=round_timeout_s,
-                      zenoh_config=zenoh_config, zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence))  # fmt: skip
-    # SIGINT and SIGTERM both end the loop where it stands, so the counters are always printed
-    signal.signal(signal.SIGTERM, lambda *_: proc.stop())
-    signal.signal(signal.SIGINT, lambda *_: proc.stop())
+                      zenoh_config=zenoh_config, zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence),
+                      limits=limits, mission_wait_s=mission_wait_s)  # fmt: skip
     what = "all vehicles" if vehicle is None else f"vehicle {vehicle}"
-    print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger)", flush=True)
-    try:
-        proc.run(duration_s)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        counters = proc.counters()
-        proc.close()
-        print("runtime counters: " + json.dumps(counters), flush=True)
-    return 0
+    print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger), limits from "
+          f"{limits.source}", flush=True)  # fmt: skip
+    # SIGINT and SIGTERM both end the loop where it stands, so the counters are always printed
+    with stop_on_signals(proc.stop) as stopped:
+        try:
+            proc.run(duration_s)
+        finally:
+            counters = proc.counters()
+            proc.close()
+            print("runtime counters: " + json.dumps(counters), flush=True)
+    if stopped.stopped:
+        print(f"fly: stopped by {stopped.name}", file=sys.stderr, flush=True)
+    return stopped.exit_code()

@@ -1,8 +1,12 @@
-"""Report files: indented JSON whose per-episode records stay one per line (1000 episodes stay small)."""
+"""Report files: indented JSON whose per-episode records stay one per line (1000 episodes stay small).
+
+Written atomically (a temporary file beside it, then a rename): a reader, or a run stopped mid-write, never
+leaves half a report."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 
@@ -16,4 +20,10 @@ def write_report_json(path: str | Path | None, payload: dict) -> None:
     if episodes is not None:
         rows = ",\n    ".join(json.dumps(e, separators=(",", ":")) for e in episodes)
         text = text[:-2] + f',\n  "per_episode": [\n    {rows}\n  ]\n}}'
-    Path(path).write_text(text + "\n")
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text + "\n")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -2,9 +2,10 @@
 
 In: telemetry older than a limit is stale (own -> brake and hold; a neighbour -> dropped
 from the graph); non-finite or absurd records are rejected at decode (runtime/wire.py).
-Out: a non-finite output becomes hold; outputs are clamped to a_max per axis; a geofence
-brakes any axis whose stopping distance would carry the UAV through the arena's walls.
-Every intervention is counted.
+Out: a non-finite output becomes hold; outputs are put inside the vehicle's limits
+(runtime/limits.py enforce_acceleration: per axis, then the norm); a geofence brakes any
+axis whose stopping distance would carry the UAV through the fence. The accelerations
+here are the vehicle's (its limits file), never the model's. Every intervention is counted.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ class SafetyCounters:
     hold_stale_self: int = 0
     hold_no_telemetry: int = 0
     hold_bad_output: int = 0
+    grounded_no_setpoint: int = 0  # an ego disarmed or on the ground (crashed): nothing sent
+    neighbours_absent_grounded: int = 0  # a neighbour disarmed or on the ground: in no graph
     neighbours_dropped_stale: int = 0
     clamped: int = 0
     geofence: int = 0
@@ -43,15 +46,10 @@ class SafetyCounters:
         return d
 
 
-def brake(velocity: np.ndarray, a_max: float, tau_s: float) -> np.ndarray:
-    """The acceleration that brings the UAV to a stop and holds it there."""
+def brake(velocity: np.ndarray, a_max: float | np.ndarray, tau_s: float) -> np.ndarray:
+    """The acceleration that brings the UAV to a stop and holds it there (a_max: one limit or one per axis)."""
+    a_max = np.asarray(a_max, dtype=np.float64)
     return np.clip(-np.asarray(velocity, dtype=np.float64) / tau_s, -a_max, a_max)
-
-
-def clamp(acceleration: np.ndarray, a_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-axis clamp to [-a_max, a_max]; returns (clamped, which rows changed)."""
-    out = np.clip(acceleration, -a_max, a_max)
-    return out, np.any(out != acceleration, axis=-1)
 
 
 def geofence(
@@ -60,13 +58,15 @@ def geofence(
     acceleration: np.ndarray,
     low: np.ndarray,
     high: np.ndarray,
-    a_max: float,
+    a_max: float | np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Brake on every axis where the UAV, moving outward, could not stop before the fence.
 
-    position, velocity, acceleration: (A, 3); low, high: the fence (A, 3) or (3,).
+    position, velocity, acceleration: (A, 3); low, high: the fence (A, 3) or (3,); a_max: the braking
+    acceleration, one for every axis or (3,) per axis (the vehicle's limits).
     Returns the new accelerations and which rows were changed.
     """
+    a_max = np.broadcast_to(np.asarray(a_max, dtype=np.float64), (3,))
     stop = velocity * np.abs(velocity) / (2.0 * a_max)  # signed stopping distance at full braking
     ahead = position + stop
     # the common case, nowhere near a wall: position and stopping point both inside the fence

@@ -21,7 +21,10 @@ TX_QUEUE_BATCHES = 16  # per link, for the data priority (Zenoh default 2); allo
 
 
 def default_port() -> int:
-    return int(os.environ.get("SWARMNAV_ZENOH_PORT", DEFAULT_PORT))
+    text = os.environ.get("SWARMNAV_ZENOH_PORT", str(DEFAULT_PORT))
+    if not (text.strip().isdigit() and 1 <= int(text) <= 65535):
+        raise SwarmnavError(f"SWARMNAV_ZENOH_PORT={text!r}: a TCP port is an integer from 1 to 65535")
+    return int(text)
 
 
 def open_session(config_path: str | Path | None = None, port: int | None = None):

@@ -8,8 +8,13 @@ Zenoh on loopback:
 Each episode is a fresh scenario (seed + i). The report has the paper's four metrics (the
 same metric code and JSON keys as `swarmnav eval`), the setpoint latency measured at the
 vehicles (LOCAL_POSITION_NED sent -> the setpoint echoing its time_boot_ms received) and every
-process's counters. Every process is shut down on success, failure and Ctrl-C; a run whose
-process died or whose vehicles never connected exits non-zero.
+process's counters. Every process is shut down on success, failure, SIGINT and SIGTERM alike; a
+run whose process died, whose vehicles never connected or that a signal stopped exits non-zero.
+Nothing finished is lost: the results JSON is rewritten (atomically) as episodes finish, and on
+a stop or a failure it holds every finished episode with ``"interrupted": true``.
+
+The harness also keeps the swarm's current mission (runtime/mission_store.py): a runtime that
+starts late or again asks it for the episode being flown.
 """
 
 from __future__ import annotations
@@ -21,7 +26,9 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,8 +36,12 @@ import numpy as np
 
 from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.limits import load_limits
 from swarmnav.runtime.mission import make_mission, write_mission
+from swarmnav.runtime.mission_store import MissionStore
 from swarmnav.runtime.reports import write_report_json
+from swarmnav.runtime.stopping import stop_on_signals
+from swarmnav.runtime.zenoh_session import open_session
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise, summary_lines
 from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
@@ -42,6 +53,7 @@ _SHUTDOWN_S = 5.0
 # has (a partial round). The world stands still meanwhile, and the bridges' silence limit counts the
 # vehicles' clock, so waiting costs only wall time; a loaded machine can take more than one 0.1 s tick.
 LOCKSTEP_ROUND_TIMEOUT_S = 0.4
+PROGRESS_WRITE_S = 5.0  # the results JSON is rewritten at most this often while episodes finish
 
 
 def _free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -86,11 +98,12 @@ class Child:
 
 @dataclass
 class SilReport:
-    summary: dict
+    summary: dict  # empty when no episode finished
     episodes: list[EpisodeResult]
     latency: dict
     counters: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    interrupted: bool = False  # stopped (a signal, `stop()`) before every requested episode finished
 
 
 class SilHarness:
@@ -110,6 +123,8 @@ class SilHarness:
         trigger: str | None = None,
         position_rate_hz: float = 50.0,
         placement: str | None = None,
+        limits_path: str | Path | None = None,
+        on_episode: Callable[[list[EpisodeResult]], None] | None = None,
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -122,7 +137,8 @@ class SilHarness:
             raise SwarmnavError(f"--episodes must be at least 1, got {episodes}")
         from swarmnav.runtime.actor import OnnxActor
 
-        OnnxActor(self.policy)  # refuse a bad model before starting anything
+        self.limits_path = None if limits_path is None else Path(limits_path)
+        OnnxActor(self.policy, limits=load_limits(self.limits_path))  # refuse a bad model or limits before starting anything
         self.config = scenario_config(scenario, uavs, obstacles, placement)
         self.episodes, self.seed, self.clock, self.deployment = episodes, seed, clock, deployment
         self.progress = progress
@@ -134,6 +150,13 @@ class SilHarness:
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.swarm = f"sil{os.getpid()}"
         self.children: list[Child] = []
+        self.results: list[EpisodeResult] = []  # the episodes finished so far, in the order they finished
+        self.on_episode = on_episode
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """End the run where it stands (signal-safe): `run` stops every process and returns what finished."""
+        self._stop.set()
 
     # -- processes -----------------------------------------------------------------------------
     def _spawn(self, name: str, argv: list[str], stdout=None) -> Child:
@@ -149,9 +172,10 @@ class SilHarness:
         return child
 
     def _shutdown(self) -> None:
+        # SIGTERM, which every child treats as SIGINT: the vehicles process still reports what it finished
         for child in self.children:
             if child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGINT)
+                child.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + _SHUTDOWN_S
         for child in self.children:
             try:
@@ -183,6 +207,17 @@ class SilHarness:
     def run(self) -> SilReport:
         n = self.config.n_uavs
         zenoh_port = _free_port()
+        # The harness opens the swarm's Zenoh hub first and holds it for the whole run, with the mission store:
+        # a runtime that dies and starts again finds both.
+        session = open_session(port=zenoh_port)
+        store = MissionStore(session, self.swarm)
+        try:
+            return self._run(n, zenoh_port)
+        finally:
+            store.close()
+            session.close()
+
+    def _run(self, n: int, zenoh_port: int) -> SilReport:
         vehicle_base, gcs_base = _free_udp_block(n), _free_udp_block(n)
         first = generate_scenario(self.config, self.seed)
         mission_path = self.work_dir / "mission.json"
@@ -194,6 +229,8 @@ class SilHarness:
         trigger = self.trigger
         fly = ["-m", "swarmnav.cli", "fly", "--onnx", str(self.policy), "--mission", str(mission_path),
                "--trigger", trigger, "--zenoh-port", str(zenoh_port)] + ([] if self.geofence else ["--no-geofence"])  # fmt: skip
+        if self.limits_path is not None:
+            fly += ["--limits", str(self.limits_path)]
         if trigger == "telemetry" and self.clock == "lockstep":
             fly += ["--round-timeout", str(LOCKSTEP_ROUND_TIMEOUT_S)]
         if self.deployment == "swarm":
@@ -218,56 +255,77 @@ class SilHarness:
             "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz),
         ], stdout=subprocess.PIPE)  # fmt: skip
         cpu_start = self._cpu_times()
+        cpu_end: dict[str, float] = {}
         t0 = time.monotonic()
-        results: list[EpisodeResult] = []
-        done: dict | None = None
-        bar = None
+        self.results = []
+        self._done: dict | None = None
+        self._buffer = b""
+        self._bar = None
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=self.episodes, unit="ep", desc=f"sil {self.config.scenario} {self.clock}")
+            self._bar = tqdm(total=self.episodes, unit="ep", desc=f"sil {self.config.scenario} {self.clock}")
         try:
             assert world.proc.stdout is not None
             os.set_blocking(world.proc.stdout.fileno(), False)
-            buffer = b""
-            while done is None:
+            while self._done is None and not self._stop.is_set():
                 dead = self._died()
                 if dead is not None:
                     raise SwarmnavError(f"{dead.name} exited with code {dead.proc.returncode} (log {dead.log}):\n"
                                         f"{dead.tail()}")  # fmt: skip
-                chunk = world.proc.stdout.read() or b""
-                buffer += chunk
-                while b"\n" in buffer:
-                    line, buffer = buffer.split(b"\n", 1)
-                    event = json.loads(line)
-                    if event["event"] == "episode":
-                        results.append(EpisodeResult.from_json(event["result"]))
-                        if bar is not None:
-                            bar.update(1)
-                            bar.set_postfix(success=f"{summarise(results)['success_rate']:.1f}%")
-                    elif event["event"] == "done":
-                        done = event
-                    elif event["event"] == "error":
-                        raise SwarmnavError(f"vehicles: {event['message']}")
-                if not chunk:
-                    if world.proc.poll() is not None and b"\n" not in buffer:
+                chunk = self._read_events(world)
+                if not chunk and self._done is None:
+                    if world.proc.poll() is not None and b"\n" not in self._buffer:
                         raise SwarmnavError(f"the vehicles process exited with code {world.proc.returncode} "
                                             f"(log {world.log}):\n{world.tail()}")  # fmt: skip
-                    time.sleep(0.02)
+                    self._stop.wait(0.02)
         finally:
-            if bar is not None:
-                bar.close()
+            if self._bar is not None:
+                self._bar.close()
             cpu_end = self._cpu_times()
             self._shutdown()
+            if self._done is None and world.proc.stdout is not None:
+                self._read_events(world, final=True)  # what the vehicles finished and reported on the way out
         wall = time.monotonic() - t0
         self.cpu_s = {name: cpu_end[name] - cpu_start.get(name, 0.0) for name in cpu_end}
         counters = {child.name: _last_counters(child) for child in self.children if child.name != "vehicles"}
-        counters["vehicles"] = {"lockstep_timeouts": done["lockstep_timeouts"], "late_steps": done["late_steps"],
-                                "per_vehicle": done["vehicles"]}  # fmt: skip
-        latency = latency_stats_us(done["latency_s"]) if done["latency_s"] else {}
-        self.trajectories_path = Path(done["trajectories"])
-        results.sort(key=lambda r: r.seed)
-        return SilReport(summarise(results), results, latency, counters, wall)
+        done = self._done
+        latency = {}
+        if done is not None:
+            counters["vehicles"] = {"lockstep_timeouts": done["lockstep_timeouts"], "late_steps": done["late_steps"],
+                                    "per_vehicle": done["vehicles"]}  # fmt: skip
+            latency = latency_stats_us(done["latency_s"]) if done["latency_s"] else {}
+            self.trajectories_path = Path(done["trajectories"])
+        results = sorted(self.results, key=lambda r: r.seed)
+        interrupted = len(results) < self.episodes
+        return SilReport(summarise(results) if results else {}, results, latency, counters, wall, interrupted)
+
+    def _read_events(self, world: Child, final: bool = False) -> bytes:
+        """Take the vehicles process's event lines that have arrived (``final``: everything left in the pipe)."""
+        chunk = world.proc.stdout.read() or b""
+        self._buffer += chunk
+        if final and self._buffer and not self._buffer.endswith(b"\n"):
+            self._buffer += b"\n"
+        while b"\n" in self._buffer:
+            line, self._buffer = self._buffer.split(b"\n", 1)
+            try:
+                event = json.loads(line)
+            except ValueError:
+                if final:
+                    continue  # a line cut short by the stop
+                raise SwarmnavError(f"vehicles: not an event line: {line[:120]!r}") from None
+            if event["event"] == "episode":
+                self.results.append(EpisodeResult.from_json(event["result"]))
+                if self._bar is not None:
+                    self._bar.update(1)
+                    self._bar.set_postfix(success=f"{summarise(self.results)['success_rate']:.1f}%")
+                if self.on_episode is not None:
+                    self.on_episode(self.results)
+            elif event["event"] == "done":
+                self._done = event
+            elif event["event"] == "error" and not final:
+                raise SwarmnavError(f"vehicles: {event['message']}")
+        return chunk
 
 
 def _last_counters(child: Child) -> dict:
@@ -288,17 +346,38 @@ def _last_counters(child: Child) -> dict:
 def run_sil(
     policy: str | None, scenario: str, episodes: int, seed: int, clock: str, deployment: str,
     json_path: str | None, plot_path: str | None, uavs: int | None = None, obstacles: int | None = None,
-    progress: bool = True, geofence: bool = True, placement: str | None = None,
+    progress: bool = True, geofence: bool = True, placement: str | None = None, limits_path: str | None = None,
 ) -> int:  # fmt: skip
+    """`swarmnav sil`: 0 when every episode finished; a stop by SIGINT or SIGTERM exits 128 + the signal's number,
+    a failure raises; in both cases the JSON holds every finished episode and ``"interrupted": true``."""
+    writer = _ResultsWriter(json_path)
     harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress,
-                         geofence=geofence, placement=placement)  # fmt: skip
+                         geofence=geofence, placement=placement, limits_path=limits_path,
+                         on_episode=writer.progress)  # fmt: skip
+    writer.head = {
+        "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({harness.policy.parent.name}/{harness.policy.name})",
+        "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
+        "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles,
+        "placement": harness.config.obstacle_placement, "episodes_requested": episodes,
+        "limits": str(limits_path) if limits_path else "defaults",
+    }  # fmt: skip
     print(f"sil: {harness.policy.name}, {episodes} episodes of {scenario} from seed {seed}, {clock} clock, "
           f"{deployment} deployment; logs in {harness.work_dir}", flush=True)  # fmt: skip
-    try:
-        report = harness.run()
-    except KeyboardInterrupt:
-        print("sil: interrupted; every process was shut down", file=sys.stderr)
-        return 130
+    with stop_on_signals(harness.stop) as stopped:
+        try:
+            report = harness.run()
+        except SwarmnavError:
+            writer.write(harness.results, interrupted=True)  # a failed run loses nothing that finished
+            raise
+    writer.write(report.episodes, interrupted=report.interrupted, report=report)
+    if report.interrupted:
+        why = f"stopped by {stopped.name}" if stopped.stopped else "stopped"
+        where = f"; {json_path} holds them" if json_path else ""
+        print(f"sil: {why} after {len(report.episodes)} of {episodes} episodes; every process was shut down{where}",
+              file=sys.stderr, flush=True)  # fmt: skip
+        if report.episodes:
+            print("\n".join(summary_lines(report.summary)))
+        return stopped.exit_code(otherwise=1)
     s = report.summary
     print("\n".join(summary_lines(s)))
     if report.latency:
@@ -308,17 +387,6 @@ def run_sil(
         partial = sum(c.get("partial_rounds", 0) for name, c in report.counters.items() if name.startswith("runtime"))
         print(f"  partial rounds      {partial} (runtime ticks on a world step before every vehicle's state came)")
     print(f"  wall time           {report.wall_s:.1f} s")
-    if json_path:
-        shown = f"{harness.policy.parent.name}/{harness.policy.name}"
-        payload = {
-            "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({shown})",
-            "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
-            "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles,
-            "placement": harness.config.obstacle_placement, **s, "wall_s": report.wall_s,
-            "setpoint_latency": report.latency, "counters": report.counters,
-            "per_episode": [e.to_json() for e in report.episodes],
-        }  # fmt: skip
-        write_report_json(json_path, payload)
     if plot_path:
         from swarmnav.sim_hil.plot import plot_scenario
 
@@ -328,3 +396,28 @@ def run_sil(
                       title=f"SIL {scenario} seed {seed}: flown through MAVLink + Zenoh")  # fmt: skip
         print(f"wrote {plot_path}")
     return 0
+
+
+class _ResultsWriter:
+    """The SIL results JSON, rewritten atomically as episodes finish (at most every PROGRESS_WRITE_S) and at the end.
+    Until the run has finished it says ``"interrupted": true``: a file left by a run that was killed tells the truth."""
+
+    def __init__(self, path: str | None) -> None:
+        self.path = path
+        self.head: dict = {}
+        self._written_at = -float("inf")
+
+    def progress(self, results: list[EpisodeResult]) -> None:
+        if self.path and time.monotonic() - self._written_at >= PROGRESS_WRITE_S:
+            self.write(results, interrupted=True)
+
+    def write(self, results: list[EpisodeResult], *, interrupted: bool, report: SilReport | None = None) -> None:
+        if not self.path:
+            return
+        results = sorted(results, key=lambda r: r.seed)
+        payload = {**self.head, **(summarise(results) if results else {"episodes": 0}), "interrupted": interrupted}
+        if report is not None:
+            payload.update(wall_s=report.wall_s, setpoint_latency=report.latency, counters=report.counters)
+        payload["per_episode"] = [e.to_json() for e in results]
+        write_report_json(self.path, payload)
+        self._written_at = time.monotonic()

@@ -12,6 +12,7 @@ import math
 import sys
 from pathlib import Path
 
+from swarmnav import args as typed
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.reports import write_report_json as _write_json
 
@@ -20,12 +21,14 @@ PLACEMENTS = ("box", "separated", "uniform")  # sim_hil.scenario.OBSTACLE_PLACEM
 COLLISION_MODELS = ("crash", "fly-on")  # sim_hil.scenario.COLLISION_MODELS
 BOUNDARIES = ("collision", "stop")  # sim_hil.scenario.BOUNDARIES
 DEFAULT_PLACEMENT = "box"  # sim_hil.scenario.DEFAULT_PLACEMENT
+MAX_OBSTACLES = 1000  # runtime.mission.MAX_OBSTACLES: what a mission may hold
 
 
 def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default=default_scenario)
-    p.add_argument("--uavs", type=int, default=None, help="override the preset's number of UAVs (5)")
-    p.add_argument("--obstacles", type=int, default=None, help="override the preset's number of obstacles")
+    p.add_argument("--uavs", type=typed.uav_count, default=None, help="override the preset's number of UAVs (5)")
+    p.add_argument("--obstacles", type=typed.int_in(0, MAX_OBSTACLES), default=None,
+                   help=f"override the preset's number of obstacles (at most {MAX_OBSTACLES})")  # fmt: skip
     p.add_argument("--placement", choices=PLACEMENTS, default=None,
                    help="obstacle placement: centres anywhere in the box (default), fully inside and never "
                         "overlapping, or fully inside and independent (docs/WORLD.md)")  # fmt: skip
@@ -479,7 +482,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if (args.vehicle is None) == (not args.swarm):
         raise SwarmnavError("fly needs exactly one of --vehicle ID (onboard, one vehicle) or --swarm (all vehicles)")
     return run_fly(args.onnx, args.mission, args.vehicle, args.rate, args.trigger, args.zenoh_config, args.zenoh_port,
-                   args.duration, geofence=not args.no_geofence, round_timeout_s=args.round_timeout)  # fmt: skip
+                   args.duration, geofence=not args.no_geofence, round_timeout_s=args.round_timeout,
+                   limits_path=args.limits, mission_wait_s=args.mission_wait)  # fmt: skip
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
@@ -487,39 +491,43 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
     return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
                    args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence,
-                   placement=args.placement)  # fmt: skip
+                   placement=args.placement, limits_path=args.limits)  # fmt: skip
 
 
 # -- the parser ----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="swarmnav", description=__doc__.splitlines()[0])
+    parser = typed.OneLineParser(prog="swarmnav", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("world", help="generate a scenario, print it, draw it, write its mission")
     _add_world_args(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=typed.seed, default=0)
     p.add_argument("--plot", metavar="PNG", help="draw the scenario in 3D")
     p.add_argument("--mission-out", metavar="JSON", help="write the scenario as a mission file")
     p.add_argument("--swarm", default="swarm0", help="swarm name written into the mission")
-    p.add_argument("--stats", type=int, metavar="N", default=0,
+    p.add_argument("--stats", type=typed.int_in(0, 1_000_000), metavar="N", default=0,
                    help="print neighbourhood statistics over N scenarios (how K was chosen)")  # fmt: skip
-    p.add_argument("--reachability", type=int, metavar="N", default=0,
+    p.add_argument("--reachability", type=typed.int_in(0, 1_000_000), metavar="N", default=0,
                    help="share of UAVs whose target can be reached around the obstacles, over N scenarios "
                    "from --seed")  # fmt: skip
-    p.add_argument("--margin", type=float, default=0.0, help="extra clearance (m) the --reachability paths keep")
+    p.add_argument("--margin", type=typed.float_in(0.0, 1.0), default=0.0,
+                   help="extra clearance (m) the --reachability paths keep")  # fmt: skip
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("eval", help="evaluate a policy with the paper's metrics")
     p.add_argument("--policy", required=True, help="scripted:goto, scripted:apf, PATH.pt or PATH.onnx")
     _add_world_args(p)
-    p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--max-steps", type=int, help="episode length in steps (the paper's, and the default: 100); a diagnostic")
+    p.add_argument("--episodes", type=typed.int_in(1, 10_000_000), default=200)
+    p.add_argument("--max-steps", type=typed.int_in(1, 1_000_000),
+                   help="episode length in steps (the paper's, and the default: 100); a diagnostic")  # fmt: skip
     p.add_argument("--collision-model", choices=COLLISION_MODELS, default="crash",
-                   help="crash: a UAV is out at its first collision (the paper's world); fly-on: it flies on (docs/WORLD.md)")
+                   help="crash: a UAV is out at its first collision (the paper's world); fly-on: it flies on "
+                        "(docs/WORLD.md)")  # fmt: skip
     p.add_argument("--boundary", choices=BOUNDARIES, default="collision",
-                   help="the arena walls: a collision (default) or a stop without penalty")
-    p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
-    p.add_argument("--worlds", type=int, default=32, help="worlds stepped in parallel (does not change results)")
+                   help="the arena walls: a collision (default) or a stop without penalty")  # fmt: skip
+    p.add_argument("--seed", type=typed.seed, default=1_000_000, help="episode i flies scenario seed + i")
+    p.add_argument("--worlds", type=typed.int_in(1, 4096), default=32,
+                   help="worlds stepped in parallel (does not change results)")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")
     p.add_argument("--label", help="row name in the results table (e.g. EC-InforMAPPO-CL)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -532,16 +540,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--note", default="", help="a note stored with the figures (e.g. what else was running)")
     p.add_argument("--onnx", nargs="+", default=[], help="bench actor: exported actors to time")
     p.add_argument("--torch", nargs="*", default=[], help="bench actor: checkpoints to time in torch eager")
-    p.add_argument("--calls", type=int, default=5000, help="bench actor: timed calls per configuration")
+    p.add_argument("--calls", type=typed.int_in(1, 10_000_000), default=5000, help="bench actor: timed calls per configuration")
     p.add_argument("--scenario", choices=SCENARIOS, default="hard")
     p.add_argument("--algo", default="ec-informappo")
-    p.add_argument("--seconds", type=float, default=10.0, help="rough time budget of the measurement")
+    p.add_argument("--seconds", type=typed.float_in(0.0, 86400.0, low_open=True), default=10.0,
+                   help="rough time budget of the measurement")  # fmt: skip
     p.add_argument("--compile", action="store_true",
                    help="bench train: also time torch.compile with the fused Adam, side by side with eager")  # fmt: skip
-    p.add_argument("--threads", type=int, default=None, help="bench train: torch threads (default: the config's, 1)")
-    p.add_argument("--update-procs", type=int, default=None, metavar="N",
+    p.add_argument("--threads", type=typed.int_in(1, 256), default=None,
+                   help="bench train: torch threads (default: the config's, 1)")  # fmt: skip
+    p.add_argument("--update-procs", type=typed.positive_int, default=None, metavar="N",
                    help="bench train: also time the update in N processes (2: critic in a second one), side by side")  # fmt: skip
-    p.add_argument("--rollout-procs", type=int, default=None, metavar="N",
+    p.add_argument("--rollout-procs", type=typed.positive_int, default=None, metavar="N",
                    help="bench train: also time that configuration with the worlds in N processes, side by side")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
@@ -551,24 +561,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the paper's method, or a baseline of docs/BASELINES.md")  # fmt: skip
     p.add_argument("--curriculum", choices=("cl", "cl-3m-2m", "none"), default="cl")
     p.add_argument("--scenario", choices=SCENARIOS, default="hard", help="the scenario of --curriculum none")
-    p.add_argument("--steps", type=int, default=5_000_000, help="env steps over the whole curriculum")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--uavs", type=int, default=None)
+    p.add_argument("--steps", type=typed.int_in(1, 10**12), default=5_000_000, help="env steps over the whole curriculum")
+    p.add_argument("--seed", type=typed.seed, default=0)
+    p.add_argument("--uavs", type=typed.uav_count, default=None)
     p.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
                    help="obstacle placement of the training worlds (default: %(default)s, docs/WORLD.md)")  # fmt: skip
-    p.add_argument("--worlds", type=int, default=None, help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")
-    p.add_argument("--heads", type=int, default=1, help="attention heads per layer (the paper: 1)")
+    p.add_argument("--worlds", type=typed.int_in(1, 4096), default=None,
+                   help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")  # fmt: skip
+    p.add_argument("--heads", type=typed.int_in(1, 64), default=1, help="attention heads per layer (the paper: 1)")
     p.add_argument("--lr-schedule", choices=("curriculum", "stage", "constant"), default=None,
                    help="PPO learning-rate decay to 5%%: over the whole run (default), within each stage, or none")  # fmt: skip
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=typed.int_in(1, 256), default=1,
                    help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the PPO updates and use the fused Adam (ec-informappo/informappo): faster after a "
                    "compile of a minute or two at the start; also with --resume")  # fmt: skip
-    p.add_argument("--update-procs", type=int, default=None, metavar="N",
+    p.add_argument("--update-procs", type=typed.positive_int, default=None, metavar="N",
                    help="processes sharing each PPO update (ec-informappo/informappo, CPU): 2 updates the critic in a "
                    "second process beside the actor, the same update on two cores; also with --resume")  # fmt: skip
-    p.add_argument("--rollout-procs", type=int, default=None, metavar="N",
+    p.add_argument("--rollout-procs", type=typed.positive_int, default=None, metavar="N",
                    help="processes stepping the rollout's worlds (ec-informappo/informappo): 2 steps half of them in a "
                    "second process, the same numbers on two cores; also with --resume")  # fmt: skip
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -584,12 +595,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("distill", help="DAgger-distil a trained actor into a smaller student")
     p.add_argument("--teacher", required=True, help="teacher checkpoint (.pt)")
     p.add_argument("--out", required=True, help="student checkpoint to write (.pt)")
-    p.add_argument("--hidden", type=int, default=20, help="student hidden width (teacher: 64)")
-    p.add_argument("--layers", type=int, default=2, help="student attention layers")
-    p.add_argument("--steps", type=int, default=300_000, help="env steps flown while distilling")
-    p.add_argument("--rounds", type=int, default=10,
+    p.add_argument("--hidden", type=typed.int_in(1, 4096), default=20, help="student hidden width (teacher: 64)")
+    p.add_argument("--layers", type=typed.int_in(1, 64), default=2, help="student attention layers")
+    p.add_argument("--steps", type=typed.int_in(1, 10**12), default=300_000, help="env steps flown while distilling")
+    p.add_argument("--rounds", type=typed.int_in(1, 100_000), default=10,
                    help="DAgger rounds the steps are split over (each flies the latest student)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=typed.seed, default=0)
     p.add_argument("--placement", choices=PLACEMENTS, default=None,
                    help="obstacle placement of the worlds flown (default: the teacher's)")  # fmt: skip
     p.set_defaults(func=cmd_distill)
@@ -607,55 +618,67 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("parity", help="prove torch and ONNX agree, open and closed loop")
     p.add_argument("--policy", required=True)
     p.add_argument("--onnx", required=True)
-    p.add_argument("--episodes", type=int, default=200, help="closed-loop episodes per scenario (0 to skip)")
-    p.add_argument("--observations", type=int, default=10_200, help="recorded open-loop observations")
+    p.add_argument("--episodes", type=typed.int_in(0, 10_000_000), default=200,
+                   help="closed-loop episodes per scenario (0 to skip)")  # fmt: skip
+    p.add_argument("--observations", type=typed.int_in(1, 10_000_000), default=10_200, help="recorded open-loop observations")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=cmd_parity)
 
     p = sub.add_parser("bridge", help="MAVLink <-> Zenoh bridge for one vehicle (PX4 SITL conventions)")
-    p.add_argument("--vehicle", type=int, required=True, help="MAVLink system id of the vehicle (1-254)")
+    p.add_argument("--vehicle", type=typed.system_id, required=True, help="MAVLink system id of the vehicle (1-254)")
     p.add_argument("--mavlink", default=None, help="pymavlink connection (default udpin://0.0.0.0:14540+id-1)")
     p.add_argument("--swarm", default="swarm0")
     p.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (default: peer mode on loopback)")
-    p.add_argument("--zenoh-port", type=int, default=None, help="loopback hub port (default 7447 or $SWARMNAV_ZENOH_PORT)")
-    p.add_argument("--setpoint-rate", type=float, default=20.0, help="setpoint stream rate to the vehicle, Hz (>= 10)")
-    p.add_argument("--origin-ned", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("N", "E", "D"),
+    p.add_argument("--zenoh-port", type=typed.port, default=None, help="loopback hub port (default 7447 or $SWARMNAV_ZENOH_PORT)")
+    p.add_argument("--setpoint-rate", default=20.0,
+                   type=typed.float_in(10.0, 1000.0, unit=" Hz", what=" (PX4 offboard needs a steady stream)"),
+                   help="setpoint stream rate to the vehicle, Hz (10 to 1000)")  # fmt: skip
+    p.add_argument("--origin-ned", type=typed.finite_float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("N", "E", "D"),
                    help="the vehicle's local NED origin relative to the arena corner, m")  # fmt: skip
     p.add_argument("--no-arm", action="store_true", help="do not arm and enter offboard (monitor only)")
-    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_bridge)
 
     p = sub.add_parser("fly", help="the onboard runtime: telemetry in over Zenoh, acceleration setpoints out")
     p.add_argument("--onnx", required=True, help="exported actor (.onnx)")
     p.add_argument("--mission", required=True, help="mission JSON (swarmnav world --mission-out writes one)")
-    p.add_argument("--vehicle", type=int, default=None, help="fly this one vehicle (its MAVLink system id)")
+    p.add_argument("--vehicle", type=typed.system_id, default=None, help="fly this one vehicle (its MAVLink system id)")
     p.add_argument("--swarm", action="store_true", help="fly every vehicle of the mission in one process")
-    p.add_argument("--rate", type=float, default=10.0, help="tick rate, Hz (up to 50)")
+    p.add_argument("--rate", type=typed.float_in(0.0, 50.0, low_open=True, unit=" Hz"), default=10.0,
+                   help="tick rate, Hz (up to 50)")  # fmt: skip
     p.add_argument("--trigger", choices=("timer", "telemetry"), default="timer",
                    help="tick on the clock, or when every vehicle has reported a new step (lockstep SIL)")  # fmt: skip
-    p.add_argument("--round-timeout", type=float, default=None,
+    p.add_argument("--round-timeout", type=typed.float_in(0.0, 10.0, low_open=True, unit=" s"), default=None,
                    help="telemetry trigger: tick anyway this long after the last tick if some vehicle has not "
                         "reported (s; default one tick period)")  # fmt: skip
     p.add_argument("--zenoh-config", default=None)
-    p.add_argument("--zenoh-port", type=int, default=None)
-    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.add_argument("--zenoh-port", type=typed.port, default=None)
+    p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.add_argument("--no-geofence", action="store_true", help="turn the geofence off (step-by-step comparisons only)")
+    p.add_argument("--limits", metavar="FILE", default=None,
+                   help="the vehicle's limits (swarmnav.limits/1 JSON, runtime/limits.py; default: the simulated "
+                        "vehicles')")  # fmt: skip
+    p.add_argument("--mission-wait", type=typed.float_in(0.0, 60.0, unit=" s"), default=1.0,
+                   help="s to ask the swarm's mission store for the current mission before flying the --mission "
+                        "file")  # fmt: skip
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("vehicles", help="simulated PX4-style MAVLink vehicles flying in the PyBullet world")
     _add_world_args(p)
-    p.add_argument("--seed", type=int, default=0, help="scenario seed (episode i flies seed + i)")
+    p.add_argument("--seed", type=typed.seed, default=0, help="scenario seed (episode i flies seed + i)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--position-rate", type=float, default=50.0, help="LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate, Hz")
-    p.add_argument("--episodes", type=int, default=None, help="stop after this many episodes (default: run until ^C)")
-    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.add_argument("--position-rate", type=typed.float_in(0.0, 1000.0, low_open=True, unit=" Hz"), default=50.0,
+                   help="LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate, Hz")  # fmt: skip
+    p.add_argument("--episodes", type=typed.int_in(1, 10_000_000), default=None,
+                   help="stop after this many episodes (default: run until ^C)")  # fmt: skip
+    p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_vehicles)
 
     p = sub.add_parser("sil", help="software-in-the-loop: the shipped actor flies simulated MAVLink vehicles")
     p.add_argument("--policy", default=None, help="exported actor (default: the shipped student in policies/)")
     _add_world_args(p)
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=1_000_000, help="episode i flies scenario seed + i")
+    p.add_argument("--episodes", type=typed.int_in(1, 10_000_000), default=10)
+    p.add_argument("--seed", type=typed.seed, default=1_000_000, help="episode i flies scenario seed + i")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--deployment", choices=("swarm", "per-vehicle"), default="swarm",
                    help="one runtime for the swarm, or one runtime process per vehicle")  # fmt: skip
@@ -663,6 +686,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="draw the first episode's trajectories in 3D")
     p.add_argument("--no-geofence", action="store_true",
                    help="fly without the runtime's geofence, to compare step by step with `swarmnav eval`")  # fmt: skip
+    p.add_argument("--limits", metavar="FILE", default=None, help="the vehicles' limits, passed to the runtime (fly --limits)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sil)
 
@@ -687,7 +711,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # a bad argument (one line already printed), or --help
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         return int(args.func(args) or 0)
     except SwarmnavError as exc:
@@ -696,6 +723,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("swarmnav: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a path that cannot be read or written: the user's to fix, in one line
+        print(f"swarmnav: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

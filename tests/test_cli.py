@@ -79,10 +79,10 @@ def test_world_plot_and_mission(tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["world", "--obstacles", "2000"], "too dense"),
+        (["world", "--obstacles", "1000"], "too dense"),
         (["eval", "--policy", "scripted:nope", "--episodes", "1"], "unknown scripted controller"),
         (["eval", "--policy", "missing.pt", "--episodes", "1"], "no such policy file"),
-        (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "--max-steps must be at least 1"),
+        (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "argument --max-steps: 0 is out of range"),
         (["train", "--set", "entropy_coeff=0", "--out", "x"], "MAPPOConfig has no such field"),
         (["train", "--set", "entropy_coef=lots", "--out", "x"], "not a valid float"),
         (["train", "--set", "entropy_coef", "--out", "x"], "expected KEY=VALUE"),

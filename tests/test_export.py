@@ -214,7 +214,7 @@ def test_distillation_lr_follows_a_cosine_from_lr_to_lr_final():
     assert DistillConfig().lr_at(7) == DistillConfig().lr  # the default is constant
 
 
-@pytest.mark.parametrize(("steps", "rounds", "message"), [("960", "0", "at least 1 round"),
+@pytest.mark.parametrize(("steps", "rounds", "message"), [("960", "0", "--rounds: 0 is out of range"),
                                                           ("40", "2", "cannot fill 2 rounds")])  # fmt: skip
 def test_distillation_refuses_impossible_settings_in_one_line(fresh_actor, tmp_path, capsys, steps, rounds, message):
     teacher_pt, _ = fresh_actor

@@ -47,8 +47,12 @@ def mission_file(tmp_path_factory):
     return path
 
 
+IN_AIR = 2  # MAVLink landed_state
+
+
 def telemetry_for(mission, t_boot_ms=100, velocity=(0.0, 0.0, 0.0)):
-    return [Telemetry(vid, 1, time.time_ns(), t_boot_ms, tuple(mission.starts[i]), velocity)
+    """Every vehicle of the mission at its start, armed and in the air."""
+    return [Telemetry(vid, 1, time.time_ns(), t_boot_ms, tuple(mission.starts[i]), velocity, armed=True, landed_state=IN_AIR)
             for i, vid in enumerate(mission.vehicle_ids)]  # fmt: skip
 
 
@@ -69,7 +73,7 @@ def test_runtime_imports_and_ticks_without_torch_or_pybullet(model, mission_file
         m = load_mission({str(mission_file)!r})
         core = RuntimeCore(OnnxActor({str(model)!r}), m, list(m.vehicle_ids))
         for i, vid in enumerate(m.vehicle_ids):
-            core.accept(Telemetry(vid, 1, 0, 100, tuple(m.starts[i]), (0.0, 0.0, 0.0)))
+            core.accept(Telemetry(vid, 1, 0, 100, tuple(m.starts[i]), (0.0, 0.0, 0.0), armed=True, landed_state=2))
         sp = core.tick()
         assert len(sp) == 5, sp
         assert 'torch' not in sys.modules and 'pybullet' not in sys.modules
@@ -128,7 +132,7 @@ def test_geofence_brakes_toward_the_inside():
 def test_geofence_flag_reaches_the_setpoint(model, mission_file):
     m = load_mission(mission_file)
     core = RuntimeCore(OnnxActor(model), m, [1])
-    t = Telemetry(1, 1, 0, 5, (0.35, 3.0, 1.0), (-1.5, 0.0, 0.0))
+    t = Telemetry(1, 1, 0, 5, (0.35, 3.0, 1.0), (-1.5, 0.0, 0.0), armed=True, landed_state=IN_AIR)
     core.accept(t)
     sp = core.tick()[0]
     assert sp.flags & FLAG_GEOFENCE and sp.acceleration[0] > 0
@@ -160,7 +164,7 @@ def test_mission_validation(tmp_path, mission_file):
     assert parse_mission(data).vehicle_ids == (1, 2, 3, 4, 5)
     for mutate, message in [
         (lambda d: d.update(format="other"), "not a swarmnav.mission/1"),
-        (lambda d: d["vehicles"][0].update(target=[0, "x", 1]), "malformed|finite"),
+        (lambda d: d["vehicles"][0].update(target=[0, "x", 1]), "vehicle 1 target must be a number"),
         (lambda d: d["vehicles"][1].update(id=1), "unique"),
         (lambda d: d.update(vehicles=[]), "no vehicles"),
         (lambda d: d["vehicles"][0].update(start=[float("nan"), 0, 0]), "finite"),
@@ -236,7 +240,6 @@ def test_fly_process_over_real_zenoh(model, mission_file):
         counters = proc.counters()
         assert counters["telemetry_rejected"] >= 2 and counters["telemetry_received"] >= 25
         # vehicle 4 stops reporting: it drops out of the others' graphs and its own runtime holds
-        time.sleep(0.0)
         t_stop = time.monotonic()
         while time.monotonic() - t_stop < 1.5:
             step += 1
