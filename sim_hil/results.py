@@ -135,6 +135,10 @@ def render_table(evaluations: list[dict]) -> str:
         "The mark names the worlds a row was evaluated on, not those it was trained on (docs/TRAINING.md says which).",
         "",
     ]
+    from swarmnav.sim_hil.table2 import render_table2, table2_cells
+
+    lines.extend(render_table2(table2_cells(evaluations)))
+    lines.extend(["## Every evaluation", ""])
     header = ["policy", "budget"] + [f"{s} {m[1]}" for s in SCENARIOS for m in METRICS]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "---|" * len(header))
@@ -452,7 +456,14 @@ def render_claims(rows: dict[str, dict[str, dict]]) -> list[str]:
 
 
 def write_results_table(root, out: str | Path) -> Path:
+    """docs/RESULTS.md (``out``) from every evaluation JSON under ``root``, and table2.json beside it."""
+    from swarmnav.sim_hil.table2 import table2_cells, write_table2_json
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_table(collect_evaluations(root)))
+    evaluations = collect_evaluations(root)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(render_table(evaluations))
+    tmp.replace(out)
+    write_table2_json(table2_cells(evaluations), out.parent / "table2.json")
     return out

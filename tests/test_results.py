@@ -15,7 +15,32 @@ def evaluation(label, scenario, success, steps=5_000_000):
 
 
 def row(table, label):
-    return next(line for line in table.splitlines() if line.startswith(f"| {label} |")).split(" | ")
+    """The label's row in a table (below the Table 2 replica where the text has one)."""
+    every = table.split("## Every evaluation", 1)[-1]
+    return next(line for line in every.splitlines() if line.startswith(f"| {label} |")).split(" | ")
+
+
+def test_table_2_comes_first_from_the_crash_world_evaluations_and_is_written_as_json(tmp_path):
+    crash = {**evaluation("EC-InforMAPPO-CL", "hard", 97.5), "collision_model": "crash", "boundary": "collision"}
+    fly_on = {**evaluation("RMAPPO", "hard", 80.0), "collision_model": "fly-on"}  # another world: not a Table 2 cell
+    other_seed = {**crash, "label": "InforMAPPO", "seed": 1_500_000}
+    for i, e in enumerate([crash, fly_on, other_seed]):
+        (tmp_path / f"{i}.json").write_text(json.dumps(e))
+    out = write_results_table([tmp_path], tmp_path / "docs" / "RESULTS.md")
+    text = out.read_text()
+    assert text.index("## Table 2, replicated") < text.index("## Every evaluation")
+    table2 = text.split("## Table 2, replicated")[1].split("## Every evaluation")[0]
+    systems = [line.split(" | ")[0][2:] for line in table2.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert systems == ["RMADDPG", "RMATD3", "RMAPPO", "InforMAPPO", "EC-InforMAPPO", "EC-InforMAPPO-CL-3M-2M",
+                       "EC-InforMAPPO-CL"]  # fmt: skip
+    cl = next(line for line in table2.splitlines() if line.startswith("| EC-InforMAPPO-CL |")).split(" | ")
+    assert cl[2 + 2 * 4] == "97.5 (97.0)"
+    assert "80.0" not in table2
+    cells = json.loads((tmp_path / "docs" / "table2.json").read_text())
+    assert list(cells) == ["EC-InforMAPPO-CL"]
+    assert cells["EC-InforMAPPO-CL"]["hard"] == {"success_rate": 97.5, "collision_rate": 2.0, "collision_frequency": 0.03,
+                                                "average_return": 1.0, "env_steps": 5_000_000, "episodes": 1000,
+                                                "seed": 1_000_000}  # fmt: skip
 
 
 def test_rows_carry_our_figures_and_the_papers_beside_them():
@@ -34,6 +59,7 @@ def test_the_table_is_written_from_a_folder_of_jsons_and_ignores_other_json(tmp_
     (tmp_path / "parity.json").write_text(json.dumps({"max_abs_diff": 1e-6}))
     out = write_results_table([tmp_path], tmp_path / "docs" / "RESULTS.md")
     assert "| RMAPPO | 5.00M steps |" in out.read_text() and "50.0 (81.4)" in out.read_text()
+    assert not (tmp_path / "docs" / "RESULTS.md.tmp").exists()
 
 
 def test_a_folder_without_evaluations_is_a_clear_error(tmp_path):
@@ -82,7 +108,7 @@ def test_claims_are_judged_on_success_with_a_test_over_episodes():
     assert claims["InforMAPPO (1M, easy only) > RMAPPO (1M, easy only)"][4] == "holds"
     assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][4] == "reversed"
     assert claims["RMAPPO (1M, easy only) > RMADDPG (1M, easy only)"][-1] == "- |"  # no episodes: no return test
-    assert "RMATD3" not in table  # a claim appears only when both of its rows are there
+    assert "RMATD3" not in table.split("## Every evaluation")[1]  # a claim appears only when both of its rows are there
     assert not any("CL-3M-2M" in k for k in claims)
     # a claim compares two rows flown on the same obstacle placement, never across placements
     legacy = {k: v for k, v in evaluation("InforMAPPO (5M, hard only)", "hard", 0.0).items() if k != "placement"}
