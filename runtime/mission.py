@@ -204,7 +204,7 @@ def parse_mission(
         if outside.any():
             i = int(np.argmax(outside))
             label = f"vehicle {names[i]}'s {what}" if what != "obstacle centre" else f"obstacles[{i}] centre"
-            raise MissionError(f"{source}: {label} {points[i].tolist()} lies outside the arena [0, {list(arena)}]")
+            raise MissionError(f"{source}: {label} {points[i].tolist()} lies outside the arena (0 to {list(arena)} m)")
     scenario = data.get("scenario", {})
     try:
         scenario_size = len(json.dumps(scenario))

@@ -339,3 +339,214 @@ def test_a_model_with_the_stall_memory_gets_it_kept_on_the_vehicles_clock(stall_
         core.accept(t)
     g = build_neighbour_graph(m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=np.zeros(5))
     np.testing.assert_allclose([sp.acceleration for sp in core.tick()], np.clip(actor.accelerations(g), -2, 2), atol=1e-6)
+
+
+# -- the safety layer on RuntimeCore, unit by unit (hand-built models whose every output is known) --------------------
+A_AXIS = 2.0  # the default limits: 2 m/s^2 on each axis
+
+
+@pytest.fixture(scope="module")
+def linear(tmp_path_factory):
+    """ONNX actors of known output: acceleration = scale * (target - position); "nan" adds NaN for negative velocity."""
+    from onnx_models import write_linear_actor
+
+    folder = tmp_path_factory.mktemp("linear")
+    return {
+        "zero": OnnxActor(write_linear_actor(folder / "zero.onnx", scale=0.0)),
+        "gentle": OnnxActor(write_linear_actor(folder / "gentle.onnx", scale=0.1)),
+        "x50": OnnxActor(write_linear_actor(folder / "x50.onnx", scale=50.0)),
+        "nan": OnnxActor(write_linear_actor(folder / "nan.onnx", scale=0.1, nan_on_negative_velocity=True)),
+    }
+
+
+def open_mission(ids=(1, 2, 3), arena=(6.0, 6.0, 2.0)):
+    """A mission of len(ids) vehicles listed in the order of ``ids``, no obstacles: starts on a line, targets opposite."""
+    n = len(ids)
+    starts = np.array([[1.0 + i, 1.0, 1.0] for i in range(n)])
+    targets = np.array([[1.0 + i, arena[1] - 1.0, 1.0] for i in range(n)])
+    data = make_mission(starts, targets, np.zeros((0, 3)), swarm="t", arena_size_m=arena)
+    for v, vid in zip(data["vehicles"], ids):
+        v["id"] = vid
+    return parse_mission(data)
+
+
+def state(vid, position, velocity=(0.0, 0.0, 0.0), t_boot_ms=100, armed=True, landed_state=IN_AIR):
+    return Telemetry(vid, 1, 0, t_boot_ms, tuple(map(float, position)), tuple(map(float, velocity)), armed=armed,
+                     landed_state=landed_state)  # fmt: skip
+
+
+def one_tick(core, states, now_s=100.0):
+    for t in states:
+        core.accept(t, received_s=now_s)
+    return {sp.vehicle: sp for sp in core.tick(now_s)}
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("side", ["low", "high"])
+def test_the_geofence_brakes_at_every_wall_exactly_when_the_stopping_distance_crosses_it(linear, axis, side):
+    """A UAV 0.5 m inside the fence, moving outward: braking at 2 m/s^2 stops it in v^2 / 4 m. The fence steps in
+    (that axis at full braking inward, flag 4, counted) at 5 % above the speed that stops exactly at it, not 5 % below."""
+    m = open_mission((1,))
+    core = RuntimeCore(linear["zero"], m, [1])
+    low, high = core.fence
+    np.testing.assert_allclose(low, [0.2, 0.2, 0.2])
+    np.testing.assert_allclose(high, [5.8, 5.8, 1.8])
+    gap = 0.5
+    p = np.array([3.0, 3.0, 1.0])
+    p[axis] = low[axis] + gap if side == "low" else high[axis] - gap
+    outward = -1.0 if side == "low" else 1.0
+    v_stop = np.sqrt(2 * A_AXIS * gap)  # 1.41 m/s stops 0.5 m later
+    for factor, expect_fence in ((0.95, False), (1.05, True)):
+        v = np.zeros(3)
+        v[axis] = outward * factor * v_stop
+        before = core.counters.geofence
+        sp = one_tick(core, [state(1, p, v)])[1]
+        a = np.array(sp.acceleration)
+        if expect_fence:
+            assert sp.flags & FLAG_GEOFENCE and core.counters.geofence == before + 1
+            assert a[axis] == pytest.approx(-outward * A_AXIS)
+            assert np.delete(a, axis) == pytest.approx(0.0)  # the other axes keep the policy's (zero) setpoint
+        else:
+            assert not sp.flags & FLAG_GEOFENCE and core.counters.geofence == before
+            assert a == pytest.approx(0.0)
+
+
+def test_beyond_the_fence_nothing_pushes_further_out(linear):
+    """A UAV already beyond the fence (a gust): the axis that points further out is zeroed, the inward one kept."""
+    m = open_mission((1,))
+    core = RuntimeCore(linear["x50"], m, [1])
+    # at x = 0.1 (fence 0.2), target to the +x side: the model pushes +x (inward), kept; below the floor, z pushed up
+    sp = one_tick(core, [state(1, (0.1, 1.0, 0.15))])[1]
+    a = np.array(sp.acceleration)
+    assert a[0] > 0 and a[2] > 0
+    # beyond the top of the fence with the target above it: the upward push is zeroed
+    m2 = parse_mission(make_mission([[1.0, 1.0, 1.0]], [[1.0, 1.0, 1.95]], np.zeros((0, 3)), swarm="t"))
+    core2 = RuntimeCore(linear["x50"], m2, [1])
+    sp = one_tick(core2, [state(1, (1.0, 1.0, 1.85))])[1]
+    assert sp.acceleration[2] == 0.0 and sp.flags & FLAG_GEOFENCE
+
+
+def test_the_limits_not_the_model_set_the_clamp_and_the_fence(linear):
+    """Outputs beyond the limits are clamped per axis (flag 8, counted), then the norm; a mission may narrow the
+    geofence, not widen it; a narrower limits box moves the fence."""
+    from swarmnav.runtime.limits import VehicleLimits
+    from swarmnav.runtime.wire import FLAG_CLAMPED
+
+    m = open_mission((1, 2))
+    core = RuntimeCore(linear["x50"], m, [1, 2])
+    sp = one_tick(core, [state(1, (1.0, 1.0, 1.0)), state(2, (2.0, 1.0, 1.0))])
+    for s in sp.values():
+        assert s.flags & FLAG_CLAMPED
+        assert np.abs(s.acceleration).max() == pytest.approx(2.0)  # +y 4 m away, times 50: clamped to 2
+    assert core.counters.clamped == 2
+    # the norm limit, and a minimum altitude that raises the fence's floor above the mission's
+    tight = VehicleLimits(a_max_mps2=2.5, a_max_axis_mps2=(2.0, 2.0, 2.0), min_altitude_m=0.5)
+    diagonal = parse_mission(make_mission([[1.0, 1.0, 1.0]], [[5.0, 5.0, 1.4]], np.zeros((0, 3)), swarm="t"))
+    core = RuntimeCore(linear["x50"], diagonal, [1], limits=tight)
+    assert core.fence[0].tolist() == [0.2, 0.2, 0.5]
+    a = np.array(one_tick(core, [state(1, (1.0, 1.0, 1.0))])[1].acceleration)
+    assert np.linalg.norm(a) == pytest.approx(2.5) and (np.abs(a) <= 2.0 + 1e-9).all()
+    # a mission on a smaller arena narrows the fence; one on a larger arena is refused whole
+    small = RuntimeCore(linear["zero"], open_mission((1,), arena=(4.0, 4.0, 2.0)), [1])
+    assert small.fence[1].tolist() == pytest.approx([3.8, 3.8, 1.8])
+    with pytest.raises(SwarmnavError, match="reaches beyond the vehicle's geofence"):
+        RuntimeCore(linear["zero"], open_mission((1,), arena=(8.0, 6.0, 2.0)), [1])
+    with pytest.raises(SwarmnavError, match="beyond the vehicle's geofence"):
+        small.set_mission(open_mission((1,), arena=(6.0, 6.0, 3.0)))
+    assert small.fence[1].tolist() == pytest.approx([3.8, 3.8, 1.8])  # the refused mission changed nothing
+    assert small.mission.arena_size_m == (4.0, 4.0, 2.0)
+
+
+def test_a_model_beyond_the_vehicles_limits_is_refused(tmp_path):
+    from onnx_models import write_linear_actor
+
+    from swarmnav.runtime.limits import VehicleLimits
+
+    for meta, message in (({"a_max_mps2": "3.0"}, "up to 3 m/s\\^2 per axis, the vehicle's x limit is 2"),
+                          ({"v_max_mps": "2.0"}, "at up to 2 m/s, the vehicle's limit is 1.5"),
+                          ({"dt_s": "2.0"}, "longer than the vehicle's offboard-loss timeout")):  # fmt: skip
+        path = write_linear_actor(tmp_path / "m.onnx", metadata=meta)
+        OnnxActor(path)  # the model alone is fine: eval may run it
+        with pytest.raises(SwarmnavError, match=message):
+            OnnxActor(path, limits=VehicleLimits())
+    roomy = VehicleLimits(a_max_mps2=6.0, a_max_axis_mps2=(3.0, 3.0, 3.0), v_max_mps=2.0)
+    OnnxActor(write_linear_actor(tmp_path / "fast.onnx", metadata={"a_max_mps2": "3.0", "v_max_mps": "2.0"}), limits=roomy)
+
+
+def test_permuted_mission_ids_fence_each_vehicle_with_its_own_state(linear):
+    """A mission listing ids [2, 1, 3]: the swarm tick's geofence must use vehicle 2's state for vehicle 2."""
+    m = open_mission((2, 1, 3))
+    core = RuntimeCore(linear["zero"], m, list(m.vehicle_ids))
+    states = [state(1, (3.0, 3.0, 1.0)),  # in the middle, still: nothing to fence
+              state(2, (0.4, 3.0, 1.0), (-1.5, 0.0, 0.0)),  # heading fast into the x = 0 wall
+              state(3, (3.0, 3.0, 1.0))]  # fmt: skip
+    sp = one_tick(core, states)
+    assert sp[2].flags & FLAG_GEOFENCE and sp[2].acceleration[0] == pytest.approx(2.0)
+    assert not sp[1].flags & FLAG_GEOFENCE and sp[1].acceleration == pytest.approx((0.0, 0.0, 0.0))
+    assert not sp[3].flags & FLAG_GEOFENCE
+
+
+def test_swarm_mode_equals_per_vehicle_mode(model):
+    """One core for the swarm and one per vehicle give the same setpoints, flags included, for a permuted mission
+    and states near the walls (the fence acting on some), with the real exported actor."""
+    rng = np.random.default_rng(7)
+    m = open_mission((4, 2, 5, 1, 3))
+    actor = OnnxActor(model)
+    fenced = 0
+    for _ in range(5):
+        p = rng.uniform([0.3, 0.3, 0.3], [5.7, 5.7, 1.7], (5, 3))
+        v = rng.uniform(-1.5, 1.5, (5, 3))
+        states = [state(vid, p[i], v[i]) for i, vid in enumerate(m.vehicle_ids)]
+        swarm = one_tick(RuntimeCore(actor, m, list(m.vehicle_ids)), states)
+        for vid in m.vehicle_ids:
+            alone = one_tick(RuntimeCore(actor, m, [vid]), states)[vid]
+            np.testing.assert_allclose(alone.acceleration, swarm[vid].acceleration, atol=1e-6)
+            assert alone.flags == swarm[vid].flags
+        fenced += sum(bool(sp.flags & FLAG_GEOFENCE) for sp in swarm.values())
+    assert fenced > 0  # the states near the walls made the fence act
+
+
+def test_a_non_finite_output_becomes_brake_and_hold(linear):
+    """NaN from the model (this one gives NaN for a negative velocity): that vehicle brakes (flag 2, counted),
+    within the axis limits; the others fly the model's setpoint."""
+    from swarmnav.runtime.wire import FLAG_HOLD_BAD_OUTPUT
+
+    m = open_mission((1, 2))
+    core = RuntimeCore(linear["nan"], m, [1, 2])
+    sp = one_tick(core, [state(1, (1.0, 1.0, 1.0), (-1.0, 0.2, 0.0)), state(2, (2.0, 1.0, 1.0), (0.0, 0.5, 0.0))])
+    assert sp[1].flags & FLAG_HOLD_BAD_OUTPUT and core.counters.hold_bad_output == 1
+    np.testing.assert_allclose(sp[1].acceleration, [2.0, -0.5, 0.0])  # -v / 0.4 s, clipped to 2 m/s^2
+    assert not sp[2].flags & FLAG_HOLD_BAD_OUTPUT
+    np.testing.assert_allclose(sp[2].acceleration, [0.0, 0.4, 0.0], atol=1e-6)  # 0.1 * (target - position)
+
+
+def test_no_telemetry_yet_sends_nothing_and_stale_own_state_brakes_within_the_limits(linear):
+    m = open_mission((1, 2))
+    core = RuntimeCore(linear["gentle"], m, [1, 2])
+    assert core.tick(50.0) == [] and core.counters.hold_no_telemetry == 2 and core.counters.setpoints == 0
+    core.accept(state(1, (1.0, 1.0, 1.0), (3.0, -0.2, 0.0)), received_s=50.0)
+    sp = {s.vehicle: s for s in core.tick(50.6)}  # vehicle 1's state is 0.6 s old; vehicle 2 never reported
+    assert list(sp) == [1] and sp[1].flags == FLAG_HOLD_STALE_SELF
+    np.testing.assert_allclose(sp[1].acceleration, [-2.0, 0.5, 0.0])
+
+
+def test_a_crashed_vehicle_gets_no_setpoint_and_is_in_no_graph(model):
+    """Disarmed or on the ground (a crashed UAV, as the simulated vehicles report it): no setpoint for it as an ego,
+    and every other vehicle's graph is built as the training world builds it, with that UAV absent."""
+    from swarmnav.runtime.graph import build_neighbour_graph
+
+    actor = OnnxActor(model)
+    m = open_mission((1, 2, 3))
+    p = np.array([[1.0, 1.0, 1.0], [1.6, 1.2, 1.0], [2.0, 1.0, 1.0]])  # within sensor range of each other
+    core = RuntimeCore(actor, m, [1, 2, 3], SafetyConfig(geofence=False))
+    ON_GROUND = 1
+    states = [state(1, p[0]), state(2, p[1], armed=False), state(3, p[2], landed_state=ON_GROUND)]
+    sp = one_tick(core, states)
+    assert list(sp) == [1]
+    assert core.counters.grounded_no_setpoint == 2 and core.counters.neighbours_absent_grounded == 2
+    g = build_neighbour_graph(p, np.zeros((3, 3)), m.targets, m.obstacles, m.arena_size_m, ego=[0],
+                              present=np.array([True, False, False]))  # fmt: skip
+    expected = np.clip(actor.accelerations(g)[0], -2, 2)
+    np.testing.assert_allclose(sp[1].acceleration, expected, atol=1e-6)
+    with_them = build_neighbour_graph(p, np.zeros((3, 3)), m.targets, m.obstacles, m.arena_size_m, ego=[0])
+    assert not np.allclose(actor.accelerations(with_them)[0], actor.accelerations(g)[0], atol=1e-4)  # they mattered
