@@ -131,6 +131,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- replicate -----------------------------------------------------------------------------------
+def cmd_replicate(args: argparse.Namespace) -> int:
+    from swarmnav.train.replicate import SYSTEMS, replicate
+
+    names = [s.name for s in SYSTEMS]
+    unknown = sorted(set(args.only or []) - set(names))
+    if unknown:
+        raise SwarmnavError(f"--only: unknown system(s) {', '.join(unknown)}; choose from {', '.join(names)}")
+    replicate(args.runs, args.out, args.only)
+    print(f"done: evaluations in {args.out}; `swarmnav table --runs {args.out} --out docs/RESULTS.md` writes Table 2")
+    return 0
+
+
 # -- gate ----------------------------------------------------------------------------------------
 def cmd_gate(args: argparse.Namespace) -> int:
     from swarmnav.train.gate import gate_rows, gate_table, plot_gate, run_gate
@@ -689,6 +702,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limits", metavar="FILE", default=None, help="the vehicles' limits, passed to the runtime (fly --limits)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sil)
+
+    p = sub.add_parser("replicate", help="the paper's Table 2: train the seven systems at 5M env steps, evaluate them")
+    p.add_argument("--runs", default="runs/table2", help="folder of the training runs (checkpoints, logs)")
+    p.add_argument("--out", default="policies/table2", help="folder of the shipped actors and their evaluations")
+    p.add_argument("--only", nargs="+", metavar="SYSTEM", help="only these systems (names as in Table 2)")
+    p.set_defaults(func=cmd_replicate)
 
     p = sub.add_parser("gate", help="the training world's A/B (crash vs fly-on, then three variants), resumable")
     p.add_argument("--out", default="runs/gate", help="folder of the gate's runs and validations")

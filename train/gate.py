@@ -60,7 +60,8 @@ def run_dir(out: Path, arm: str, scenario: str) -> Path:
     return out / f"{arm}-{scenario}"
 
 
-def _swarmnav(*args: str) -> None:
+def run_swarmnav(*args: str) -> None:
+    """Run a swarmnav subcommand in a child process (its own torch, its own compile), one clear line if it fails."""
     command = [sys.executable, "-m", "swarmnav.cli", *args]
     print("+ swarmnav " + " ".join(args), flush=True)
     done = subprocess.run(command, check=False)
@@ -85,7 +86,7 @@ def train_arm(out: Path, arm: Arm, scenario: str, fast: bool = True) -> Path:
             args += ["--set", pair]
         if arm.lr_schedule:
             args += ["--lr-schedule", arm.lr_schedule]
-    _swarmnav(*args)
+    run_swarmnav(*args)
     return actor
 
 
@@ -94,7 +95,7 @@ def validate_arm(out: Path, arm: Arm, scenario: str) -> Path:
     folder = run_dir(out, arm.name, scenario)
     report = folder / "validation.json"
     if not report.exists():
-        _swarmnav("eval", "--policy", str(folder / "actor.pt"), "--scenario", scenario, "--episodes",
+        run_swarmnav("eval", "--policy", str(folder / "actor.pt"), "--scenario", scenario, "--episodes",
                   str(VALIDATION_EPISODES), "--seed", str(VALIDATION_SEED), "--quiet", "--json", str(report))  # fmt: skip
     return report
 
