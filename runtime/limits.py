@@ -168,3 +168,101 @@ def enforce_acceleration(limits: VehicleLimits, acceleration: np.ndarray) -> tup
     out = out * np.minimum(1.0, limits.a_max_mps2 / np.maximum(norm, 1e-12))
     changed = ~finite[..., 0] | np.any(np.abs(out - np.where(finite, a, 0.0)) > 1e-9, axis=-1)
     return out, changed
+
+
+@dataclass(frozen=True)
+class EnvelopeResult:
+    """One setpoint put inside the envelope by `enforce_envelope`, and what had to change (each counted by the caller)."""
+
+    acceleration: np.ndarray  # (3,) world frame (x east, y north, z up), m/s^2
+    braked: bool = False  # the setpoint (or the state it applies to) was not finite: braking instead
+    clamped: bool = False  # an axis or the norm was beyond the acceleration limits
+    speed_limited: bool = False  # the UAV was faster than v_max: nothing that adds speed, braking back to v_max
+    fenced: bool = False  # reduced so that the UAV can still stop inside the geofence
+
+    @property
+    def changed(self) -> bool:
+        return self.braked or self.clamped or self.speed_limited or self.fenced
+
+
+def _fence_axis_limit(distance_m: np.ndarray, brake_mps2: np.ndarray, lookahead_s: float) -> np.ndarray:
+    """The fastest speed towards a fence `distance_m` away (negative: already beyond it) that the UAV may have after
+    `lookahead_s` and still stop at the fence braking at `brake_mps2`: the root of w t + w^2 / (2 a) = d, or, beyond the
+    fence, the speed that brings it back to the fence in one lookahead."""
+    inside = distance_m >= 0.0
+    d = np.where(inside, distance_m, 0.0)
+    root = -brake_mps2 * lookahead_s + np.sqrt((brake_mps2 * lookahead_s) ** 2 + 2.0 * brake_mps2 * d)
+    return np.where(inside, root, distance_m / lookahead_s)
+
+
+def fence_braking(position, velocity, acceleration, low, high, brake_mps2, lookahead_s: float) -> np.ndarray:
+    """Accelerations (..., 3) reduced, axis by axis, so that after `lookahead_s` at that acceleration the UAV can
+    still stop inside [low, high] braking at `brake_mps2` (per axis). Discrete steps of `lookahead_s`
+    (v' = v + a t, p' = p + v' t, the world's integration) stop within the continuous bound v'^2 / (2 a), so a
+    UAV whose every step goes through this function never crosses the fence."""
+    p, v, a = (np.asarray(x, dtype=np.float64) for x in (position, velocity, acceleration))
+    brake = np.broadcast_to(np.asarray(brake_mps2, dtype=np.float64), a.shape)
+    w_high = _fence_axis_limit(np.asarray(high) - p, brake, lookahead_s)  # speed up the axis allowed after the lookahead
+    w_low = _fence_axis_limit(p - np.asarray(low), brake, lookahead_s)  # speed down the axis allowed
+    a_high = (w_high - v) / lookahead_s
+    a_low = (-w_low - v) / lookahead_s
+    out = np.minimum(a, np.maximum(a_high, -brake))
+    return np.maximum(out, np.minimum(a_low, brake))
+
+
+def enforce_envelope(
+    limits: VehicleLimits,
+    position,
+    velocity,
+    acceleration,
+    *,
+    lookahead_s: float = 0.1,
+    fence_low: np.ndarray | None = None,
+    fence_high: np.ndarray | None = None,
+) -> EnvelopeResult:
+    """One acceleration setpoint (world frame) for a UAV at `position` with `velocity`, put inside the envelope:
+
+    1. not finite (the setpoint or the state): brake, -v / lookahead within the axis limits, and hold;
+    2. the axis and norm limits (`enforce_acceleration`);
+    3. faster than v_max (beyond a 0.1 % tolerance for float32 telemetry): no acceleration that adds speed, and
+       braking back to v_max within the lookahead;
+    4. the geofence (`fence_braking`, the box [fence_low, fence_high], by default the limits' fence with the
+       minimum altitude): braking early enough to stop at it, at the axis limits.
+
+    `lookahead_s` is the control period the setpoint holds for (0.1 s, the world's step; a real vehicle's
+    controller is continuous, for which this is conservative)."""
+    axis = np.asarray(limits.a_max_axis_mps2, dtype=np.float64)
+    p, v, a = (np.asarray(x, dtype=np.float64).reshape(3) for x in (position, velocity, acceleration))
+    if not (np.isfinite(p).all() and np.isfinite(v).all()):
+        return EnvelopeResult(np.zeros(3), braked=True)  # no state to brake against: command nothing
+    braked = not np.isfinite(a).all()
+    if braked:
+        a = np.clip(-v / lookahead_s, -axis, axis)
+    out, changed = enforce_acceleration(limits, a)
+    clamped = bool(changed) and not braked
+    speed_limited = False
+    speed = float(np.sqrt(v @ v))
+    if speed > limits.v_max_mps * 1.001:
+        along = v / speed
+        allowed = (limits.v_max_mps - speed) / lookahead_s  # negative: slow down
+        a_along = float(out @ along)
+        if a_along > allowed:
+            out = out + (allowed - a_along) * along
+            out, _ = enforce_acceleration(limits, out)
+            speed_limited = True
+    low = limits.fence_low if fence_low is None else np.asarray(fence_low, dtype=np.float64)
+    high = limits.fence_high if fence_high is None else np.asarray(fence_high, dtype=np.float64)
+    fenced_a = fence_braking(p, v, out, low, high, axis, lookahead_s)
+    fenced = bool(np.any(np.abs(fenced_a - out) > 1e-12))
+    if fenced:
+        norm = float(np.sqrt(fenced_a @ fenced_a))
+        if norm > limits.a_max_mps2:  # the norm limit: keep the braking axes, shrink the others
+            braking = np.abs(fenced_a - out) > 1e-12
+            budget = max(limits.a_max_mps2**2 - float(fenced_a[braking] @ fenced_a[braking]), 0.0)
+            rest = fenced_a[~braking]
+            rest_norm = float(np.sqrt(rest @ rest))
+            if rest_norm > 0:
+                fenced_a[~braking] = rest * min(1.0, math.sqrt(budget) / rest_norm)
+            fenced_a, _ = enforce_acceleration(limits, fenced_a)
+        out = fenced_a
+    return EnvelopeResult(out, braked=braked, clamped=clamped, speed_limited=speed_limited, fenced=fenced)
