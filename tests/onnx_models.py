@@ -39,9 +39,11 @@ def write_linear_actor(
     output_dims: int = 3,
     output_type: int = TensorProto.FLOAT,
     declared_output_dims: int | None = None,
+    reshape_to: tuple[int, ...] | None = None,
 ) -> Path:
     """acceleration = scale * self_features[:, 0:3] (the target offset); with ``nan_on_negative_velocity`` plus
-    0 * sqrt(v), which is NaN for any negative velocity component (and 0 otherwise: a dry run on zeros passes)."""
+    0 * sqrt(v), which is NaN for any negative velocity component (and 0 otherwise: a dry run on zeros passes);
+    with ``reshape_to`` the output reshaped to that fixed shape (which fails at run time for other batch sizes)."""
     s_name, n_name, e_name, m_name = input_names
     inputs = [
         helper.make_tensor_value_info(s_name, TensorProto.FLOAT, ["agents", self_dim]),
@@ -66,6 +68,10 @@ def write_linear_actor(
                   helper.make_node("Sqrt", ["velocity"], ["root"]), helper.make_node("Mul", ["root", "zero"], ["nan_or_zero"]),
                   helper.make_node("Add", ["scaled", "nan_or_zero"], ["with_nan"])]  # fmt: skip
         last = "with_nan"
+    if reshape_to is not None:
+        init.append(numpy_helper.from_array(np.array(reshape_to, np.int64), "fixed_shape"))
+        nodes.append(helper.make_node("Reshape", [last, "fixed_shape"], ["reshaped"]))
+        last = "reshaped"
     if output_type != TensorProto.FLOAT:
         nodes.append(helper.make_node("Cast", [last], ["cast"], to=output_type))
         last = "cast"
