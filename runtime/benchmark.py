@@ -61,5 +61,8 @@ def write_json(path: str | Path | None, benchmark: str, figures: dict) -> None:
     if path is None:
         return
     payload = {"benchmark": benchmark, "machine": machine_info(), **figures}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(payload, indent=2) + "\n")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")  # a temporary file, then a rename: never half a report
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    tmp.replace(path)

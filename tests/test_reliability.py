@@ -321,6 +321,13 @@ def test_bad_limits_files_are_refused_in_one_line(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert one_line(err) and "limits.json" in err, err
+    # limits the model exceeds: fly and sil refuse before anything starts; the limits a file sets reach the runtime
+    (tmp_path / "limits.json").write_text('{"a_max_axis_mps2": [1.0, 1.0, 1.0]}')
+    for argv in (["fly", "--onnx", str(model), "--mission", str(mission), "--swarm"],
+                 ["sil", "--policy", str(model), "--episodes", "1"]):  # fmt: skip
+        assert main([*argv, "--limits", str(tmp_path / "limits.json")]) == 2
+        err = capsys.readouterr().err
+        assert one_line(err) and "the vehicle's x limit is 1" in err, err
 
 
 @pytest.mark.parametrize("argv", [
