@@ -74,6 +74,7 @@ class RuntimeCore:
         check_model_within_limits(actor, self.limits)
         self._a_axis = np.asarray(self.limits.a_max_axis_mps2, dtype=np.float64)
         self._a_norm_sq = self.limits.a_max_mps2**2
+        self._a_min_axis = float(self._a_axis.min())
         self.egos = list(egos)
         if len(set(self.egos)) != len(self.egos):
             raise SwarmnavError(f"ego vehicles {self.egos} are not unique")
@@ -164,10 +165,9 @@ class RuntimeCore:
             tel = [self._latest[v].telemetry for v in order]
             p = np.array([t.position for t in tel], dtype=np.float64)
             v = np.array([t.velocity for t in tel], dtype=np.float64)
-            present = np.array([is_flying(t) for t in tel])
-            if present.all():
-                present = None  # the common tick: nobody grounded
-            else:
+            present = None  # the common tick: nobody grounded
+            if not all(is_flying(t) for t in tel):
+                present = np.array([is_flying(t) for t in tel])
                 c.neighbours_absent_grounded += int((~present).sum())
             targets, ego_idx = self._layout(tuple(order), tuple(flying))
             stall = self._stall_features(flying, ego_idx, p, targets) if self.actor.stall_horizon_s > 0 else None
@@ -177,7 +177,7 @@ class RuntimeCore:
             )  # fmt: skip
             accel = self.actor.accelerations(graph).astype(np.float64)
             # every array below is in the egos' order (`flying`): p and v are in sorted-id order, hence ego_idx
-            p_ego, v_ego = p[ego_idx], v[ego_idx]
+            p_ego, v_ego = (p, v) if ego_idx == list(range(len(order))) else (p[ego_idx], v[ego_idx])
             flags = np.zeros(len(flying), dtype=np.int64)
             # The common tick takes none of these branches: each check is one whole-array test first.
             if not np.isfinite(accel).all():
@@ -204,7 +204,11 @@ class RuntimeCore:
         return setpoints
 
     def _within_limits(self, accel: np.ndarray) -> bool:
-        """The common case, checked in two whole-array tests: every row already inside the limits."""
+        """Every row already inside the limits. The common case is one whole-array test: the largest component
+        within the smallest axis limit, and three of it within the norm limit (true of the default limits)."""
+        largest = float(np.abs(accel).max())
+        if largest <= self._a_min_axis and 3.0 * largest * largest <= self._a_norm_sq:
+            return True
         return bool((np.abs(accel) <= self._a_axis).all() and squared_norm(accel).max() <= self._a_norm_sq)
 
     def _stall_features(self, flying: list[int], ego_idx: list[int], p: np.ndarray, targets: np.ndarray) -> np.ndarray:

@@ -66,7 +66,7 @@ def geofence(
     acceleration, one for every axis or (3,) per axis (the vehicle's limits).
     Returns the new accelerations and which rows were changed.
     """
-    a_max = np.broadcast_to(np.asarray(a_max, dtype=np.float64), (3,))
+    a_max = np.asarray(a_max, dtype=np.float64)  # () or (3,): broadcasts over the rows either way
     stop = velocity * np.abs(velocity) / (2.0 * a_max)  # signed stopping distance at full braking
     ahead = position + stop
     # the common case, nowhere near a wall: position and stopping point both inside the fence
