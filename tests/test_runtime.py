@@ -203,6 +203,7 @@ def flying(model, mission_file, on_setpoint, **kwargs):
     from swarmnav.runtime.zenoh_session import open_session
 
     port = free_port()
+    kwargs.setdefault("mission_wait_s", 0.0)  # no mission store here: fly the file at once
     proc = FlyProcess(model, mission_file, zenoh_port=port, **kwargs)
     runner = threading.Thread(target=proc.run, kwargs={"duration_s": 30}, daemon=True)
     runner.start()
