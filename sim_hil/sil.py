@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarmnav.policies import shipped_policy
 from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.limits import load_limits
@@ -45,9 +46,8 @@ from swarmnav.runtime.zenoh_session import open_session
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise, summary_lines
 from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-# The best shipped student (docs/RESULTS.md); policies/ec-informappo-cl is the 5M-step run of the paper's budget.
-DEFAULT_POLICY = REPO_ROOT / "policies" / "ec-informappo-cl20m-ft" / "student.onnx"
+# The policy flown by default, installed with the package (policies/__init__.py; docs/RESULTS.md has its figures).
+DEFAULT_POLICY = shipped_policy()
 _SHUTDOWN_S = 5.0
 # Lockstep: the runtime waits this long for every vehicle's state of a world step before it ticks on what it
 # has (a partial round). The world stands still meanwhile, and the bridges' silence limit counts the
