@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import os
 import time
@@ -13,8 +12,8 @@ from swarmnav.sim_hil.scenario import scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 
 
-def _steps_per_s(n_worlds: int, steps: int, scenario: str, repeats: int, progress: str = "euclidean") -> float:
-    config = dataclasses.replace(scenario_config(scenario), progress_reward=progress)
+def _steps_per_s(n_worlds: int, steps: int, scenario: str, repeats: int) -> float:
+    config = scenario_config(scenario)
     seeds = itertools.count(0)
     world = BatchedWorld(config, n_worlds, seed_source=lambda _w: next(seeds))
     try:
@@ -33,11 +32,10 @@ def _steps_per_s(n_worlds: int, steps: int, scenario: str, repeats: int, progres
 
 
 def bench_world(scenario: str = "hard", batch_worlds: int = 64, seconds: float = 10.0) -> dict:
-    """Single-world and batched env steps per second (median of 5 timed repeats each), and the batch again with the
-    geodesic progress reward (WorldConfig.progress_reward, sim_hil/geodesic.py: a detour field per new episode).
+    """Single-world and batched env steps per second (median of 5 timed repeats each).
 
-    Random actions in [-1, 1]: episodes end by the time limit, and resets (scenario
-    generation) are part of the figure, as they are in training.
+    Random actions in [-1, 1]: episodes end when every UAV has crashed (or at the time limit), and resets
+    (scenario generation) are part of the figure, as they are in training.
     """
     if hasattr(os, "sched_getaffinity"):
         cores = len(os.sched_getaffinity(0))
@@ -47,7 +45,6 @@ def bench_world(scenario: str = "hard", batch_worlds: int = 64, seconds: float =
     single = _steps_per_s(1, max(200, int(per_repeat * 3000)), scenario, 5)
     batched_steps = max(10, int(per_repeat * 8000 / batch_worlds))
     batched = _steps_per_s(batch_worlds, batched_steps, scenario, 5)
-    geodesic = _steps_per_s(batch_worlds, batched_steps, scenario, 5, progress="geodesic")
     return {
         "scenario": scenario,
         "uavs": scenario_config(scenario).n_uavs,
@@ -55,6 +52,5 @@ def bench_world(scenario: str = "hard", batch_worlds: int = 64, seconds: float =
         "single_world_steps_per_s": single,
         "batched_worlds": batch_worlds,
         "batched_env_steps_per_s": batched,
-        "batched_geodesic_env_steps_per_s": geodesic,
         "available_cores": cores,
     }

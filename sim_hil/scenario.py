@@ -34,7 +34,6 @@ BOUNDARIES = ("collision", "stop")
 # What the safety term's d_other measures: "surface" the gap between the UAV's sphere and the nearest obstacle or
 # UAV sphere, "centre" the paper's d_ij between centres. Reward only.
 D_OTHER_MEASURES = ("surface", "centre")
-PROGRESS_REWARDS = ("euclidean", "geodesic")
 EVALUATION_SEED_START = 1_000_000  # scenario seeds at or above this are held out for evaluation
 _POOL_SIZE = 256
 _MAX_CANDIDATES = 256 * 40
@@ -81,9 +80,6 @@ class WorldConfig:
     collision_model: str = "crash"  # COLLISION_MODELS: what a collision does to the UAV (and so the metrics)
     boundary: str = "collision"  # BOUNDARIES: what touching the arena's walls is
     d_other: str = "surface"  # D_OTHER_MEASURES: the safety term's distance (reward only)
-    # What the move and orientation terms measure progress along (PROGRESS_REWARDS): "euclidean" is the paper's
-    # straight line to the target; "geodesic" the way around the obstacles (sim_hil/geodesic.py). Reward only.
-    progress_reward: str = "euclidean"
     # The observation's stall memory (runtime/graph.py stall_update): 0 is the paper's memoryless observation; a
     # horizon in seconds adds the self feature "stall" (time without getting closer to the target / horizon, capped
     # at 1). Set from the policy being flown (a model trained with it); never changes a scenario or the reward.
@@ -108,8 +104,6 @@ class WorldConfig:
                               ("d_other", D_OTHER_MEASURES)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ScenarioError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
-        if self.progress_reward not in PROGRESS_REWARDS:
-            raise ScenarioError(f"unknown progress reward {self.progress_reward!r}: choose one of {', '.join(PROGRESS_REWARDS)}")
         if not self.stall_horizon_s >= 0.0:
             raise ScenarioError(f"stall_horizon_s must be 0 (off) or a positive horizon in seconds, got {self.stall_horizon_s}")
         if len(self.reward_weights) != 7:

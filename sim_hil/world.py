@@ -31,7 +31,6 @@ from swarmnav.runtime.graph import (
     stall_feature,
     stall_update,
 )  # fmt: skip
-from swarmnav.sim_hil.geodesic import DetourField
 from swarmnav.sim_hil.metrics import COLLISION_KINDS, EpisodeResult
 from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario
 
@@ -56,7 +55,6 @@ def reward_terms(
     d_other: np.ndarray,
     first_arrival: np.ndarray,
     config: WorldConfig,
-    progress: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """The paper's seven reward terms, unweighted, stacked on the last axis (REWARD_TERMS order).
 
@@ -65,18 +63,15 @@ def reward_terms(
     config.collision_reward "contact"); d_other: surface distance
     to the nearest obstacle or other UAV (inf if none within d_safe); first_arrival: bool.
     The orientation term is 0 at zero speed or at the target, where the angle is undefined.
-    progress: (phi_prev, phi, heading) under config.progress_reward "geodesic": the move term is phi_prev - phi
-    and the orientation term the cosine to heading (-grad phi) instead of d and to_target (sim_hil/geodesic.py).
     """
     away = d > config.d_min_m
-    phi_prev, phi, heading = (d_prev, d, to_target) if progress is None else progress
     speed = np.sqrt(squared_norm(velocity))
-    denom = speed * np.sqrt(squared_norm(heading))
-    dot = (velocity * heading).sum(-1)
+    denom = speed * np.sqrt(squared_norm(to_target))
+    dot = (velocity * to_target).sum(-1)
     cos = np.divide(dot, denom, out=np.zeros_like(dot), where=denom > 1e-9)
     terms = np.empty(d.shape + (7,))
     terms[..., 0] = ARRIVAL_REWARD * first_arrival
-    terms[..., 1] = (phi_prev - phi) * away
+    terms[..., 1] = (d_prev - d) * away
     terms[..., 2] = cos
     terms[..., 3] = TIME_PENALTY * away
     terms[..., 4] = HOLD_REWARD * ~away
@@ -136,10 +131,6 @@ class BatchedWorld:
         self.steps = np.zeros(b, dtype=np.int64)
         self.active = np.zeros(b, dtype=bool)
         self._distance = np.zeros((b, n))
-        # config.progress_reward "geodesic" only: each UAV's detour field (sim_hil/geodesic.py) and its potential phi
-        self._detour = DetourField(config.arena_size_m, config.uav_radius_m) if config.progress_reward == "geodesic" else None
-        self._fields = None if self._detour is None else np.zeros((b, n, *self._detour.shape), dtype=np.float32)
-        self._potential = np.zeros((b, n))
         self._closest = np.zeros((b, n))  # the stall memory (config.stall_horizon_s): closest distance so far
         self._stall_s = np.zeros((b, n))  # and the seconds since the UAV last got closer
         self._arrived = np.zeros((b, n), dtype=bool)
@@ -259,10 +250,6 @@ class BatchedWorld:
         self.steps[w] = 0
         self.active[w] = True
         self._distance[w] = np.linalg.norm(scenario.targets - scenario.starts, axis=-1)
-        self._potential[w] = self._distance[w]
-        if self._detour is not None:
-            self._fields[w] = self._detour_fields(scenario.obstacles, scenario.targets)
-            self._potential[w] += self._detour.detour(self._fields[w], scenario.starts)[0]
         self._closest[w] = self._distance[w]
         self._stall_s[w] = 0.0
         self._arrived[w] = False
@@ -272,16 +259,6 @@ class BatchedWorld:
         self._collisions[w] = 0
         self._collision_kinds[w] = 0
         self._place_uavs([w])
-
-    def _detour_fields(self, obstacles: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        c = self.config
-        return self._detour.compute(obstacles, c.obstacle_radius_m, c.uav_radius_m, targets)
-
-    def _progress(self, d: np.ndarray, to_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """phi = d + detour at the UAVs' positions and the heading -grad phi (geodesic progress only)."""
-        detour, gradient = self._detour.detour(self._fields, self.positions)
-        unit = np.divide(to_target, d[..., None], out=np.zeros_like(to_target), where=d[..., None] > 1e-9)
-        return d + detour, unit - gradient
 
     def observe(self) -> NeighbourGraph:
         c = self.config
@@ -344,11 +321,7 @@ class BatchedWorld:
         at_target = d <= c.d_min_m
         can_arrive = ~(still | crashing)  # a UAV that crashes on reaching its target has not arrived
         first_arrival = at_target & ~self._arrived & can_arrive
-        progress = None
-        if self._detour is not None:
-            potential, heading = self._progress(d, to_target)
-            progress = (self._potential, potential, heading)
-        terms = reward_terms(self._distance, d, v, to_target, penalised, d_other, first_arrival, c, progress)
+        terms = reward_terms(self._distance, d, v, to_target, penalised, d_other, first_arrival, c)
         rewards = terms @ np.asarray(c.reward_weights)
         rewards[still] = 0.0  # nothing after the one collision penalty, nothing in a parked world
         self._collision_kinds += kinds
@@ -357,8 +330,6 @@ class BatchedWorld:
             self._closest = np.where(still, self._closest, closest)
             self._stall_s = np.where(still, self._stall_s, stall_s)
         self._distance = d
-        if self._detour is not None:  # under "euclidean" phi is d itself
-            self._potential = np.where(still, self._potential, potential)
         if crashing.any():  # it stops where it crashed and leaves the physics
             self.velocities[crashing] = 0.0
             self._crashed |= crashing  # its body is parked at the next step's placement
@@ -425,12 +396,6 @@ class BatchedWorld:
         for w in range(self.n_worlds):
             for uid, xyz in zip(self._obstacle_ids[w].tolist(), (self.obstacles[w] + self._offsets[w]).tolist()):
                 pybullet.resetBasePositionAndOrientation(uid, xyz, q, physicsClientId=self._client)
-        # phi is a pure function of the scenario and the positions, so it is computed again rather than stored
-        self._potential = self._distance.copy()
-        if self._detour is not None:
-            for w in range(self.n_worlds):
-                self._fields[w] = self._detour_fields(self.obstacles[w], self.targets[w])
-            self._potential += self._detour.detour(self._fields, self.positions)[0]
         self._place_uavs()
 
     def close(self) -> None:

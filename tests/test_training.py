@@ -114,15 +114,30 @@ def test_worlds_stepped_by_two_processes_train_what_one_process_trains(tmp_path,
         trainer.close()
 
 
-def test_a_run_with_the_geodesic_progress_reward_trains_on_it_and_keeps_it_on_resume(tmp_path):
-    """--set progress_reward=geodesic reaches the training worlds (sim_hil/geodesic.py) and the resumed run's."""
-    t = small_trainer(tmp_path, progress_reward="geodesic")
+@pytest.mark.parametrize("world", [dict(collision_model="fly-on"), dict(boundary="stop", d_other="centre")])
+def test_the_training_worlds_options_reach_its_worlds_and_survive_a_resume(tmp_path, world):
+    """`--set collision_model=... boundary=... d_other=...` (the gate's arms) are the worlds a run trains in, and
+    the worlds it trains in after a resume; the actor file records them."""
+    t = small_trainer(tmp_path, **world)
     t.train(max_env_steps=PER_UPDATE, progress_bar=False)
-    assert t.world_config(0).progress_reward == "geodesic" and t.world._detour is not None
+    for key, value in world.items():
+        assert getattr(t.world.config, key) == value
     t.close()
     resumed = MAPPOTrainer.resume(tmp_path)
-    assert resumed.config.progress_reward == "geodesic" and resumed.world_config(0).progress_reward == "geodesic"
+    for key, value in world.items():
+        assert getattr(resumed.config, key) == value and getattr(resumed.world.config, key) == value
+    resumed.train(progress_bar=False)
+    _, meta = load_actor(tmp_path / "actor.pt")
+    assert all(meta["world"][key] == value for key, value in world.items())
     resumed.close()
+
+
+def test_a_run_written_before_crash_semantics_resumes_in_the_fly_on_world():
+    config = MAPPOConfig(**SMALL).to_dict()
+    config.pop("collision_model")
+    assert MAPPOConfig.from_dict(config).collision_model == "fly-on"
+    with pytest.raises(SwarmnavError, match="geodesic progress reward"):
+        MAPPOConfig.from_dict({**config, "progress_reward": "geodesic"})
 
 
 def test_a_curriculum_stage_starts_from_the_previous_stages_weights(tmp_path):

@@ -268,13 +268,12 @@ def test_batched_worlds_do_not_interact_and_match_single_worlds():
         np.testing.assert_array_equal(batch._collisions[b], s._collisions[0])
 
 
-@pytest.mark.parametrize("progress", ["euclidean", "geodesic"])
-def test_state_dict_round_trip_continues_identically(progress):
-    """With the geodesic progress reward too, whose fields and phi are not stored but computed again from the
-    scenario and the positions."""
+@pytest.mark.parametrize("model", ["crash", "fly-on"])
+def test_state_dict_round_trip_continues_identically(model):
+    """Mid-episode, crashed UAVs included: the restored world continues exactly."""
     import dataclasses
 
-    cfg = dataclasses.replace(scenario_config("medium"), progress_reward=progress)
+    cfg = dataclasses.replace(scenario_config("medium"), collision_model=model)
     a = BatchedWorld(cfg, 2)
     a.reset([1, 2])
     acts = np.random.default_rng(1).uniform(-1, 1, (20, 2, 5, 3))
@@ -285,7 +284,10 @@ def test_state_dict_round_trip_continues_identically(progress):
     for t in range(10, 20):
         ra, rb = a.step(acts[t]), b.step(acts[t])
         np.testing.assert_array_equal(ra.rewards, rb.rewards)
+        np.testing.assert_array_equal(ra.alive, rb.alive)
         np.testing.assert_array_equal(ra.graph.node_features, rb.graph.node_features)
+    if model == "crash":
+        assert not a.alive.all()  # some UAVs were out when the state moved
 
 
 def test_scenario_mismatch_is_refused():
@@ -302,6 +304,7 @@ def _controller_actions(world, rng):
 
 def _same_step(a, b):
     np.testing.assert_array_equal(a.rewards, b.rewards)
+    np.testing.assert_array_equal(a.alive, b.alive)
     np.testing.assert_array_equal(a.done, b.done)
     assert [(w, r.seed, r.steps) for w, r in a.finished] == [(w, r.seed, r.steps) for w, r in b.finished]
     for (_, ra), (_, rb) in zip(a.finished, b.finished, strict=True):
@@ -311,17 +314,17 @@ def _same_step(a, b):
         assert getattr(a.graph, name).tobytes() == getattr(b.graph, name).tobytes(), name
 
 
-@pytest.mark.parametrize(("stall_horizon_s", "progress"), [(0.0, "euclidean"), (2.0, "euclidean"), (0.0, "geodesic")])
-def test_worlds_split_between_two_processes_compute_what_one_batch_computes(stall_horizon_s, progress):
+@pytest.mark.parametrize(("stall_horizon_s", "model"), [(0.0, "crash"), (2.0, "crash"), (0.0, "fly-on")])
+def test_worlds_split_between_two_processes_compute_what_one_batch_computes(stall_horizon_s, model):
     """ParallelWorld (half of the worlds in a worker process) against one BatchedWorld: the same rewards, ends,
     graphs and states bit for bit, new episodes' seeds asked for in the same order (a seed source whose answers
     depend on that order, and that parks worlds after a while), and a state that moves between the two; with
-    and without the stall memory in the graph, and with the geodesic progress reward."""
+    and without the stall memory in the graph, under both collision models (which UAVs are alive too)."""
     import dataclasses
 
     from swarmnav.sim_hil.parallel_world import ParallelWorld
 
-    cfg = dataclasses.replace(scenario_config("easy"), stall_horizon_s=stall_horizon_s, progress_reward=progress)
+    cfg = dataclasses.replace(scenario_config("easy"), stall_horizon_s=stall_horizon_s, collision_model=model)
 
     def seed_source():
         rng, asked = np.random.default_rng(7), [0]

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import self_dim
-from swarmnav.sim_hil.scenario import BOUNDARIES, COLLISION_MODELS, COLLISION_REWARDS, D_OTHER_MEASURES, PROGRESS_REWARDS
+from swarmnav.sim_hil.scenario import BOUNDARIES, COLLISION_MODELS, COLLISION_REWARDS, D_OTHER_MEASURES
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
@@ -55,10 +55,6 @@ class MAPPOConfig:
     collision_model: str = "crash"
     boundary: str = "collision"
     d_other: str = "surface"
-    # What the training reward's move and orientation terms measure progress along (WorldConfig.progress_reward):
-    # "euclidean" is the paper's straight line, "geodesic" the way around the obstacles (sim_hil/geodesic.py).
-    # Evaluation is the same either way. docs/TRAINING.md, session 14.
-    progress_reward: str = "euclidean"
     # Probability that a new training episode replays a recent training scenario in which some UAV failed
     # (train/runner.py TrainingSeeds, after Prioritized Level Replay); 0 draws every scenario fresh. docs/TRAINING.md.
     replay_failed: float = 0.0
@@ -96,8 +92,6 @@ class MAPPOConfig:
                               ("d_other", D_OTHER_MEASURES)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise SwarmnavError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
-        if self.progress_reward not in PROGRESS_REWARDS:
-            raise SwarmnavError(f"unknown progress_reward {self.progress_reward!r}: {' or '.join(PROGRESS_REWARDS)}")
         if not 0.0 <= self.replay_failed < 1.0:
             raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
         if self.update_procs not in (1, 2):
@@ -133,6 +127,11 @@ class MAPPOConfig:
             data["lr_schedule"] = "stage" if data.pop("anneal_lr") else "constant"
         if "collision_model" not in data:  # written before crash semantics: trained in the fly-on world
             data["collision_model"] = "fly-on"
+        if data.pop("progress_reward", "euclidean") != "euclidean":  # the geodesic progress reward is gone
+            raise SwarmnavError(
+                "this run trained with the geodesic progress reward, which swarmnav no longer has "
+                "(measured no better than the paper's, docs/TRAINING.md)"
+            )
         return cls(**data)
 
 

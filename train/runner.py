@@ -196,12 +196,11 @@ class CurriculumTrainerBase:
 
     def world_config(self, stage: int) -> WorldConfig:
         config = scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
-        # the training reward's collision term (MAPPOConfig.collision_reward; the baselines' configs have none)
-        # and its progress terms (MAPPOConfig.progress_reward), and the observation's stall memory
-        # (MAPPOConfig.stall_horizon_s; the baselines observe none)
+        # the training reward's collision term (MAPPOConfig.collision_reward; the baselines' configs have none),
+        # the observation's stall memory (MAPPOConfig.stall_horizon_s; the baselines observe none) and the world's
+        # collision model, walls and d_other (MAPPOConfig; the baselines train in the default world)
         return dataclasses.replace(
             config, collision_reward=getattr(self.config, "collision_reward", "event"),
-            progress_reward=getattr(self.config, "progress_reward", "euclidean"),
             stall_horizon_s=getattr(self.config, "stall_horizon_s", 0.0),
             collision_model=getattr(self.config, "collision_model", "crash"),
             boundary=getattr(self.config, "boundary", "collision"), d_other=getattr(self.config, "d_other", "surface"),
