@@ -1,8 +1,10 @@
-"""The per-vehicle MAVLink <-> Zenoh bridge: telemetry out, acceleration setpoints in, arm/offboard, link state.
+"""The per-vehicle MAVLink <-> Zenoh bridge: telemetry out, acceleration setpoints in, the flight, link state.
 
 One bridge owns one vehicle's MAVLink link (bridge/mavlink_link.py) and one Zenoh session. Everything
 MAVLink happens on the bridge's own loop (one thread, ``select`` with the next deadline as timeout, so
-an idle bridge sleeps); the Zenoh setpoint callback only queues the payload and wakes the loop.
+an idle bridge sleeps); the Zenoh setpoint callback only queues the payload and wakes the loop. The
+flight (arm, take off, OFFBOARD, HOLD, land) is bridge/flight.py's state machine; every setpoint is put
+inside the operator's limits (runtime/limits.py) before it becomes MAVLink; PX4's contract is bridge/px4.py.
 
 Keys (``swarmnav/<swarm>/<vehicle>/...``, wire.py has the payloads):
     telemetry        out: one Telemetry per LOCAL_POSITION_NED (congestion control DROP, express)
@@ -27,18 +29,20 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
+import numpy as np
 import zenoh
 
+from swarmnav.bridge import px4
+from swarmnav.bridge.flight import Command, Flight, FlightState
 from swarmnav.bridge.frames import local_ned_to_world_position, ned_to_world, world_to_ned
 from swarmnav.bridge.mavlink_link import AUTOPILOT_COMPONENT_ID, VehicleLink, dialect, to_pymavlink_connection
 from swarmnav.runtime import wire
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration, enforce_envelope
 from swarmnav.runtime.zenoh_session import open_session
 
-TYPE_MASK_ACCELERATION = 3135  # 0x0C3F: ignore position, velocity, yaw, yaw rate; use afx, afy, afz
-PX4_MAIN_MODE_OFFBOARD = 6
+TYPE_MASK_ACCELERATION = px4.TYPE_MASK_ACCELERATION  # 0x0C3F: ignore position, velocity, yaw, yaw rate; use afx, afy, afz
 MIN_SETPOINT_RATE_HZ = 10.0
 HEARTBEAT_TIMEOUT_S = 3.0  # no HEARTBEAT for this long: link down
 SETPOINT_MAX_AGE_S = 1.0  # an older setpoint is not re-streamed: the vehicle's offboard-loss failsafe takes over
@@ -49,57 +53,32 @@ RUNTIME_SILENCE_S = 0.3  # in OFFBOARD with no new setpoint this long (3 runtime
 # counts only while its LOCAL_POSITION_NED keeps coming (a waiting lockstep vehicle re-sends its state every
 # 0.5 s): a vehicle whose telemetry stopped has no clock we can see, and wall time alone decides.
 VEHICLE_CLOCK_FRESH_S = 1.0
-PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3
-OFFBOARD_PRESTREAM_S = 1.2  # PX4 wants setpoints at > 2 Hz for > 1 s before it accepts OFFBOARD
-# time_boot_ms of the zero-acceleration priming setpoints: they answer no telemetry, so they must not echo
-# any real time_boot_ms (a lockstep vehicle would take one for the answer to its state); 49.7 days of uptime
+# time_boot_ms of the priming setpoints (sent only to enter OFFBOARD): they answer no telemetry, so they must not
+# echo any real time_boot_ms (a lockstep vehicle would take one for the answer to its state); 49.7 days of uptime
 PRIMING_T_BOOT_MS = 0xFFFFFFFF
-COMMAND_ACK_TIMEOUT_S = 0.5
-COMMAND_RETRIES = 3  # after the first attempt, as MAVSDK does
-COMMAND_ROUND_PAUSE_S = 2.0  # after a command failed every attempt: the slow pace of trying again
+ENVELOPE_LOOKAHEAD_S = 0.1  # the limits' geofence brakes so that the vehicle can stop within this control period
+STREAM_CHECK_S = 2.0  # after the streams were requested, how long to measure that they arrive
+STREAM_SHORT_FRACTION = 0.5  # a stream arriving at less than this share of its requested rate is reported
 STATE_PERIOD_S = 0.5
 COUNTERS_PERIOD_S = 1.0
 OWN_HEARTBEAT_PERIOD_S = 1.0
+LAND_ON_EXIT_WAIT_S = 2.5  # how long a stopping bridge waits for its LAND to be acknowledged
+ON_EXIT = ("land", "hold")
+_BEFORE_STREAMS = (FlightState.WAITING_FOR_VEHICLE, FlightState.CONFIGURING_STREAMS, FlightState.REFUSED)
 _WARN_EVERY_S = 5.0
 
 COUNTER_NAMES = (
     "telemetry_published", "setpoints_received", "setpoints_rejected", "setpoints_sent", "mavlink_bad_data",
-    "mavlink_wrong_system", "telemetry_rejected", "commands_acked", "commands_failed", "heartbeat_losses",
-    "holds_commanded",
+    "mavlink_wrong_system", "mavlink_other_component", "telemetry_rejected", "commands_acked", "commands_failed",
+    "heartbeat_losses", "setpoints_clamped", "setpoints_speed_limited", "setpoints_fenced", "setpoints_braked",
+    "streams_short", "streams_refused", "holds_commanded", "offboard_reentries", "holds_respected",
+    "link_loss_resumes", "link_loss_holds_kept", "disarms_respected", "landings_commanded",
 )  # fmt: skip
-
-
-@dataclass
-class _Command:
-    """One COMMAND_LONG in flight: retried with an incrementing ``confirmation`` until ACCEPTED."""
-
-    name: str
-    command: int
-    params: tuple[float, float, float, float, float, float, float]
-    attempt: int = 0
-    deadline: float = 0.0
-
-
-def _arm_command() -> _Command:
-    return _Command("ARM", dialect.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-
-
-def _offboard_command() -> _Command:
-    # param1 base mode MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 PX4 main mode OFFBOARD, param3 sub mode 0
-    flags = float(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-    return _Command("OFFBOARD", dialect.MAV_CMD_DO_SET_MODE, (flags, float(PX4_MAIN_MODE_OFFBOARD), 0.0, 0.0, 0.0, 0.0, 0.0))
-
-
-def _hold_command() -> _Command:
-    # PX4 Hold = AUTO.LOITER: main mode 4, sub mode 3; the autopilot brakes and hovers by itself
-    flags = float(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-    return _Command("HOLD", dialect.MAV_CMD_DO_SET_MODE,
-                    (flags, float(PX4_MAIN_MODE_AUTO), float(PX4_SUB_MODE_AUTO_LOITER), 0.0, 0.0, 0.0, 0.0))  # fmt: skip
 
 
 def is_offboard(custom_mode: int) -> bool:
     """PX4 custom_mode = main_mode << 16 | sub_mode << 24; OFFBOARD is main mode 6."""
-    return (custom_mode >> 16) & 0xFF == PX4_MAIN_MODE_OFFBOARD
+    return px4.is_offboard(custom_mode)
 
 
 def _print_to_stderr(message: str) -> None:
@@ -111,17 +90,24 @@ class MavlinkBridge:
 
     The constructor validates its arguments and opens the MAVLink link and the Zenoh session (raising
     SwarmnavError with the reason); ``run()`` loops until ``stop()`` or ``duration_s`` and then closes
-    everything; ``start()`` runs it in a background thread, ``join()`` waits for it.
+    everything; ``start()`` runs it in a background thread, ``join()`` waits for it. ``limits`` is the
+    operator's envelope (runtime/limits.py), enforced on every setpoint before it becomes MAVLink.
     """
 
     def __init__(self, vehicle: int, mavlink: str | None = None, swarm: str = "swarm0", zenoh_config=None,
                  zenoh_port: int | None = None, setpoint_rate_hz: float = 20.0, origin_ned=(0.0, 0.0, 0.0),
-                 arm_and_offboard: bool = True, log: Callable[[str], None] | None = None) -> None:  # fmt: skip
+                 arm_and_offboard: bool = True, log: Callable[[str], None] | None = None,
+                 limits: VehicleLimits | None = None, resume_after_link_loss: bool = False,
+                 telemetry_rate_hz: float = 50.0, on_exit: str = "land") -> None:  # fmt: skip
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 254:
             raise SwarmnavError(f"vehicle {vehicle!r}: a MAVLink system id is an integer from 1 to 254")
         if not (math.isfinite(setpoint_rate_hz) and setpoint_rate_hz >= MIN_SETPOINT_RATE_HZ):
             raise SwarmnavError(f"setpoint rate {setpoint_rate_hz} Hz: PX4 offboard needs a steady stream, "
                                 f"use at least {MIN_SETPOINT_RATE_HZ:g} Hz")  # fmt: skip
+        if not (math.isfinite(telemetry_rate_hz) and 1.0 <= telemetry_rate_hz <= 250.0):
+            raise SwarmnavError(f"telemetry rate {telemetry_rate_hz} Hz: ask for 1 to 250 Hz of LOCAL_POSITION_NED")
+        if on_exit not in ON_EXIT:
+            raise SwarmnavError(f"on exit {on_exit!r}: choose land or hold")
         try:
             origin_ned = tuple(float(x) for x in origin_ned)
         except (TypeError, ValueError):
@@ -135,6 +121,8 @@ class MavlinkBridge:
         self.origin_ned = origin_ned
         self.setpoint_period_s = 1.0 / setpoint_rate_hz
         self.arm_and_offboard = arm_and_offboard
+        self.limits = limits or VehicleLimits()
+        self.on_exit = on_exit
         self.connection = to_pymavlink_connection(mavlink, vehicle)
         self._log_line = log or _print_to_stderr
 
@@ -143,6 +131,16 @@ class MavlinkBridge:
         self._thread: threading.Thread | None = None
         self._closed = False
         self.error: BaseException | None = None
+        # The streams the runtime's telemetry is made of, at the rates it needs (SET_MESSAGE_INTERVAL).
+        self._stream_requests = [
+            ("LOCAL_POSITION_NED", dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, telemetry_rate_hz),
+            ("ATTITUDE", dialect.MAVLINK_MSG_ID_ATTITUDE, telemetry_rate_hz),
+            ("GLOBAL_POSITION_INT", dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, min(10.0, telemetry_rate_hz)),
+            ("EXTENDED_SYS_STATE", dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+            ("SYS_STATUS", dialect.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+        ]
+        self.flight = Flight(fly=arm_and_offboard, resume_after_link_loss=resume_after_link_loss,
+                             stream_requests=self._stream_requests, send_command=self._send_command, log=self._log)  # fmt: skip
         # vehicle state, from its messages
         self._first_heartbeat_at: float | None = None
         self._last_heartbeat_at: float | None = None
@@ -153,8 +151,15 @@ class MavlinkBridge:
         self._landed_state = 0
         self._battery_pct = -1
         self._global = (0, 0, 0)
+        self._position: np.ndarray | None = None  # world frame, from the latest valid LOCAL_POSITION_NED
+        self._velocity: np.ndarray | None = None
         self._telemetry_seq = 0
         self._published_state: tuple | None = None
+        self._statustext_chunks: dict[int, list[str]] = {}
+        # the streams' arrival, checked once after they were requested
+        self._arrivals: collections.Counter[int] = collections.Counter()
+        self._stream_check_at: float | None = None
+        self._streams_checked = False
         # setpoints
         self._inbox: collections.deque[bytes] = collections.deque(maxlen=1024)
         self._latest_setpoint: wire.Setpoint | None = None
@@ -162,14 +167,9 @@ class MavlinkBridge:
         self._vehicle_ms: int | None = None  # the vehicle's clock: time_boot_ms of its latest LOCAL_POSITION_NED
         self._vehicle_ms_at = -math.inf  # when that arrived (wall)
         self._latest_setpoint_vehicle_ms: int | None = None  # that clock when the latest setpoint arrived
+        self._brake_instead = False  # the runtime sent a setpoint that failed validation: brake until a valid one
         self._streaming_fresh = False
-        self._zero_setpoint = wire.Setpoint(vehicle, 0, 0, PRIMING_T_BOOT_MS, (0.0, 0.0, 0.0))
-        # arm + offboard
-        self._offboard_done = not arm_and_offboard
-        self._round: list[_Command] | None = None
-        self._pending: _Command | None = None
-        self._round_not_before = math.inf
-        self._holding_for_silence = False  # we commanded HOLD because the runtime went silent
+        self._offboard_since: tuple[float, int | None] | None = None  # entering OFFBOARD restarts the silence clock
         self._warned_at: dict[str, float] = {}
 
         # The Zenoh callback wakes the loop through this pair, so it exists before the subscriber does.
@@ -210,7 +210,16 @@ class MavlinkBridge:
         counters = dict(self._counters)
         counters["mavlink_bad_data"] = self._link.bad_data
         counters["mavlink_wrong_system"] = self._link.wrong_system
+        counters["mavlink_other_component"] = self._link.other_component
+        counters["commands_acked"] = self.flight.commands_acked
+        counters["commands_failed"] = self.flight.commands_failed
+        counters["streams_refused"] = len(self.flight.streams_refused)
+        counters.update(self.flight.decisions)
         return counters
+
+    def report(self) -> dict:
+        """The counters, with the flight's state and its transitions (what the bridge prints and publishes)."""
+        return {**self.counters, "flight": {"state": self.flight.state.value, "transitions": dict(self.flight.transitions)}}
 
     @property
     def mavlink_address(self) -> tuple | None:
@@ -266,27 +275,36 @@ class MavlinkBridge:
         self._next_own_heartbeat_at = now
         self._next_stream_at = now
         try:
-            while not self._stop.is_set():
-                now = time.monotonic()
-                if now >= end:
-                    break
-                timeout = max(0.0, min(self._next_deadline(now), end) - now)
-                link_fd, wake_fd = self._link.fileno(), self._wake_r.fileno()
-                readable, _, _ = select.select([link_fd, wake_fd], [], [], timeout)
-                if wake_fd in readable:
-                    self._drain_wake()
-                now = time.monotonic()
-                self._handle_setpoints(now)
-                if link_fd in readable:
-                    for message in self._link.receive():
-                        try:
-                            self._handle_message(message, now)
-                        except Exception as exc:  # one odd message must not take the bridge down
-                            self._warn_throttled("message", f"{message.get_type()} not handled: {exc!r}", now)
-                self._on_timers(time.monotonic())
+            while not self._stop.is_set() and time.monotonic() < end:
+                self._loop_once(end)
+                if self.flight.refused:
+                    raise SwarmnavError(f"vehicle {self.vehicle} is not a PX4 autopilot (HEARTBEAT autopilot "
+                                        f"{self.flight.vehicle.autopilot}); the bridge flies PX4 only and stopped "
+                                        "without commanding it")  # fmt: skip
+            if self.flight.on_stop(self.on_exit == "land", time.monotonic()):
+                deadline = time.monotonic() + LAND_ON_EXIT_WAIT_S
+                while time.monotonic() < deadline and not self.flight.stop_after_landing and self._link_up:
+                    self._loop_once(deadline)
         finally:
             self.close()
         return self.counters
+
+    def _loop_once(self, end: float) -> None:
+        now = time.monotonic()
+        timeout = max(0.0, min(self._next_deadline(now), end) - now)
+        link_fd, wake_fd = self._link.fileno(), self._wake_r.fileno()
+        readable, _, _ = select.select([link_fd, wake_fd], [], [], timeout)
+        if wake_fd in readable:
+            self._drain_wake()
+        now = time.monotonic()
+        self._handle_setpoints(now)
+        if link_fd in readable:
+            for message in self._link.receive():
+                try:
+                    self._handle_message(message, now)
+                except Exception as exc:  # one odd message must not take the bridge down
+                    self._warn_throttled("message", f"{message.get_type()} not handled: {exc!r}", now)
+        self._on_timers(time.monotonic())
 
     def _run_in_thread(self) -> None:
         try:
@@ -345,22 +363,27 @@ class MavlinkBridge:
         self._wake()
 
     def _next_deadline(self, now: float) -> float:
-        deadlines = [self._next_state_at, self._next_counters_at, self._next_own_heartbeat_at]
+        deadlines = [self._next_state_at, self._next_counters_at, self._next_own_heartbeat_at, self.flight.next_deadline()]
         if self._link_up:
             deadlines.append(self._last_heartbeat_at + HEARTBEAT_TIMEOUT_S)
-        if self._setpoint_to_stream(now) is not None:
+        if self._setpoint_to_stream(now) is not None or self.flight.state == FlightState.OFFBOARD:
             deadlines.append(self._next_stream_at)
-        if self._pending is not None:
-            deadlines.append(self._pending.deadline)
-        elif not self._offboard_done and self._link_up:
-            deadlines.append(self._round_not_before)
+        if self._stream_check_at is not None:
+            deadlines.append(self._stream_check_at)
         return min(deadlines)
 
     def _on_timers(self, now: float) -> None:
         if self._link_up and now - self._last_heartbeat_at > HEARTBEAT_TIMEOUT_S:
             self._on_link_down(now)
-        if not self._offboard_done:
-            self._drive_offboard(now)
+        before = self.flight.state
+        self.flight.tick(now, telemetry_seen=self._vehicle_ms is not None, link_up=self._link_up)
+        self._after_flight_change(before, now)
+        if not self._streams_checked and self.flight.state not in _BEFORE_STREAMS:
+            self._streams_checked = True  # the requests are answered: measure what arrives from now on
+            self._arrivals.clear()
+            self._stream_check_at = now + STREAM_CHECK_S
+        elif self._stream_check_at is not None and now >= self._stream_check_at:
+            self._check_streams()
         if now >= self._next_stream_at:
             self._stream(now)
         if now >= self._next_state_at:
@@ -374,9 +397,31 @@ class MavlinkBridge:
                 dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, dialect.MAV_STATE_ACTIVE
             ))  # fmt: skip
 
+    def _after_flight_change(self, before: FlightState, now: float) -> None:
+        if self.flight.state == FlightState.OFFBOARD and before != FlightState.OFFBOARD:
+            self._offboard_since = (now, self._vehicle_ms)  # the silence rule counts from here at the earliest
+
+    def _check_streams(self) -> None:
+        """Say which requested streams do not arrive at their rate (once, STREAM_CHECK_S after the request)."""
+        self._stream_check_at = None
+        short = []
+        for name, msg_id, hz in self._stream_requests:
+            got_hz = self._arrivals[msg_id] / STREAM_CHECK_S
+            if got_hz < STREAM_SHORT_FRACTION * hz:
+                short.append(f"{name} {got_hz:.1f} Hz of {hz:g}")
+        self._counters["streams_short"] = len(short)
+        if short:
+            self._log(f"streams below the requested rate (SET_MESSAGE_INTERVAL): {', '.join(short)}")
+
+    def _send_command(self, command: Command) -> None:
+        self._link.send(self._link.codec.command_long_encode(
+            self.vehicle, AUTOPILOT_COMPONENT_ID, command.command, min(command.attempt, 255), *command.params
+        ))  # fmt: skip
+
     # -- from the vehicle ----------------------------------------------------------------------
     def _handle_message(self, m, now: float) -> None:
         kind = m.get_type()
+        self._arrivals[m.get_msgId()] += 1
         if kind == "LOCAL_POSITION_NED":
             self._publish_telemetry(m, now)
         elif kind == "HEARTBEAT":
@@ -392,33 +437,54 @@ class MavlinkBridge:
         elif kind == "SYS_STATUS":
             self._battery_pct = m.battery_remaining
         elif kind == "EXTENDED_SYS_STATE":
-            self._landed_state = m.landed_state
+            if m.landed_state != self._landed_state:
+                self._landed_state = m.landed_state
+            self.flight.on_landed_state(m.landed_state)
         elif kind == "COMMAND_ACK":
-            self._on_command_ack(m, now)
-        elif kind == "STATUSTEXT" and m.severity <= dialect.MAV_SEVERITY_WARNING:
-            self._log(f"vehicle says: {m.text}")
+            if m.target_system in (0, self._link.codec.srcSystem) and m.target_component in (0, self._link.codec.srcComponent):
+                result = dialect.enums["MAV_RESULT"].get(m.result)
+                before = self.flight.state
+                self.flight.on_command_ack(m.command, m.result, result.name if result else f"result {m.result}", now)
+                self._after_flight_change(before, now)
+        elif kind == "STATUSTEXT":
+            self._on_statustext(m)
+        elif kind == "TIMESYNC" and m.tc1 == 0:  # PX4 asks its onboard peer for the time: answer as a companion does
+            self._link.send(self._link.codec.timesync_encode(time.monotonic_ns(), m.ts1))
+
+    def _on_statustext(self, m) -> None:
+        """Log the vehicle's warnings (reassembling MAVLink 2 chunks) and let the flight hear every text."""
+        text = m.text if isinstance(m.text, str) else bytes(m.text).decode(errors="replace")
+        text = text.rstrip("\x00")
+        chunk_id = getattr(m, "id", 0)
+        if chunk_id:
+            chunks = self._statustext_chunks.setdefault(chunk_id, [])
+            chunks.append(text)
+            if len(text) >= 50:
+                return  # more to come
+            text = "".join(self._statustext_chunks.pop(chunk_id))
+        self.flight.on_statustext(text)
+        if m.severity <= dialect.MAV_SEVERITY_WARNING:
+            self._log(f"vehicle says: {text}")
 
     def _on_heartbeat(self, m, now: float) -> None:
         if m.autopilot == dialect.MAV_AUTOPILOT_INVALID or m.type == dialect.MAV_TYPE_GCS:
-            return  # a camera, gimbal or GCS sharing the system id: not the autopilot's state
+            return  # a ground station or companion sharing the system id: not the autopilot's state
         if self._first_heartbeat_at is None:
             self._first_heartbeat_at = now
-            self._next_stream_at = now  # priming setpoints (arm_and_offboard) start now
+            self._next_stream_at = now
         self._last_heartbeat_at = now
-        was_offboard = is_offboard(self._custom_mode)
         self._armed = bool(m.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
         self._custom_mode = m.custom_mode
-        if self.arm_and_offboard and self._offboard_done and was_offboard and not is_offboard(self._custom_mode):
-            self._log(f"vehicle left OFFBOARD (custom_mode {self._custom_mode}); not re-entering it: "
-                      f"a pilot or failsafe has control")  # fmt: skip
         if not self._link_up:
             self._on_link_up(now)
+        before = self.flight.state
+        self.flight.on_heartbeat(m.autopilot, self._armed, self._custom_mode, now)
+        self._after_flight_change(before, now)
         self._publish_state_if_changed()
 
     def _on_link_up(self, now: float) -> None:
         self._link_up = True
         self._log(f"link up (HEARTBEAT from system {self.vehicle})")
-        self._round_not_before = now + OFFBOARD_PRESTREAM_S
         try:
             self._token = self._session.liveliness().declare_token(self.alive_key)
         except Exception as exc:
@@ -429,10 +495,7 @@ class MavlinkBridge:
         self._counters["heartbeat_losses"] += 1
         self._log(f"link down: no HEARTBEAT for {HEARTBEAT_TIMEOUT_S:g} s")
         self._drop_token()
-        if self._pending is not None or self._round is not None:
-            self._log("arm/offboard interrupted by the link loss; will retry when the link is back")
-        self._pending = None
-        self._round = None
+        self.flight.on_link_down(now)
         self._publish_state_if_changed()
 
     def _drop_token(self) -> None:
@@ -460,6 +523,7 @@ class MavlinkBridge:
             self._counters["telemetry_rejected"] += 1
             self._warn_throttled("telemetry", f"LOCAL_POSITION_NED rejected: {exc}", now)
             return
+        self._position, self._velocity = position, velocity
         self._telemetry_pub.put(payload)
         self._telemetry_seq += 1
         self._counters["telemetry_published"] += 1
@@ -475,20 +539,21 @@ class MavlinkBridge:
             except wire.WireError as exc:
                 self._counters["setpoints_rejected"] += 1
                 self._warn_throttled("setpoint", f"setpoint rejected: {exc}", now)
+                if self._setpoint_age_s(now) <= SETPOINT_MAX_AGE_S:
+                    self._brake_instead = True  # a live runtime sent garbage: brake rather than replay its last one
                 continue
             self._counters["setpoints_received"] += 1
+            self._brake_instead = False
             self._latest_setpoint, self._latest_setpoint_at = setpoint, now
             self._latest_setpoint_vehicle_ms = self._vehicle_ms
-            if self._holding_for_silence and self.arm_and_offboard:
-                # the runtime is back: stream its setpoints for PX4's entry window, then OFFBOARD again
-                self._holding_for_silence = False
-                self._offboard_done, self._round, self._pending = False, None, None
-                self._round_not_before = now + OFFBOARD_PRESTREAM_S
-                self._log("setpoints again after a HOLD: re-entering OFFBOARD")
+            before = self.flight.state
+            self.flight.on_runtime_back(now)
+            self._after_flight_change(before, now)
             if not self._streaming_fresh:
                 self._streaming_fresh = True
                 self._log("setpoints arriving: streaming them to the vehicle")
-            self._send_setpoint(setpoint)
+            if self.flight.streaming():
+                self._send_setpoint(setpoint)
             self._next_stream_at = now + self.setpoint_period_s
 
     def _setpoint_age_s(self, now: float) -> float:
@@ -498,30 +563,40 @@ class MavlinkBridge:
             return wall
         return min(wall, (self._vehicle_ms - self._latest_setpoint_vehicle_ms) / 1000.0)
 
+    def _silence_s(self, now: float) -> float:
+        """How long the runtime has been silent in OFFBOARD: since its latest setpoint, or since the vehicle entered
+        OFFBOARD if that is later (a vehicle handed back in OFFBOARD gets the runtime's first answer's time)."""
+        age = self._setpoint_age_s(now)
+        if self._offboard_since is not None:
+            since_wall, since_ms = self._offboard_since
+            entered = now - since_wall
+            if since_ms is not None and self._vehicle_ms is not None and now - self._vehicle_ms_at <= VEHICLE_CLOCK_FRESH_S:
+                entered = min(entered, (self._vehicle_ms - since_ms) / 1000.0)
+            age = min(age, entered)
+        return age
+
     def _setpoint_to_stream(self, now: float) -> wire.Setpoint | None:
+        if not self.flight.streaming():
+            return None
         if self._setpoint_age_s(now) <= SETPOINT_MAX_AGE_S:
             return self._latest_setpoint
-        if not self._offboard_done and self._first_heartbeat_at is not None:
-            return self._zero_setpoint  # priming: PX4 accepts OFFBOARD only after a steady stream
+        if self.flight.priming() and self._first_heartbeat_at is not None:
+            return wire.Setpoint(self.vehicle, 0, 0, PRIMING_T_BOOT_MS, (math.nan, math.nan, math.nan))  # brake
         return None
 
     def _stream(self, now: float) -> None:
         self._next_stream_at += self.setpoint_period_s
         if self._next_stream_at < now:  # we were late (a burst, a loaded machine): no catch-up burst
             self._next_stream_at = now + self.setpoint_period_s
-        silent = self._setpoint_age_s(now)
-        if (self._streaming_fresh and self.arm_and_offboard and self._offboard_done and silent > RUNTIME_SILENCE_S
-                and is_offboard(self._custom_mode)):  # fmt: skip
+        if self.flight.state == FlightState.OFFBOARD and self._silence_s(now) > RUNTIME_SILENCE_S:
             # The runtime went quiet mid-flight: stop replaying its last acceleration and put the vehicle in
             # HOLD now, rather than let it fly on for PX4's offboard-loss timeout.
-            self._streaming_fresh = False
-            self._latest_setpoint_at, self._latest_setpoint_vehicle_ms = -math.inf, None
-            self._holding_for_silence = True
-            self._counters["holds_commanded"] += 1
-            self._log(f"no setpoint for {RUNTIME_SILENCE_S:g} s in OFFBOARD: commanding HOLD")
-            self._round, self._pending, self._offboard_done = [_hold_command()], None, False  # retried like the others
-            self._send_command(self._round[0], attempt=0, now=now)
-        elif self._streaming_fresh and silent > SETPOINT_MAX_AGE_S:
+            before = self.flight.state
+            if self.flight.on_runtime_silent(RUNTIME_SILENCE_S, now):
+                self._streaming_fresh = False
+                self._latest_setpoint_at, self._latest_setpoint_vehicle_ms = -math.inf, None
+            self._after_flight_change(before, now)
+        elif self._streaming_fresh and self._setpoint_age_s(now) > SETPOINT_MAX_AGE_S:
             self._streaming_fresh = False
             self._log(f"no setpoint for {SETPOINT_MAX_AGE_S:g} s: stopped streaming (the vehicle's failsafe takes over)")
         setpoint = self._setpoint_to_stream(now)
@@ -529,75 +604,29 @@ class MavlinkBridge:
             self._send_setpoint(setpoint)
 
     def _send_setpoint(self, setpoint: wire.Setpoint) -> None:
-        afx, afy, afz = (float(a) for a in world_to_ned(setpoint.acceleration))
+        """The last hop: every setpoint is put inside the operator's envelope before it becomes MAVLink."""
+        priming = setpoint.t_boot_ms == PRIMING_T_BOOT_MS
+        wanted = (math.nan, math.nan, math.nan) if self._brake_instead and not priming else setpoint.acceleration
+        if self._position is not None:
+            result = enforce_envelope(self.limits, self._position, self._velocity, wanted, lookahead_s=ENVELOPE_LOOKAHEAD_S)
+            acceleration = result.acceleration
+            self._counters["setpoints_braked"] += result.braked and not priming
+            self._counters["setpoints_clamped"] += result.clamped
+            self._counters["setpoints_speed_limited"] += result.speed_limited
+            self._counters["setpoints_fenced"] += result.fenced
+        else:  # no state yet to brake or fence against: the acceleration limits alone, nothing if not finite
+            a = np.asarray(wanted, dtype=np.float64)
+            acceleration, changed = enforce_acceleration(self.limits, a)
+            self._counters["setpoints_clamped"] += bool(changed) and bool(np.isfinite(a).all())
+            self._counters["setpoints_braked"] += not np.isfinite(a).all() and not priming
+        afx, afy, afz = (float(a) for a in world_to_ned(acceleration))
         message = self._link.codec.set_position_target_local_ned_encode(
             setpoint.t_boot_ms, self.vehicle, AUTOPILOT_COMPONENT_ID, dialect.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCELERATION,
             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, afx, afy, afz, 0.0, 0.0,
         )  # fmt: skip
         if self._link.send(message):
             self._counters["setpoints_sent"] += 1
-
-    # -- arm and offboard ----------------------------------------------------------------------
-    def _drive_offboard(self, now: float) -> None:
-        """Arm, then OFFBOARD, each until ACCEPTED: 3 retries 0.5 s apart, then again every 2 s."""
-        if not self._link_up:
-            return
-        if self._pending is not None:
-            if now >= self._pending.deadline:
-                self._command_attempt_failed(f"no COMMAND_ACK within {COMMAND_ACK_TIMEOUT_S:g} s", now)
-            return
-        if self._round is None:
-            if now < self._round_not_before:
-                return
-            self._round = [] if self._armed else [_arm_command()]
-            if not is_offboard(self._custom_mode):
-                self._round.append(_offboard_command())
-        if not self._round:
-            self._round = None
-            self._offboard_done = True
-            if not self._holding_for_silence:
-                self._log("armed and in OFFBOARD")
-            return
-        self._send_command(self._round[0], attempt=0, now=now)
-
-    def _send_command(self, command: _Command, attempt: int, now: float) -> None:
-        command.attempt, command.deadline = attempt, now + COMMAND_ACK_TIMEOUT_S
-        self._pending = command
-        self._link.send(self._link.codec.command_long_encode(
-            self.vehicle, AUTOPILOT_COMPONENT_ID, command.command, min(attempt, 255), *command.params
-        ))  # fmt: skip
-
-    def _on_command_ack(self, m, now: float) -> None:
-        pending = self._pending
-        if pending is None or m.command != pending.command:
-            return
-        if m.target_system not in (0, self._link.codec.srcSystem) or m.target_component not in (0, self._link.codec.srcComponent):
-            return  # the answer to another GCS's command
-        if m.result == dialect.MAV_RESULT_ACCEPTED:
-            self._counters["commands_acked"] += 1
-            self._log(f"{pending.name} accepted")
-            self._pending = None
-            self._round.pop(0)
-            self._drive_offboard(now)
-        elif m.result == dialect.MAV_RESULT_IN_PROGRESS:
-            pending.deadline = now + COMMAND_ACK_TIMEOUT_S
-        else:
-            result = dialect.enums["MAV_RESULT"].get(m.result)
-            self._command_attempt_failed(result.name if result else f"result {m.result}", now)
-
-    def _command_attempt_failed(self, reason: str, now: float) -> None:
-        pending = self._pending
-        self._counters["commands_failed"] += 1
-        attempts = COMMAND_RETRIES + 1
-        if pending.attempt + 1 < attempts:
-            self._log(f"{pending.name} (MAV_CMD {pending.command}) attempt {pending.attempt + 1}/{attempts}: {reason}; retrying")
-            self._send_command(pending, pending.attempt + 1, now)
-            return
-        self._log(f"{pending.name} (MAV_CMD {pending.command}) failed {attempts} times, last: {reason}; "
-                  f"trying again in {COMMAND_ROUND_PAUSE_S:g} s")  # fmt: skip
-        self._pending = None
-        self._round = None
-        self._round_not_before = now + COMMAND_ROUND_PAUSE_S
+            self.flight.setpoint_sent()
 
     # -- to Zenoh ------------------------------------------------------------------------------
     def _publish_state(self, link_up: bool | None = None) -> None:
@@ -614,28 +643,35 @@ class MavlinkBridge:
             self._publish_state()
 
     def _publish_counters(self) -> None:
-        self._counters_pub.put(json.dumps(self.counters).encode())
+        self._counters_pub.put(json.dumps(self.report()).encode())
 
 
 def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zenoh_port, setpoint_rate_hz: float,
-               origin_ned: tuple, arm_and_offboard: bool, duration_s: float | None) -> int:  # fmt: skip
+               origin_ned: tuple, arm_and_offboard: bool, duration_s: float | None, limits_path: str | None = None,
+               resume_after_link_loss: bool = False, telemetry_rate_hz: float = 50.0, on_exit: str = "land") -> int:  # fmt: skip
     """`swarmnav bridge`: run one vehicle's bridge until SIGINT/SIGTERM or ``duration_s``; print the counters."""
+    from swarmnav.runtime.limits import load_limits
+
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise SwarmnavError(f"--duration {duration_s}: give a positive number of seconds (or leave it out)")
+    limits = load_limits(limits_path)
     bridge = MavlinkBridge(
         vehicle, mavlink=mavlink, swarm=swarm, zenoh_config=zenoh_config, zenoh_port=zenoh_port,
-        setpoint_rate_hz=setpoint_rate_hz, origin_ned=origin_ned, arm_and_offboard=arm_and_offboard,
+        setpoint_rate_hz=setpoint_rate_hz, origin_ned=origin_ned, arm_and_offboard=arm_and_offboard, limits=limits,
+        resume_after_link_loss=resume_after_link_loss, telemetry_rate_hz=telemetry_rate_hz, on_exit=on_exit,
     )  # fmt: skip
-    mode = "arm + offboard" if arm_and_offboard else "monitor only (no arming)"
-    _print_to_stderr(f"bridge {vehicle}: MAVLink {bridge.connection} <-> Zenoh {wire.key(swarm, vehicle, '*')}, {mode}")
+    mode = "arm, take off, offboard" if arm_and_offboard else "monitor only (no arming)"
+    resume = ", resumes OFFBOARD after a link loss" if resume_after_link_loss else ""
+    _print_to_stderr(f"bridge {vehicle}: MAVLink {bridge.connection} <-> Zenoh {wire.key(swarm, vehicle, '*')}, {mode}"
+                     f"{resume}; limits {limits.source}; on exit: {on_exit}")  # fmt: skip
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: bridge.stop())
     try:
-        counters = bridge.run(duration_s)
+        bridge.run(duration_s)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    print(f"bridge {vehicle} counters: {json.dumps(counters)}", flush=True)
+        print(f"bridge {vehicle} counters: {json.dumps(bridge.report())}", flush=True)
     return 0

@@ -3,7 +3,7 @@
 UDP is parsed one datagram at a time: each datagram is a fresh start for the parser, so a
 truncated or lying frame (a wrong length field) cannot swallow the valid frame that comes in
 the next datagram, which a byte-stream parser would do. Only frames from the expected system
-id get through; on ``udpin`` links replies go to the address the vehicle's last valid frame
+id and its autopilot component (1) get through; on ``udpin`` links replies go to the address the vehicle's last valid frame
 came from, never to whoever else sent us a datagram (pymavlink's own udpin writes to every
 address it ever heard from).
 """
@@ -18,15 +18,16 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink reads it: the bridge speaks MA
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import development as dialect  # noqa: E402  (PX4's dialect: common + CURRENT_MODE etc.)
 
+from swarmnav.bridge import px4  # noqa: E402
 from swarmnav.runtime.errors import SwarmnavError  # noqa: E402
 
-PX4_SITL_FIRST_PORT = 14540  # vehicle with system id i sends to 14540 + i - 1
+PX4_SITL_FIRST_PORT = px4.SITL_OFFBOARD_PORT_BASE  # vehicle with system id i sends to 14540 + i - 1
 # The bridge's own MAVLink identity: 245 is the GCS-range system id MAVSDK uses for itself (QGroundControl
 # is 255/190, which MAVSDK drops, and which we would clash with when QGC watches the same vehicle); the
 # component is MAV_COMP_ID_ONBOARD_COMPUTER, not MAVSDK's 190, so a MAVSDK GCS alongside keeps its own ACKs.
 BRIDGE_SYSTEM_ID = 245
 BRIDGE_COMPONENT_ID = dialect.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
-AUTOPILOT_COMPONENT_ID = dialect.MAV_COMP_ID_AUTOPILOT1  # 1
+AUTOPILOT_COMPONENT_ID = px4.AUTOPILOT_COMPONENT_ID  # 1, MAV_COMP_ID_AUTOPILOT1
 _MAX_DATAGRAM = 65535
 _RECEIVE_BUFFER_BYTES = 1 << 20  # best effort: absorbs bursts while the loop is busy
 
@@ -72,8 +73,9 @@ class VehicleLink:
     """The MAVLink link to one vehicle (system id ``vehicle``), speaking as system 245, component 191.
 
     ``receive()`` drains what is waiting without blocking and returns the decoded messages from the
-    vehicle; everything else is counted in ``bad_data`` (undecodable: bad CRC, bad length, truncated,
-    unknown message id, garbage) or ``wrong_system`` (a valid frame from another system id).
+    vehicle's autopilot; everything else is counted in ``bad_data`` (undecodable: bad CRC, bad length,
+    truncated, unknown message id, garbage), ``wrong_system`` (a valid frame from another system id) or
+    ``other_component`` (from the vehicle's system but not its autopilot, component 1).
     """
 
     def __init__(self, connection: str, vehicle: int, source_system: int = BRIDGE_SYSTEM_ID,
@@ -102,6 +104,7 @@ class VehicleLink:
                 self.peer = self._link.destination_addr
         self.bad_data = 0
         self.wrong_system = 0
+        self.other_component = 0
         self.frames_sent = 0
 
     # -- receiving -----------------------------------------------------------------------------
@@ -157,6 +160,8 @@ class VehicleLink:
                 self.bad_data += 1
             elif message.get_srcSystem() != self.vehicle:
                 self.wrong_system += 1
+            elif message.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
+                self.other_component += 1  # a camera, gimbal or companion of the vehicle: not the autopilot's word
             else:
                 if self._udp_server and address is not None:
                     self.peer = address

@@ -185,29 +185,42 @@ class EnvelopeResult:
         return self.braked or self.clamped or self.speed_limited or self.fenced
 
 
-def _fence_axis_limit(distance_m: np.ndarray, brake_mps2: np.ndarray, lookahead_s: float) -> np.ndarray:
-    """The fastest speed towards a fence `distance_m` away (negative: already beyond it) that the UAV may have after
-    `lookahead_s` and still stop at the fence braking at `brake_mps2`: the root of w t + w^2 / (2 a) = d, or, beyond the
-    fence, the speed that brings it back to the fence in one lookahead."""
-    inside = distance_m >= 0.0
-    d = np.where(inside, distance_m, 0.0)
-    root = -brake_mps2 * lookahead_s + np.sqrt((brake_mps2 * lookahead_s) ** 2 + 2.0 * brake_mps2 * d)
-    return np.where(inside, root, distance_m / lookahead_s)
+def _fence_speed_limit(distance_m: np.ndarray, brake_mps2: np.ndarray, step_s: float) -> np.ndarray:
+    """The fastest speed towards a fence `distance_m` away (negative: already beyond it) that a UAV may have after
+    this step and still stop before the fence, braking at `brake_mps2` from the next step on.
+
+    The world integrates v' = v + a t, p' = p + v' t: from speed w, braking at a stops within
+    (w - a t / 2)^2 / (2 a) (exact at whole steps, at most a t^2 / 8 more in between), so p + w t + that <= fence
+    gives w = sqrt(2 a d) - a t / 2; closer than a t^2 / 2, one step of w t must not pass the fence."""
+    d = np.asarray(distance_m, dtype=np.float64)
+    near = d < brake_mps2 * step_s**2 / 2.0
+    far = np.sqrt(2.0 * brake_mps2 * np.maximum(d, 0.0)) - brake_mps2 * step_s / 2.0
+    return np.where(near, d / step_s, far)
 
 
-def fence_braking(position, velocity, acceleration, low, high, brake_mps2, lookahead_s: float) -> np.ndarray:
-    """Accelerations (..., 3) reduced, axis by axis, so that after `lookahead_s` at that acceleration the UAV can
-    still stop inside [low, high] braking at `brake_mps2` (per axis). Discrete steps of `lookahead_s`
-    (v' = v + a t, p' = p + v' t, the world's integration) stop within the continuous bound v'^2 / (2 a), so a
-    UAV whose every step goes through this function never crosses the fence."""
-    p, v, a = (np.asarray(x, dtype=np.float64) for x in (position, velocity, acceleration))
-    brake = np.broadcast_to(np.asarray(brake_mps2, dtype=np.float64), a.shape)
-    w_high = _fence_axis_limit(np.asarray(high) - p, brake, lookahead_s)  # speed up the axis allowed after the lookahead
-    w_low = _fence_axis_limit(p - np.asarray(low), brake, lookahead_s)  # speed down the axis allowed
-    a_high = (w_high - v) / lookahead_s
-    a_low = (-w_low - v) / lookahead_s
-    out = np.minimum(a, np.maximum(a_high, -brake))
-    return np.maximum(out, np.minimum(a_low, brake))
+def fence_braking(position, velocity, acceleration, low, high, brake_mps2, step_s: float,
+                  v_max_mps: float = math.inf) -> np.ndarray:  # fmt: skip
+    """Accelerations (..., 3) reduced, axis by axis, exactly as much as needed for the UAV to still be able to stop
+    inside [low, high] braking at `brake_mps2` (per axis) from the next step on; the speed cap `v_max_mps` (the
+    world's, in norm) is part of the prediction. A UAV whose every step goes through this function never crosses
+    the fence; a step that leaves it able to stop is not changed (so braking that a runtime's own, later fence
+    already commanded passes unchanged)."""
+    p, v, out = (np.asarray(x, dtype=np.float64) for x in (position, velocity, acceleration))
+    brake = np.broadcast_to(np.asarray(brake_mps2, dtype=np.float64), out.shape)
+    w_high = _fence_speed_limit(np.asarray(high) - p, brake, step_s)  # the speed up each axis allowed after the step
+    w_low = _fence_speed_limit(p - np.asarray(low), brake, step_s)  # ... and down it
+    # Braking one axis shrinks the speed the cap leaves the others: check again until nothing changes (each pass only
+    # reduces outward accelerations, so this ends in a pass or two).
+    for _ in range(4):
+        v_next = v + out * step_s
+        speed = np.sqrt((v_next * v_next).sum(-1, keepdims=True))
+        v_next = v_next * np.minimum(1.0, v_max_mps / np.maximum(speed, 1e-12))
+        before = out
+        out = np.where(v_next > w_high + 1e-12, np.maximum(np.minimum(out, (w_high - v) / step_s), -brake), out)
+        out = np.where(v_next < -w_low - 1e-12, np.minimum(np.maximum(out, (-w_low - v) / step_s), brake), out)
+        if np.array_equal(out, before):
+            break
+    return out
 
 
 def enforce_envelope(
@@ -219,6 +232,7 @@ def enforce_envelope(
     lookahead_s: float = 0.1,
     fence_low: np.ndarray | None = None,
     fence_high: np.ndarray | None = None,
+    top_speed_mps: float | None = None,
 ) -> EnvelopeResult:
     """One acceleration setpoint (world frame) for a UAV at `position` with `velocity`, put inside the envelope:
 
@@ -227,10 +241,11 @@ def enforce_envelope(
     3. faster than v_max (beyond a 0.1 % tolerance for float32 telemetry): no acceleration that adds speed, and
        braking back to v_max within the lookahead;
     4. the geofence (`fence_braking`, the box [fence_low, fence_high], by default the limits' fence with the
-       minimum altitude): braking early enough to stop at it, at the axis limits.
+       minimum altitude): braking as late as still stops the UAV inside it, at the axis limits.
 
     `lookahead_s` is the control period the setpoint holds for (0.1 s, the world's step; a real vehicle's
-    controller is continuous, for which this is conservative)."""
+    controller is continuous, for which braking from the next period on is conservative). `top_speed_mps` is the
+    fastest the vehicle can go, which the fence's prediction counts on (default: the limits' v_max)."""
     axis = np.asarray(limits.a_max_axis_mps2, dtype=np.float64)
     p, v, a = (np.asarray(x, dtype=np.float64).reshape(3) for x in (position, velocity, acceleration))
     if not (np.isfinite(p).all() and np.isfinite(v).all()):
@@ -252,7 +267,8 @@ def enforce_envelope(
             speed_limited = True
     low = limits.fence_low if fence_low is None else np.asarray(fence_low, dtype=np.float64)
     high = limits.fence_high if fence_high is None else np.asarray(fence_high, dtype=np.float64)
-    fenced_a = fence_braking(p, v, out, low, high, axis, lookahead_s)
+    top_speed = limits.v_max_mps if top_speed_mps is None else top_speed_mps
+    fenced_a = fence_braking(p, v, out, low, high, axis, lookahead_s, top_speed)
     fenced = bool(np.any(np.abs(fenced_a - out) > 1e-12))
     if fenced:
         norm = float(np.sqrt(fenced_a @ fenced_a))

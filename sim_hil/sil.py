@@ -19,6 +19,7 @@ starts late or again asks it for the episode being flown.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -37,7 +38,7 @@ import numpy as np
 from swarmnav.policies import shipped_policy
 from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.limits import load_limits
+from swarmnav.runtime.limits import load_limits, write_limits
 from swarmnav.runtime.mission import make_mission, write_mission
 from swarmnav.runtime.mission_store import MissionStore
 from swarmnav.runtime.reports import write_report_json
@@ -184,6 +185,16 @@ class SilHarness:
                 child.proc.kill()
                 child.proc.wait()
 
+    def _envelope_args(self) -> list[str]:
+        """`--limits FILE` for the bridges and the vehicles: the operator's file. Without the geofence (a step-by-step
+        comparison with `swarmnav eval`, whose world has none) their fence is widened too; every other limit stays."""
+        if self.geofence:
+            return [] if self.limits_path is None else ["--limits", str(self.limits_path)]
+        limits = load_limits(self.limits_path)
+        unfenced = dataclasses.replace(limits, geofence_min_m=(-1000.0,) * 3, geofence_max_m=(1000.0,) * 3,
+                                       min_altitude_m=-1000.0)  # fmt: skip
+        return ["--limits", str(write_limits(unfenced, self.work_dir / "limits-no-geofence.json"))]
+
     def _cpu_times(self) -> dict[str, float]:
         """CPU seconds (user + system) each child has used so far."""
         import psutil
@@ -240,10 +251,14 @@ class SilHarness:
             runtimes = [f"vehicle{i + 1}" for i in range(n)]
             for i in range(n):
                 self._spawn(f"runtime{i + 1}", fly + ["--vehicle", str(i + 1)])
+        # The bridges and the vehicles enforce the same envelope as the runtime, with the same stream rate asked for;
+        # at the end the harness stops everything, so a bridge leaves its vehicle holding rather than landing it.
+        envelope = self._envelope_args()
         for i in range(n):
             self._spawn(f"bridge{i + 1}", [
                 "-m", "swarmnav.cli", "bridge", "--vehicle", str(i + 1), "--swarm", self.swarm,
                 "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port),
+                "--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold", *envelope,
             ])  # fmt: skip
         trajectories = self.work_dir / "trajectories.npz"
         world = self._spawn("vehicles", [
@@ -252,7 +267,7 @@ class SilHarness:
             "--seed", str(self.seed), "--episodes", str(self.episodes),
             "--clock", self.clock, "--swarm", self.swarm, "--runtimes", *runtimes, "--zenoh-port", str(zenoh_port),
             "--vehicle-port-base", str(vehicle_base), "--gcs-port-base", str(gcs_base),
-            "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz),
+            "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz), *envelope,
         ], stdout=subprocess.PIPE)  # fmt: skip
         cpu_start = self._cpu_times()
         cpu_end: dict[str, float] = {}

@@ -25,6 +25,7 @@ from dataclasses import asdict
 import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.limits import load_limits
 from swarmnav.runtime.wire import mission_ack_key, mission_key
 from swarmnav.runtime.zenoh_session import open_session
 from swarmnav.sim_hil.metrics import EpisodeResult
@@ -98,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect-timeout", type=float, default=60.0, help="s for every vehicle to be armed in OFFBOARD")
     p.add_argument("--trajectories", required=True, help="where to save every episode's trajectory (.npz)")
     p.add_argument("--position-rate", type=float, default=50.0, help="LOCAL_POSITION_NED rate, Hz (realtime)")
+    p.add_argument("--limits", default=None, help="the vehicles' envelope (limits file, runtime/limits.py)")
     args = p.parse_args(argv)
 
     stop = threading.Event()
@@ -108,10 +110,13 @@ def main(argv: list[str] | None = None) -> int:
     def on_end(result: EpisodeResult) -> None:
         _emit({"event": "episode", "index": len(swarm.results), "result": result.to_json()})
 
+    # The harness: episodes from the scenario's starts in the air; on the lockstep clock episode 0 waits until every
+    # vehicle is armed in OFFBOARD, so that all start together as in training.
     swarm = SimulatedSwarm(
         scenario_config(args.scenario, args.uavs, args.obstacles, args.placement), seed=args.seed, clock=args.clock,
-        episodes=args.episodes, position_rate_hz=args.position_rate, vehicle_port_base=args.vehicle_port_base,
-        gcs_port_base=args.gcs_port_base, swarm=args.swarm, on_episode_start=announcer.announce, on_episode_end=on_end,
+        episodes=args.episodes, start="air", limits=load_limits(args.limits), start_when_offboard=args.clock == "lockstep",
+        position_rate_hz=args.position_rate, vehicle_port_base=args.vehicle_port_base, gcs_port_base=args.gcs_port_base,
+        swarm=args.swarm, on_episode_start=announcer.announce, on_episode_end=on_end,
     )  # fmt: skip
     code = 0
     try:
@@ -121,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             if stop.is_set():
                 code = 130
                 break
-            if not swarm.started and time.monotonic() - t0 > args.connect_timeout:
+            if not swarm.all_offboard_once and time.monotonic() - t0 > args.connect_timeout:
                 modes = ", ".join(f"{s.system_id}: {'armed' if s.armed else 'disarmed'} {s.mode}" for s in swarm.vehicle_status())
                 raise SwarmnavError(f"not every vehicle was armed in OFFBOARD within {args.connect_timeout:g} s ({modes})")
         trajectories = swarm.trajectories

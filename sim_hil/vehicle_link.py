@@ -1,9 +1,12 @@
-"""One simulated PX4 autopilot's MAVLink side: its UDP link, streams, commands, flight modes and setpoints.
+"""One simulated PX4 vehicle's MAVLink side: its UDP link, streams, commands, parameters, missions and setpoints.
 
-A `VehicleLink` speaks MAVLink 2 as system `index + 1`, component 1 (MAV_COMP_ID_AUTOPILOT1),
-on one UDP socket. It knows nothing about episodes or clocks: `SimulatedSwarm`
-(sim_hil/vehicles.py) owns the world, tells each link the vehicle's state and time, and asks it
-for the acceleration to fly at every world step. docs/VEHICLES.md describes the behaviour.
+A `VehicleLink` speaks MAVLink 2 as system `index + 1`, component 1 (MAV_COMP_ID_AUTOPILOT1), on one
+UDP socket, as PX4 SITL's onboard link does (bridge/px4.py has PX4's contract: modes, masks, ports,
+parameter names, stream rates). Its `Autopilot` (sim_hil/autopilot.py) decides; this module only
+translates: MAVLink in -> commands and setpoints, state -> MAVLink out. It knows nothing about
+episodes or clocks: `SimulatedSwarm` (sim_hil/vehicles.py) owns the world, tells each link the
+vehicle's state and time, and asks it for the acceleration to fly at every world step.
+docs/VEHICLES.md describes the behaviour.
 """
 
 from __future__ import annotations
@@ -18,68 +21,18 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from swarmnav.bridge.frames import local_ned_to_world_position, ned_to_world, world_position_to_local_ned, world_to_ned
-from swarmnav.sim_hil.scenario import WorldConfig
+from swarmnav.bridge import px4
+from swarmnav.bridge.frames import ned_to_world, world_position_to_local_ned, world_to_ned
+from swarmnav.sim_hil.arena_frame import ArenaFrame
+from swarmnav.sim_hil.autopilot import ACCEPTED, DENIED, UNSUPPORTED, Autopilot, CommandResult
+from swarmnav.sim_hil.flight_control import TrajectorySetpoint, body_to_ned
+from swarmnav.sim_hil.vehicle_mission import MissionServer
+from swarmnav.sim_hil.vehicle_params import ParameterStore
 
-# PX4 custom modes: custom_mode = main_mode << 16 | sub_mode << 24 (px4_custom_mode.h).
-PX4_MAIN_MODE_AUTO = 4
-PX4_MAIN_MODE_OFFBOARD = 6
-PX4_SUB_MODE_AUTO_LOITER = 3
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    return (main_mode << 16) | (sub_mode << 24)
-
-
-HOLD = "HOLD"
-OFFBOARD = "OFFBOARD"
-CUSTOM_MODES = {HOLD: px4_custom_mode(PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER), OFFBOARD: px4_custom_mode(6)}
-assert CUSTOM_MODES == {HOLD: 50593792, OFFBOARD: 393216}
-
-# PX4's offboard rules: setpoints at >= 2 Hz for more than 1 s before entering; COM_OF_LOSS_T = 1.0 s.
-OFFBOARD_MAX_SETPOINT_GAP_S = 0.5
-OFFBOARD_MIN_STREAM_S = 1.0
-OFFBOARD_LOSS_S = 1.0
-
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits (set = ignore that field).
-_IGNORE_POSITION, _IGNORE_VELOCITY, _IGNORE_ACCELERATION = 0b111, 0b111 << 3, 0b111 << 6
-_FORCE_SETPOINT = 1 << 9
-TYPE_MASK_ACCELERATION = 3135  # what MAVSDK set_acceleration_ned and mavros setpoint_accel send
-TYPE_MASK_POSITION_VELOCITY = 2496  # MAVSDK set_position_velocity_ned
-
-# Tracking controller for position/velocity setpoints: critically damped, natural frequency 2 rad/s.
-TRACKING_KP = 4.0
-TRACKING_KD = 4.0
-
-EARTH_RADIUS_M = 6_378_137.0
-
-
-@dataclass(frozen=True)
-class Home:
-    """The geodetic position of the local NED origin: the arena's corner, on its floor."""
-
-    latitude_deg: float = 47.397742  # PX4 SITL's default home (PX4_HOME_LAT/LON/ALT), Zurich
-    longitude_deg: float = 8.545594
-    altitude_m: float = 488.0  # AMSL
-
-    def global_from_ned(self, ned: np.ndarray) -> tuple[float, float, float]:
-        """(lat deg, lon deg, alt m AMSL) of a NED offset from home: flat earth, fine over an arena of metres."""
-        lat = self.latitude_deg + math.degrees(float(ned[0]) / EARTH_RADIUS_M)
-        lon = self.longitude_deg + math.degrees(float(ned[1]) / (EARTH_RADIUS_M * math.cos(math.radians(self.latitude_deg))))
-        return lat, lon, self.altitude_m - float(ned[2])
-
-
-PX4_SITL_HOME = Home()
-
-# Streams: message id -> default rate in Hz (0 = off). The position-rate ones are the "state messages".
-STATE_MESSAGES = (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)  # fmt: skip
-SLOW_STREAMS_HZ = {
-    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
-    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
-}
+_ID = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in px4.ONBOARD_STREAM_RATES_HZ}
+# Sent together after every lockstep world step (LOCAL_POSITION_NED last: the flyer answers it). The other
+# streams keep their schedules whatever the clock.
+STEP_MESSAGES = (_ID["ATTITUDE"], _ID["GLOBAL_POSITION_INT"], _ID["LOCAL_POSITION_NED"])
 
 # Everything present, enabled and healthy, the pre-arm check included (MAVSDK: health all ok, armable).
 SENSORS = (
@@ -88,83 +41,22 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
     | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
     | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_PREARM_CHECK | mavlink.MAV_SYS_STATUS_GEOFENCE
 )  # fmt: skip
-
 CAPABILITIES = (
-    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
 )  # fmt: skip
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
-
-ACCEPTED, DENIED, UNSUPPORTED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED
-
-
-@dataclass(frozen=True)
-class Setpoint:
-    """A decoded SET_POSITION_TARGET_LOCAL_NED, in the world frame; None = that field is ignored."""
-
-    time_boot_ms: int
-    position: np.ndarray | None
-    velocity: np.ndarray | None
-    acceleration: np.ndarray | None
-
-
-def decode_setpoint(msg, origin_ned: np.ndarray) -> Setpoint | None:
-    """The setpoint of a SET_POSITION_TARGET_LOCAL_NED, or None if this vehicle cannot fly it.
-
-    Flown: MAV_FRAME_LOCAL_NED, each of position / velocity / acceleration used as a whole
-    (all three axes) or ignored, not a force setpoint. Yaw and yaw rate are ignored: the UAV is a sphere.
-    """
-    mask = int(msg.type_mask)
-    if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or mask & _FORCE_SETPOINT:
-        return None
-    fields = []
-    for bits, values in ((_IGNORE_POSITION, (msg.x, msg.y, msg.z)), (_IGNORE_VELOCITY, (msg.vx, msg.vy, msg.vz)),
-                         (_IGNORE_ACCELERATION, (msg.afx, msg.afy, msg.afz))):  # fmt: skip
-        if mask & bits == bits:
-            fields.append(None)
-        elif mask & bits == 0 and all(math.isfinite(x) for x in values):
-            fields.append(np.asarray(values, dtype=np.float64))
-        else:
-            return None  # partly used, or not finite
-    position, velocity, acceleration = fields
-    if position is None and velocity is None and acceleration is None:
-        return None
-    return Setpoint(
-        time_boot_ms=int(msg.time_boot_ms),
-        position=None if position is None else local_ned_to_world_position(position, origin_ned),
-        velocity=None if velocity is None else ned_to_world(velocity),
-        acceleration=None if acceleration is None else ned_to_world(acceleration),
-    )
-
-
-def _limit_norm(a: np.ndarray, limit: float) -> np.ndarray:
-    norm = float(np.sqrt((a * a).sum()))
-    return a * (limit / norm) if norm > limit else a
-
-
-def braking_acceleration(velocity: np.ndarray, config: WorldConfig) -> np.ndarray:
-    """Stop as fast as a_max allows, then stay: the hover of a point mass without gravity."""
-    return _limit_norm(-np.asarray(velocity, dtype=np.float64) / config.dt_s, config.a_max_mps2)
-
-
-def setpoint_acceleration(sp: Setpoint, position: np.ndarray, velocity: np.ndarray, config: WorldConfig) -> np.ndarray:
-    """World-frame acceleration (m/s^2) that flies a setpoint from the current state.
-
-    Acceleration only: the setpoint itself (the world clips it per axis like a policy action).
-    Position (+ velocity, + acceleration feed-forward): PD tracking; velocity only: reach it in one
-    step. Tracking output is limited to a_max in norm.
-    """
-    if sp.position is None and sp.velocity is None:
-        return sp.acceleration
-    a = np.zeros(3) if sp.acceleration is None else sp.acceleration.copy()
-    if sp.position is not None:
-        v_target = np.zeros(3) if sp.velocity is None else sp.velocity
-        a += TRACKING_KP * (sp.position - position) + TRACKING_KD * (v_target - velocity)
-    else:
-        a += (sp.velocity - velocity) / config.dt_s
-    return _limit_norm(a, config.a_max_mps2)
+BATTERY_CELL_MV = 4050  # 4S, 16.2 V
+STATUSTEXT_REPEAT_S = 5.0  # the same complaint (an unsupported setpoint at 20 Hz) at most this often
+_ON_REQUEST = (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+               mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)  # fmt: skip
+# HEARTBEAT base_mode bits besides CUSTOM_MODE_ENABLED and SAFETY_ARMED, as PX4 sets them (pymavlink's px4_map agrees)
+_BASE_MODE_AUTO = (mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                   | mavlink.MAV_MODE_FLAG_AUTO_ENABLED)  # fmt: skip
 
 
 @dataclass
@@ -172,22 +64,28 @@ class VehicleStats:
     """Counters of one vehicle's link, for reports and tests."""
 
     messages_received: int = 0
+    messages_refused: int = 0  # valid frames whose content could not be handled (a STATUSTEXT says why)
     messages_sent: int = 0
     send_errors: int = 0
     commands_received: int = 0
     setpoints_received: int = 0  # for this system, any content
-    setpoints_ignored: int = 0  # arrived while disarmed or not in OFFBOARD (still count as a live stream)
-    setpoints_unsupported: int = 0  # a frame or type_mask this vehicle does not fly
+    setpoints_ignored: int = 0  # valid, but arrived while disarmed or not in OFFBOARD (still a live stream for OFFBOARD)
+    setpoints_unsupported: int = 0  # a frame, mask or value this vehicle does not fly (a STATUSTEXT says why)
     setpoints_echoed: int = 0  # echoed the time_boot_ms of the latest LOCAL_POSITION_NED (lockstep)
-    offboard_losses: int = 0  # OFFBOARD -> HOLD after COM_OF_LOSS_T without setpoints
+    attitude_targets_refused: int = 0  # SET_ATTITUDE_TARGET: a point mass has no attitude to fly
+    offboard_losses: int = 0  # the COM_OBL_RC_ACT failsafe after COM_OF_LOSS_T without setpoints
+    envelope_interventions: int = 0  # accelerations the limits file changed (clamp, speed, fence, brake)
+    crashes: int = 0
 
 
 @dataclass(frozen=True)
 class VehicleStatus:
     system_id: int
     armed: bool
-    mode: str  # HOLD or OFFBOARD
+    mode: str  # a bridge/px4.py mode name: HOLD, OFFBOARD, TAKEOFF, LAND, RTL, MISSION, ...
     custom_mode: int
+    landed_state: int  # MAV_LANDED_STATE
+    crashed: str | None  # what it collided with, until the next episode
 
 
 @dataclass
@@ -239,11 +137,20 @@ class _DatagramWriter:
             link.stats.send_errors += 1
 
 
+def _float_of_int(value: int) -> float:
+    """PX4 sends integer parameters bytewise: the int32's bytes in PARAM_VALUE's float field."""
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def _int_of_float(value: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", value))[0]
+
+
 class VehicleLink:
     """One simulated PX4 vehicle's MAVLink endpoint.
 
     clock_ms() is the vehicle's boot clock (time_boot_ms): wall time since boot in realtime,
-    simulated time in lockstep. Arrival times for the offboard-entry rule are wall times (`now_s`).
+    simulated time in lockstep; `now_s` arguments are wall times (the link's stream schedules).
     The peer starts as `remote` (PX4 SITL's 14540 + i) and follows whoever spoke last, as PX4 does.
     """
 
@@ -252,89 +159,168 @@ class VehicleLink:
         index: int,
         sock: socket.socket,
         remote: tuple[str, int],
-        config: WorldConfig,
+        frame: ArenaFrame,
         *,
         clock_ms: Callable[[], int],
         position_rate_hz: float,
-        home: Home = PX4_SITL_HOME,
+        start_position: np.ndarray,
+        in_air: bool,
+        armed: bool,
         origin_ned=(0.0, 0.0, 0.0),
+        speed_factor: float = 1.0,
     ) -> None:
         self.index = index
+        self.speed_factor = speed_factor  # vehicle seconds per wall second (PX4_SIM_SPEED_FACTOR)
         self.system_id = index + 1
         self.sock = sock
         self.peer = remote
-        self.config = config
+        self._peer_spoke = False  # nobody has spoken from `peer` yet
+        self.frame = frame
+        self.config = frame.config
         self.clock_ms = clock_ms
-        self.home = home
         self.origin_ned = np.asarray(origin_ned, dtype=np.float64)
         self.stats = VehicleStats()
         self._writer = _DatagramWriter(self)
-        self.mav = mavlink.MAVLink(self._writer, srcSystem=self.system_id, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        self.mav = mavlink.MAVLink(self._writer, srcSystem=self.system_id, srcComponent=px4.AUTOPILOT_COMPONENT_ID)
         self.mav.robust_parsing = True
-        self.armed = False
-        self.mode = HOLD
-        self.latest_setpoint: Setpoint | None = None  # kept in every mode, flown only armed in OFFBOARD (as PX4)
-        self.step_setpoint: Setpoint | None = None  # the one echoing state_time_ms (lockstep)
+        self.params = ParameterStore(frame.limits, self.system_id)
+        self.mission = MissionServer(self.mav, self.system_id, self.mav.send, self.say, self._on_new_mission)
+        self.autopilot = Autopilot(self.system_id, frame, self.params, lambda: self.mission.items, start_position,
+                                   in_air=in_air, armed=armed)  # fmt: skip
+        self._position, self._velocity = np.asarray(start_position, dtype=np.float64).copy(), np.zeros(3)
+        self.step_setpoint: TrajectorySetpoint | None = None  # the one echoing state_time_ms (lockstep)
         self.state_time_ms: int | None = None  # time_boot_ms of the latest LOCAL_POSITION_NED sent
         # Setpoint latency: when each recent LOCAL_POSITION_NED left, and, per setpoint that echoes one,
         # the time from that send to the setpoint's arrival (first echo only).
         self._state_sent_s: dict[int, float] = {}
         self.latencies_s: list[float] = []
-        self._position, self._velocity = np.zeros(3), np.zeros(3)  # world frame, set by set_state
-        self._stream_start_s: float | None = None
-        self._last_setpoint_s: float | None = None  # wall
-        self._last_setpoint_ms: int | None = None  # vehicle clock
-        self._default_hz = {**SLOW_STREAMS_HZ, **{m: position_rate_hz for m in STATE_MESSAGES}}
+        self._last_setpoint_s: float | None = None  # wall time of the latest valid setpoint
+        self._said_at: dict[str, float] = {}
+        self._statustext_id = 0
+        self._default_hz = {_ID[name]: hz for name, hz in px4.ONBOARD_STREAM_RATES_HZ.items()}
+        self._default_hz[_ID["LOCAL_POSITION_NED"]] = position_rate_hz
         self.streams = {m: _Stream(1.0 / hz if hz > 0 else None) for m, hz in self._default_hz.items()}
-        self._params = [("COM_OF_LOSS_T", OFFBOARD_LOSS_S, mavlink.MAV_PARAM_TYPE_REAL32),
-                        ("MAV_COMP_ID", 1, mavlink.MAV_PARAM_TYPE_INT32),
-                        ("MAV_SYS_ID", self.system_id, mavlink.MAV_PARAM_TYPE_INT32)]  # fmt: skip
+        self._senders = {
+            _ID["HEARTBEAT"]: self._heartbeat, _ID["SYS_STATUS"]: self._sys_status,
+            _ID["EXTENDED_SYS_STATE"]: self._extended_sys_state, _ID["ATTITUDE"]: self._attitude,
+            _ID["ATTITUDE_QUATERNION"]: self._attitude_quaternion, _ID["LOCAL_POSITION_NED"]: self._local_position_ned,
+            _ID["GLOBAL_POSITION_INT"]: self._global_position_int, _ID["ODOMETRY"]: self._odometry,
+            _ID["GPS_RAW_INT"]: self._gps_raw_int, _ID["BATTERY_STATUS"]: self._battery_status,
+            _ID["HOME_POSITION"]: self._home_position, _ID["TIMESYNC"]: self._timesync_request,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+        }  # fmt: skip
+        self._mission_current_due_s = 0.0
+        self._reported = self._state_signature()
 
     # -- state -------------------------------------------------------------------------------
     @property
+    def armed(self) -> bool:
+        return self.autopilot.armed
+
+    @property
+    def mode(self) -> str:
+        return self.autopilot.mode.name
+
+    @property
     def flying_offboard(self) -> bool:
-        return self.armed and self.mode == OFFBOARD
+        return self.autopilot.flying_offboard and self.autopilot.state.crashed is None
 
     @property
     def custom_mode(self) -> int:
-        return CUSTOM_MODES[self.mode]
+        return self.autopilot.mode.custom_mode
 
     def status(self) -> VehicleStatus:
-        return VehicleStatus(self.system_id, self.armed, self.mode, self.custom_mode)
+        ap = self.autopilot
+        return VehicleStatus(self.system_id, ap.armed, ap.mode.name, ap.mode.custom_mode, ap.landed_state(), ap.state.crashed)
 
-    def offboard_signal_ok(self, now_s: float) -> bool:
-        """PX4's entry rule: setpoints arriving at >= 2 Hz, without a gap, for more than 1 s."""
-        if self._last_setpoint_s is None or now_s - self._last_setpoint_s > OFFBOARD_MAX_SETPOINT_GAP_S:
-            return False
-        return self._last_setpoint_s - self._stream_start_s > OFFBOARD_MIN_STREAM_S
+    def say(self, severity: int, text: str) -> None:
+        """A STATUSTEXT to the peer; the same text at most every STATUSTEXT_REPEAT_S. A text longer than one
+        message's 50 characters goes in chunks of one id (MAVLink 2's STATUSTEXT id / chunk_seq, as PX4 sends them)."""
+        now = time.monotonic()
+        if now - self._said_at.get(text, -math.inf) < STATUSTEXT_REPEAT_S:
+            return
+        self._said_at[text] = now
+        data = text.encode()
+        if len(data) < 50:
+            self._send(self.mav.statustext_encode(severity, data))
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        chunks = [data[i : i + 50] for i in range(0, len(data), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")  # the terminating chunk: shorter than 50
+        for seq, chunk in enumerate(chunks):
+            self._send(self.mav.statustext_encode(severity, chunk, self._statustext_id, seq))
+
+    def _state_signature(self) -> tuple:
+        ap = self.autopilot
+        return ap.armed, ap.mode, ap.landed_state()
+
+    def _report_changes(self) -> None:
+        """STATUSTEXTs the autopilot queued, and at once a HEARTBEAT / EXTENDED_SYS_STATE when its state changed."""
+        ap = self.autopilot
+        for severity, text in ap.messages:
+            self.say(severity, text)
+        ap.messages.clear()
+        self.stats.offboard_losses = ap.offboard_losses
+        self.stats.envelope_interventions = ap.envelope_interventions
+        signature = self._state_signature()
+        if ap.changed or signature != self._reported:
+            ap.changed = False
+            self._reported = signature
+            self.send_message(_ID["HEARTBEAT"])  # tell the change now, not in up to 1 s
+            self.send_message(_ID["EXTENDED_SYS_STATE"])
 
     def check_offboard_loss(self) -> bool:
-        """OFFBOARD without a setpoint for COM_OF_LOSS_T on the vehicle clock -> HOLD. True if it switched."""
-        if self.mode != OFFBOARD:
-            return False
-        if self._last_setpoint_ms is not None and self.clock_ms() - self._last_setpoint_ms <= OFFBOARD_LOSS_S * 1000:
-            return False
-        self.mode = HOLD
-        self.stats.offboard_losses += 1
-        self.send_message(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
-        return True
+        """OFFBOARD without a setpoint for COM_OF_LOSS_T on the vehicle clock: the failsafe. True if it acted."""
+        acted = self.autopilot.check_offboard_loss(self.clock_ms())
+        if acted:
+            self._report_changes()
+        return acted
 
     def offboard_loss_due_s(self) -> float | None:
         """Wall time of the next possible offboard loss when the clock is the wall clock."""
-        if self.mode != OFFBOARD or self._last_setpoint_s is None:
+        if not self.autopilot.flying_offboard or self._last_setpoint_s is None:
             return None
-        return self._last_setpoint_s + OFFBOARD_LOSS_S + 2e-3  # past the millisecond truncation of clock_ms
+        # past the millisecond truncation of clock_ms
+        return self._last_setpoint_s + self.params["COM_OF_LOSS_T"] / self.speed_factor + 2e-3
 
+    # -- the world -----------------------------------------------------------------------------
     def action(self, position: np.ndarray, velocity: np.ndarray, *, lockstep: bool) -> np.ndarray:
         """The world's normalised action u in [-1, 1]^3 for the next step."""
-        sp = self.latest_setpoint
-        if lockstep and self.step_setpoint is not None:
-            sp = self.step_setpoint
-        if self.flying_offboard and sp is not None:
-            a = setpoint_acceleration(sp, position, velocity, self.config)
-        else:
-            a = braking_acceleration(velocity, self.config)
+        offboard = self.step_setpoint if lockstep and self.step_setpoint is not None else None
+        a = self.autopilot.acceleration(position, velocity, self.config.dt_s, offboard)
         return np.clip(a / self.config.a_max_mps2, -1.0, 1.0)
+
+    def set_state(self, position: np.ndarray, velocity: np.ndarray) -> None:
+        """The vehicle's current world-frame state, used by every state message sent after this call."""
+        self._position, self._velocity = position, velocity
+
+    def after_step(self, position: np.ndarray, velocity: np.ndarray) -> None:
+        """After a world step: the land detector, auto-disarm, mission progress; then tell what changed."""
+        self.set_state(position, velocity)
+        for event in self.autopilot.after_step(position, velocity, self.clock_ms()):
+            if event.kind == "mission_reached":
+                self._send(self.mav.mission_item_reached_encode(event.seq))
+                self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
+            elif event.kind in ("mission_current", "mission_done"):
+                self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
+        self._report_changes()
+
+    def crash(self, kind: str) -> None:
+        if self.autopilot.state.crashed is None:
+            self.stats.crashes += 1
+        self.autopilot.crash(kind)
+        self._report_changes()
+
+    def restore(self, position: np.ndarray, *, armed: bool) -> None:
+        """The harness starts an episode with this vehicle at `position` (in the air)."""
+        self.set_state(position, np.zeros(3))
+        self.autopilot.restore(position, self.clock_ms(), armed=armed)
+        if self.autopilot.flying_offboard:
+            self._last_setpoint_s = time.monotonic()
+        self._report_changes()
 
     # -- receiving ---------------------------------------------------------------------------
     def receive(self, now_s: float) -> None:
@@ -351,118 +337,232 @@ class VehicleLink:
             mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mavlink.HEADER_LEN_V1 + 2
             mav.have_prefix_error = False
             msgs = mav.parse_buffer(data) or []
-            good = [m for m in msgs if m.get_type() != "BAD_DATA"]
-            if good and addr != self.peer:
-                self.peer = addr  # reply to whoever spoke last, like PX4
-                self.send_message(mavlink.MAVLINK_MSG_ID_HEARTBEAT)  # a new peer knows us at once, not in up to 1 s
+            good = [m for m in msgs if m.get_type() not in ("BAD_DATA", "UNKNOWN")]
+            if good and (addr != self.peer or not self._peer_spoke):
+                self.peer, self._peer_spoke = addr, True  # reply to whoever spoke last, like PX4
+                self.send_message(_ID["HEARTBEAT"])  # a new peer knows us at once, not in up to 1 s
             for msg in good:
                 self.stats.messages_received += 1
-                self._handle(msg, now_s)
+                try:
+                    self._handle(msg, now_s)
+                except Exception as exc:  # a frame with a valid CRC and absurd content must not stop the vehicle
+                    self.stats.messages_refused += 1
+                    self.say(mavlink.MAV_SEVERITY_WARNING, f"{msg.get_type()} not handled: {exc}")
+            self._report_changes()
+
+    def _for_me(self, msg, component: bool = True) -> bool:
+        if getattr(msg, "target_system", None) not in (0, self.system_id):
+            return False  # another system's, or a message with no target (another vehicle's MISSION_CURRENT, ...)
+        return not component or getattr(msg, "target_component", 0) in (0, px4.AUTOPILOT_COMPONENT_ID)
 
     def _handle(self, msg, now_s: float) -> None:
         kind = msg.get_type()
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
-            if msg.target_system in (0, self.system_id):
-                self._on_setpoint(msg, now_s)
+            if self._for_me(msg, component=False):
+                self._on_setpoint(msg, now_s, self._decode_local_setpoint(msg))
+        elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
+            if self._for_me(msg, component=False):
+                self._on_setpoint(msg, now_s, self._decode_global_setpoint(msg))
+        elif kind == "SET_ATTITUDE_TARGET":
+            if self._for_me(msg, component=False):
+                self.stats.attitude_targets_refused += 1
+                self.say(mavlink.MAV_SEVERITY_WARNING, "SET_ATTITUDE_TARGET refused: no attitude to fly here")
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
-            if msg.target_system in (0, self.system_id) and msg.target_component in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            if self._for_me(msg):
                 self.stats.commands_received += 1
-                before = (self.armed, self.mode)
-                result = self._on_command(msg, now_s)
-                self._send(self.mav.command_ack_encode(msg.command, result, 0, 0, sender[0], sender[1]))
-                self._after_ack(msg, result, sender)
-                if (self.armed, self.mode) != before:
-                    self.send_message(mavlink.MAVLINK_MSG_ID_HEARTBEAT)  # tell the change now, not in up to 1 s
-        elif kind == "PARAM_REQUEST_LIST" and msg.target_system in (0, self.system_id):
-            for i in range(len(self._params)):
-                self._send_param(i)
-        elif kind == "PARAM_REQUEST_READ" and msg.target_system in (0, self.system_id):
-            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
-            names = [p[0] for p in self._params]
-            index = msg.param_index if 0 <= msg.param_index < len(names) else (names.index(name) if name in names else -1)
-            if index >= 0:
-                self._send_param(index)
-        elif kind == "PARAM_SET" and msg.target_system in (0, self.system_id):
-            names = [p[0] for p in self._params]
-            name = msg.param_id.rstrip("\x00")
-            if name in names:  # read-only: answer with the unchanged value (the protocol's refusal)
-                self._send_param(names.index(name))
-        elif kind == "MISSION_REQUEST_LIST" and msg.target_system in (0, self.system_id):
-            self._send(self.mav.mission_count_encode(sender[0], sender[1], 0, msg.mission_type))
+                result = self._on_command(msg, kind == "COMMAND_INT")
+                self._send(self.mav.command_ack_encode(msg.command, result.result, 0, 0, sender[0], sender[1]))
+                if result.text:
+                    self.say(result.severity, result.text)
+                self._after_ack(msg, result.result)
+        elif kind == "SET_MODE":  # the old message: PX4 turns it into DO_SET_MODE and acknowledges that
+            if msg.target_system == self.system_id:
+                result = self._set_mode(msg.base_mode, msg.custom_mode)
+                self._send(self.mav.command_ack_encode(mavlink.MAV_CMD_DO_SET_MODE, result.result, 0, 0, *sender))
+                if result.text:
+                    self.say(result.severity, result.text)
+        elif kind.startswith("PARAM_"):
+            if self._for_me(msg):
+                self._on_param(msg, kind)
+        elif kind.startswith("MISSION_"):
+            if kind == "MISSION_SET_CURRENT":
+                if self._for_me(msg):
+                    result = self._set_mission_current(int(msg.seq))
+                    if result.text:
+                        self.say(mavlink.MAV_SEVERITY_WARNING, result.text)
+            elif self._for_me(msg):
+                self.mission.handle(msg, sender, now_s)
         elif kind == "PING" and msg.target_system == 0 and msg.target_component == 0:
             self._send(self.mav.ping_encode(msg.time_usec, msg.seq, sender[0], sender[1]))
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             self._send(self.mav.timesync_encode(self.clock_ms() * 1_000_000, msg.ts1))
 
-    def _on_setpoint(self, msg, now_s: float) -> None:
+    def _on_new_mission(self) -> None:
+        self.autopilot.mission_changed()
+        self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
+
+    def _set_mission_current(self, seq: int) -> CommandResult:
+        if self.autopilot.navigator.set_current(seq):
+            self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
+            return CommandResult(ACCEPTED)
+        return CommandResult(DENIED, f"Mission item {seq} does not exist ({len(self.mission.items)} items)")
+
+    # -- setpoints ---------------------------------------------------------------------------
+    def _unsupported(self, why: str) -> None:
+        self.stats.setpoints_unsupported += 1
+        self.say(mavlink.MAV_SEVERITY_WARNING, f"Setpoint refused: {why}")
+
+    def _masked(self, mask: int, bits: tuple[int, int, int], values) -> np.ndarray | None:
+        """Three fields, NaN where the type_mask ignores them; None if a used one is infinite."""
+        out = np.array([math.nan if mask & bit else float(v) for bit, v in zip(bits, values)])
+        return None if np.isinf(out).any() else out
+
+    def _decode_local_setpoint(self, msg) -> TrajectorySetpoint | str:
+        """A SET_POSITION_TARGET_LOCAL_NED as PX4 reads it (mavlink_receiver.cpp), or why it is not flown."""
+        mask, frame = int(msg.type_mask), int(msg.coordinate_frame)
+        if frame not in px4.LOCAL_SETPOINT_FRAMES:
+            return f"frame {frame}: PX4 flies LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED and BODY_OFFSET_NED"
+        if mask & px4.FORCE_SETPOINT:
+            return "force setpoints are not supported"
+        p = self._masked(mask, (px4.IGNORE_PX, px4.IGNORE_PY, px4.IGNORE_PZ), (msg.x, msg.y, msg.z))
+        v = self._masked(mask, (px4.IGNORE_VX, px4.IGNORE_VY, px4.IGNORE_VZ), (msg.vx, msg.vy, msg.vz))
+        a = self._masked(mask, (px4.IGNORE_AX, px4.IGNORE_AY, px4.IGNORE_AZ), (msg.afx, msg.afy, msg.afz))
+        if p is None or v is None or a is None:
+            return "a setpoint value is infinite"
+        yaw = self.autopilot.state.yaw_rad
+        here_ned = world_position_to_local_ned(self._position, self.origin_ned)
+        if frame in (px4.FRAME_BODY_NED, px4.FRAME_BODY_OFFSET_NED):  # velocity and acceleration are body-frame
+            v, a = body_to_ned(v, yaw), body_to_ned(a, yaw)
+        if frame == px4.FRAME_LOCAL_OFFSET_NED:
+            p = here_ned + np.nan_to_num(p) + np.where(np.isnan(p), np.nan, 0.0)
+        elif frame == px4.FRAME_BODY_OFFSET_NED:
+            offset = body_to_ned(p, yaw)
+            p = here_ned + np.nan_to_num(offset) + np.where(np.isnan(offset), np.nan, 0.0)
+        position = ned_to_world(p + self.origin_ned)
+        return self._trajectory(msg, position, ned_to_world(v), ned_to_world(a), mask)
+
+    def _decode_global_setpoint(self, msg) -> TrajectorySetpoint | str:
+        mask, frame = int(msg.type_mask), int(msg.coordinate_frame)
+        if frame not in px4.GLOBAL_SETPOINT_FRAMES:
+            return f"frame {frame}: PX4 flies GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT and GLOBAL_TERRAIN_ALT_INT"
+        if mask & px4.FORCE_SETPOINT:
+            return "force setpoints are not supported"
+        v = self._masked(mask, (px4.IGNORE_VX, px4.IGNORE_VY, px4.IGNORE_VZ), (msg.vx, msg.vy, msg.vz))
+        a = self._masked(mask, (px4.IGNORE_AX, px4.IGNORE_AY, px4.IGNORE_AZ), (msg.afx, msg.afy, msg.afz))
+        if v is None or a is None or math.isinf(msg.alt):
+            return "a setpoint value is infinite"
+        altitude = float(msg.alt)
+        if frame != px4.FRAME_GLOBAL_INT:
+            altitude += self.frame.origin.altitude_m + self.autopilot.state.home[2]
+        position = self.frame.origin.world_from_global(msg.lat_int * 1e-7, msg.lon_int * 1e-7, altitude)
+        if mask & px4.IGNORE_PX or mask & px4.IGNORE_PY:
+            position[:2] = math.nan
+        if mask & px4.IGNORE_PZ:
+            position[2] = math.nan
+        return self._trajectory(msg, position, ned_to_world(v), ned_to_world(a), mask)
+
+    @staticmethod
+    def _trajectory(msg, position, velocity, acceleration, mask: int) -> TrajectorySetpoint | str:
+        yaw = math.nan if mask & px4.IGNORE_YAW else float(msg.yaw)
+        rate = math.nan if mask & px4.IGNORE_YAW_RATE else float(msg.yaw_rate)
+        sp = TrajectorySetpoint(position, velocity, acceleration, yaw, rate, int(msg.time_boot_ms))
+        if not sp.flies_something:
+            return "it gives none of position, velocity and acceleration"
+        return sp
+
+    def _on_setpoint(self, msg, now_s: float, sp: TrajectorySetpoint | str) -> None:
         self.stats.setpoints_received += 1
-        sp = decode_setpoint(msg, self.origin_ned)
-        if sp is None:
-            self.stats.setpoints_unsupported += 1
+        if isinstance(sp, str):
+            self._unsupported(sp)
             return
-        if self._last_setpoint_s is None or now_s - self._last_setpoint_s > OFFBOARD_MAX_SETPOINT_GAP_S:
-            self._stream_start_s = now_s
         self._last_setpoint_s = now_s
-        self._last_setpoint_ms = self.clock_ms()
-        self.latest_setpoint = sp
+        self.autopilot.on_offboard_setpoint(sp, self.clock_ms())
         sent = self._state_sent_s.pop(sp.time_boot_ms, None)
         if sent is not None:
             self.latencies_s.append(now_s - sent)
         if sp.time_boot_ms == self.state_time_ms:
             self.step_setpoint = sp
             self.stats.setpoints_echoed += 1
-        if not self.flying_offboard:
+        if not self.autopilot.flying_offboard:
             self.stats.setpoints_ignored += 1
 
-    def _on_command(self, msg, now_s: float) -> int:
-        cmd, p1, p2, p3 = int(msg.command), float(msg.param1), float(msg.param2), float(msg.param3)
-        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p1 not in (0.0, 1.0):
-                return DENIED
-            self.armed = p1 == 1.0  # disarming in flight is accepted (a point mass cannot fall)
-            return ACCEPTED
-        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            if not int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return DENIED
-            if int(p2) == PX4_MAIN_MODE_OFFBOARD:
-                if not self.offboard_signal_ok(now_s):
-                    return DENIED
-                self.mode = OFFBOARD
-                return ACCEPTED
-            if int(p2) == PX4_MAIN_MODE_AUTO and int(p3) == PX4_SUB_MODE_AUTO_LOITER:
-                self.mode = HOLD
-                return ACCEPTED
-            return DENIED  # a mode this vehicle does not fly
-        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-            if not self.armed:
-                return DENIED
-            self.mode = HOLD  # already at altitude: PX4 ends a takeoff in HOLD
-            return ACCEPTED
-        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            return ACCEPTED if self._can_send(int(p1)) else DENIED
-        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return ACCEPTED if int(p1) == 1 else DENIED
-        if cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
-            return ACCEPTED
-        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            msg_id, interval_us = int(p1), p2
-            if msg_id not in self.streams:
-                return DENIED
-            if interval_us < 0:
-                self.streams[msg_id].interval_s = None
-            elif interval_us == 0:
-                hz = self._default_hz[msg_id]
-                self.streams[msg_id].interval_s = 1.0 / hz if hz > 0 else None
-            else:
-                self.streams[msg_id].interval_s = interval_us * 1e-6
-            self.streams[msg_id].next_due_s = 0.0
-            return ACCEPTED
-        if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            return ACCEPTED
-        return UNSUPPORTED
+    # -- commands ----------------------------------------------------------------------------
+    def _set_mode(self, base_mode: float, custom_mode: int) -> CommandResult:
+        if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return CommandResult(DENIED, "Mode change refused: only PX4 custom modes (base_mode bit 1) are supported")
+        return self.autopilot.set_mode(px4.mode_of(custom_mode), self.clock_ms(), px4.mode_name(custom_mode))
 
-    def _after_ack(self, msg, result: int, sender: tuple[int, int]) -> None:
+    def _on_command(self, msg, is_int: bool) -> CommandResult:
+        ap, now_ms = self.autopilot, self.clock_ms()
+        cmd = int(msg.command)
+        p1, p2, p3, p4 = (float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4))
+        if is_int:  # x, y: latitude and longitude * 1e7; z: altitude
+            lat, lon, alt = msg.x * 1e-7, msg.y * 1e-7, float(msg.z)
+            frame = int(msg.frame)
+        else:
+            lat, lon, alt = float(msg.param5), float(msg.param6), float(msg.param7)
+            frame = mavlink.MAV_FRAME_GLOBAL
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = math.isfinite(p2) and round(p2) == px4.ARM_DISARM_FORCE_MAGIC
+            if p1 == 1.0:
+                return ap.arm(force, now_ms)
+            if p1 == 0.0:
+                return ap.disarm(force, now_ms)
+            return CommandResult(UNSUPPORTED, f"Unsupported ARM_DISARM param: {p1:.3f}")
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            return self._set_mode(p1, px4.encode_custom_mode(int(p2), int(p3)) if math.isfinite(p2 + p3) else 0)
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return ap.takeoff(alt, p4, now_ms)
+        if cmd == mavlink.MAV_CMD_NAV_LAND:
+            return ap.land(p4)
+        if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return ap.return_to_launch()
+        if cmd == mavlink.MAV_CMD_DO_REPOSITION:
+            if frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+                alt += self.frame.origin.altitude_m + ap.state.home[2]
+            change_mode = math.isfinite(p2) and int(p2) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+            return ap.reposition(lat, lon, alt, p4, p1, bool(change_mode))
+        if cmd == mavlink.MAV_CMD_MISSION_START:
+            if math.isfinite(p1) and 0 < p1 < 65536 and not ap.navigator.set_current(int(p1)):
+                return CommandResult(DENIED, f"Mission item {int(p1)} does not exist")
+            return ap.set_mode(px4.MISSION, now_ms)
+        if cmd == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            return self._set_mission_current(int(p1) if math.isfinite(p1) and abs(p1) < 65536 else -1)
+        if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+            if not (math.isfinite(p2) and p2 > 0):
+                return CommandResult(DENIED, "DO_CHANGE_SPEED needs a positive speed (param2)")
+            ap.navigator.cruise_mps = p2
+            return CommandResult(ACCEPTED)
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            return CommandResult(ACCEPTED if math.isfinite(p1) and self._can_send(int(p1)) else DENIED)
+        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return CommandResult(ACCEPTED if p1 == 1 else DENIED)
+        if cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+            return CommandResult(ACCEPTED)
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if not (math.isfinite(p1) and math.isfinite(p2)):
+                return CommandResult(DENIED, "SET_MESSAGE_INTERVAL needs a message id and an interval (us)")
+            return self._set_interval(int(p1), p2)
+        if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            return CommandResult(ACCEPTED)
+        return CommandResult(UNSUPPORTED)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> CommandResult:
+        if msg_id not in self.streams:
+            return CommandResult(DENIED, f"No stream of message {msg_id} on this vehicle")
+        stream = self.streams[msg_id]
+        if interval_us < 0:
+            stream.interval_s = None
+        elif interval_us == 0:
+            hz = self._default_hz[msg_id]
+            stream.interval_s = 1.0 / hz if hz > 0 else None
+        else:
+            stream.interval_s = interval_us * 1e-6
+        stream.next_due_s = 0.0
+        return CommandResult(ACCEPTED)
+
+    def _after_ack(self, msg, result: int) -> None:
         """Messages a command asked for go out after its COMMAND_ACK, as PX4 sends them."""
         if result != ACCEPTED:
             return
@@ -472,103 +572,193 @@ class VehicleLink:
         elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self.send_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         elif cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
-            self.send_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            self.send_message(_ID["HOME_POSITION"])
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL and math.isfinite(msg.param1):
             msg_id = int(msg.param1)
             stream = self.streams.get(msg_id)
             interval_us = 0 if stream is None else (-1 if stream.interval_s is None else round(stream.interval_s * 1e6))
             self._send(self.mav.message_interval_encode(msg_id, interval_us))
 
-    def _send_param(self, index: int) -> None:
-        name, value, kind = self._params[index]
-        if kind == mavlink.MAV_PARAM_TYPE_INT32:  # PX4 encodes integers bytewise in the float field
-            value = struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        self._send(self.mav.param_value_encode(name.encode(), float(value), kind, len(self._params), index))
+    # -- parameters (src/modules/mavlink/mavlink_parameters.cpp) ------------------------------------
+    def _on_param(self, msg, kind: str) -> None:
+        params = self.params
+        if kind == "PARAM_REQUEST_LIST":
+            for name in params.names:
+                self._send_param(name)
+        elif kind == "PARAM_REQUEST_READ":
+            if 0 <= msg.param_index < len(params.names):
+                self._send_param(params.names[msg.param_index])
+                return
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
+            if name in params:
+                self._send_param(name)
+            else:  # PX4 sends no PARAM_VALUE for a name it does not have: the client's read times out
+                self.say(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+        elif kind == "PARAM_SET":
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
+            if name not in params:
+                self.say(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+                return
+            value = float(_int_of_float(msg.param_value)) if msg.param_type == mavlink.MAV_PARAM_TYPE_INT32 else msg.param_value
+            refused = params.set(name, value)
+            if refused:
+                self.say(mavlink.MAV_SEVERITY_WARNING, f"[pm] {refused}")
+            self._send_param(name)  # the new value, or the unchanged one: the protocol's answer either way
+
+    def _send_param(self, name: str) -> None:
+        params = self.params
+        value = params[name]
+        if params.kind(name) == "int":
+            kind, field = mavlink.MAV_PARAM_TYPE_INT32, _float_of_int(int(value))
+        else:
+            kind, field = mavlink.MAV_PARAM_TYPE_REAL32, float(value)
+        self._send(self.mav.param_value_encode(name.encode(), field, kind, len(params.names), params.index(name)))
 
     # -- sending -----------------------------------------------------------------------------
     def _send(self, msg) -> None:
         self.mav.send(msg)
 
-    _ON_REQUEST = (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
-
     def _can_send(self, msg_id: int) -> bool:
-        return msg_id in self.streams or msg_id in self._ON_REQUEST
-
-    def set_state(self, position: np.ndarray, velocity: np.ndarray) -> None:
-        """The vehicle's current world-frame state, used by every state message sent after this call."""
-        self._position, self._velocity = position, velocity
+        return msg_id in self.streams or msg_id in _ON_REQUEST
 
     def send_message(self, msg_id: int) -> None:
         """Send one message now (a stream's tick or a request)."""
-        mav = self.mav
-        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-            status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
-            self._send(mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base_mode,
-                                            self.custom_mode, status))  # fmt: skip
-        elif msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-            self._send(mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 100, 16_200, -1, 100, 0, 0, 0, 0, 0, 0))
-        elif msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else mavlink.MAV_LANDED_STATE_ON_GROUND
-            self._send(mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed))
-        elif msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
-            h = self.home  # the arena's corner, at -origin_ned in this vehicle's local frame
-            self._send(mav.home_position_encode(round(h.latitude_deg * 1e7), round(h.longitude_deg * 1e7),
-                                                round(h.altitude_m * 1000), *(-self.origin_ned).tolist(),
-                                                (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0))  # fmt: skip
-        elif msg_id == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
-            h = self.home
-            self._send(mav.gps_global_origin_encode(round(h.latitude_deg * 1e7), round(h.longitude_deg * 1e7),
-                                                    round(h.altitude_m * 1000)))  # fmt: skip
-        elif msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            uid = 0x5357_4E00 + self.system_id  # "SWN" + system id: unique per vehicle
-            self._send(mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                    0, 0, uid))  # fmt: skip
-        elif msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            self._send(mav.attitude_encode(self.clock_ms(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # level, facing north
-        elif msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            from_home = world_to_ned(self._position)  # home is the arena's corner
-            v_cm = np.clip(np.round(world_to_ned(self._velocity) * 100), -32767, 32767).astype(int)
-            lat, lon, alt = self.home.global_from_ned(from_home)
-            relative_mm = round(-float(from_home[2]) * 1000)
-            self._send(mav.global_position_int_encode(self.clock_ms(), round(lat * 1e7), round(lon * 1e7),
-                                                      round(alt * 1000), relative_mm, *v_cm.tolist(), 0))  # fmt: skip
-        elif msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            t = self.clock_ms()
-            if t != self.state_time_ms:
-                self.step_setpoint = None  # a new state asks for a new echo
-            self.state_time_ms = t
-            if t not in self._state_sent_s:
-                self._state_sent_s[t] = time.monotonic()
-                if len(self._state_sent_s) > 512:  # forget states nobody answered
-                    del self._state_sent_s[next(iter(self._state_sent_s))]
-            ned = world_position_to_local_ned(self._position, self.origin_ned)
-            v = world_to_ned(self._velocity)
-            self._send(mav.local_position_ned_encode(t, *ned.tolist(), *v.tolist()))
+        sender = self._senders.get(msg_id)
+        if sender is not None:
+            sender()
+
+    def _heartbeat(self) -> None:
+        ap = self.autopilot
+        base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _BASE_MODE_AUTO
+        if ap.armed:
+            base_mode |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+        self._send(self.mav.heartbeat_encode(int(self.params["MAV_TYPE"]), px4.MAV_AUTOPILOT_PX4, base_mode,
+                                             ap.mode.custom_mode, status))  # fmt: skip
+
+    def _sys_status(self) -> None:
+        self._send(self.mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 100, 16_200, -1, 100, 0, 0, 0, 0, 0, 0))
+
+    def _extended_sys_state(self) -> None:
+        self._send(self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state()))
+
+    def _attitude(self) -> None:
+        s = self.autopilot.state  # level (a sphere), facing its heading
+        self._send(self.mav.attitude_encode(self.clock_ms(), 0.0, 0.0, s.yaw_rad, 0.0, 0.0, s.yaw_rate_rad_s))
+
+    def _attitude_quaternion(self) -> None:
+        s = self.autopilot.state
+        half = s.yaw_rad / 2
+        self._send(self.mav.attitude_quaternion_encode(self.clock_ms(), math.cos(half), 0.0, 0.0, math.sin(half), 0.0, 0.0,
+                                                       s.yaw_rate_rad_s))  # fmt: skip
+
+    def _global(self) -> tuple[float, float, float]:
+        return self.frame.origin.global_from_world(self._position)
+
+    def _global_position_int(self) -> None:
+        lat, lon, alt = self._global()
+        v_cm = np.clip(np.round(world_to_ned(self._velocity) * 100), -32767, 32767).astype(int)
+        relative_mm = round((float(self._position[2]) - float(self.autopilot.state.home[2])) * 1000)
+        heading = round(math.degrees(self.autopilot.state.yaw_rad) * 100) % 36000
+        self._send(self.mav.global_position_int_encode(self.clock_ms(), round(lat * 1e7), round(lon * 1e7),
+                                                       round(alt * 1000), relative_mm, *v_cm.tolist(), heading))  # fmt: skip
+
+    def _gps_raw_int(self) -> None:
+        lat, lon, alt = self._global()
+        v = world_to_ned(self._velocity)
+        ground_cm_s = round(math.hypot(v[0], v[1]) * 100)
+        cog = round(math.degrees(math.atan2(v[1], v[0])) * 100) % 36000 if ground_cm_s else 65535
+        self._send(self.mav.gps_raw_int_encode(self.clock_ms() * 1000, mavlink.GPS_FIX_TYPE_3D_FIX, round(lat * 1e7),
+                                               round(lon * 1e7), round(alt * 1000), 70, 100, ground_cm_s, cog, 16))  # fmt: skip
+
+    def _local_position_ned(self) -> None:
+        t = self.clock_ms()
+        if t != self.state_time_ms:
+            self.step_setpoint = None  # a new state asks for a new echo
+        self.state_time_ms = t
+        if t not in self._state_sent_s:
+            self._state_sent_s[t] = time.monotonic()
+            if len(self._state_sent_s) > 512:  # forget states nobody answered
+                del self._state_sent_s[next(iter(self._state_sent_s))]
+        ned = world_position_to_local_ned(self._position, self.origin_ned)
+        v = world_to_ned(self._velocity)
+        self._send(self.mav.local_position_ned_encode(t, *ned.tolist(), *v.tolist()))
+
+    def _odometry(self) -> None:
+        s = self.autopilot.state
+        ned = world_position_to_local_ned(self._position, self.origin_ned)
+        v = world_to_ned(self._velocity)
+        c, si = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
+        v_body = (c * v[0] + si * v[1], -si * v[0] + c * v[1], v[2])  # PX4 sends the velocity in the body frame
+        half = s.yaw_rad / 2
+        unknown = [math.nan] + [0.0] * 20
+        self._send(self.mav.odometry_encode(self.clock_ms() * 1000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+                                            *ned.tolist(), (math.cos(half), 0.0, 0.0, math.sin(half)), *v_body, 0.0, 0.0,
+                                            s.yaw_rate_rad_s, unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE))  # fmt: skip
+
+    def _battery_status(self) -> None:
+        cells = [BATTERY_CELL_MV] * 4 + [65535] * 6
+        self._send(self.mav.battery_status_encode(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767,
+                                                  cells, -1, -1, -1, 100, 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK))  # fmt: skip
+
+    def _home_position(self) -> None:
+        home = self.autopilot.state.home
+        lat, lon, alt = self.frame.origin.global_from_world(home)
+        ned = world_position_to_local_ned(home, self.origin_ned)
+        self._send(self.mav.home_position_encode(round(lat * 1e7), round(lon * 1e7), round(alt * 1000), *ned.tolist(),
+                                                 (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, self.clock_ms() * 1000))  # fmt: skip
+
+    def _gps_global_origin(self) -> None:
+        o = self.frame.origin
+        self._send(self.mav.gps_global_origin_encode(round(o.latitude_deg * 1e7), round(o.longitude_deg * 1e7),
+                                                     round(o.altitude_m * 1000)))  # fmt: skip
+
+    def _autopilot_version(self) -> None:
+        uid = 0x5357_4E00 + self.system_id  # "SWN" + system id: unique per vehicle
+        self._send(self.mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                     0, 0, uid))  # fmt: skip
+
+    def _timesync_request(self) -> None:  # PX4's onboard link asks its peer for the time (tc1 = 0)
+        self._send(self.mav.timesync_encode(0, self.clock_ms() * 1_000_000))
+
+    def _mission_current(self) -> None:
+        nav = self.autopilot.navigator
+        total = len(self.mission.items)
+        self._send(self.mav.mission_current_encode(nav.current_seq if total else 0, total, nav.mission_state))
 
     def send_state(self) -> None:
-        """The state messages that are on, now, in one datagram (lockstep: after each step). LOCAL_POSITION_NED goes last."""
+        """The step messages that are on, now, in one datagram (lockstep: after each step). LOCAL_POSITION_NED goes last."""
         self._writer.begin()
-        for msg_id in STATE_MESSAGES:
+        for msg_id in STEP_MESSAGES:
             if self.streams[msg_id].interval_s is not None:
                 self.send_message(msg_id)
         self._writer.flush()
 
     def send_due(self, now_s: float, *, state_messages: bool) -> None:
-        """Send the streams whose tick is due, together (the state messages only if state_messages)."""
+        """Send the streams whose tick is due, together (the step messages only if state_messages); MISSION_CURRENT
+        every second while there is a mission (PX4's mission manager)."""
         self._writer.begin()
         for msg_id, stream in self.streams.items():
             if stream.interval_s is None or now_s < stream.next_due_s:
                 continue
-            if not state_messages and msg_id in STATE_MESSAGES:
+            if not state_messages and msg_id in STEP_MESSAGES:
                 continue
             self.send_message(msg_id)
             stream.next_due_s += stream.interval_s
             if stream.next_due_s <= now_s:  # late (or first tick): restart the schedule, no burst
                 stream.next_due_s = now_s + stream.interval_s
+        if self.mission.items and now_s >= self._mission_current_due_s:
+            self._mission_current_due_s = now_s + 1.0
+            self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
         self._writer.flush()
+        self.mission.tick(now_s)
 
     def next_due_s(self, *, state_messages: bool) -> float:
         due = [s.next_due_s for m, s in self.streams.items()
-               if s.interval_s is not None and (state_messages or m not in STATE_MESSAGES)]  # fmt: skip
+               if s.interval_s is not None and (state_messages or m not in STEP_MESSAGES)]  # fmt: skip
+        if self.mission.items:
+            due.append(self._mission_current_due_s)
+        mission_due = self.mission.next_due_s()
+        if mission_due is not None:
+            due.append(mission_due)
         return min(due, default=math.inf)

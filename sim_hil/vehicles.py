@@ -1,9 +1,12 @@
 """Simulated PX4-style MAVLink vehicles flying in the PyBullet world: one process, one world, N links.
 
-`SimulatedSwarm` hosts the world's UAVs as MAVLink 2 vehicles (sim_hil/vehicle_link.py), steps
-the world on a realtime or lockstep clock, runs episode after episode (seed + i) and scores them
-with the world's own code. `run_vehicles` is the `swarmnav vehicles` command around it.
-docs/VEHICLES.md is the user's description; it and this module change together.
+`SimulatedSwarm` hosts the world's UAVs as MAVLink 2 vehicles (sim_hil/vehicle_link.py) and steps the
+world on a realtime or lockstep clock. Free flight (the default, what `swarmnav vehicles` serves) is one
+endless world: the vehicles start on the ground, each flies alone whatever the others do, a collision
+ends a vehicle's flight, and nothing teleports. As the SIL harness (`episodes`), it runs scored
+episodes back to back (seed + i) from the scenario's starts in the air, teleporting the vehicles
+between episodes and scoring them with the world's own code. `run_vehicles` is the `swarmnav vehicles`
+command around it. docs/VEHICLES.md is the user's description; it and this module change together.
 """
 
 from __future__ import annotations
@@ -15,23 +18,52 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from swarmnav.bridge import px4
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.limits import VehicleLimits, load_limits
 from swarmnav.runtime.mission import make_mission
-from swarmnav.sim_hil.metrics import EpisodeResult, summarise
+from swarmnav.sim_hil.arena_frame import PX4_SITL_ORIGIN, ArenaFrame, Origin
+from swarmnav.sim_hil.autopilot import CRASH_WORDS
+from swarmnav.sim_hil.metrics import COLLISION_KINDS, EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario, scenario_config
-from swarmnav.sim_hil.vehicle_link import PX4_SITL_HOME, Home, VehicleLink, VehicleStats, VehicleStatus
+from swarmnav.sim_hil.vehicle_link import VehicleLink, VehicleStats, VehicleStatus
 from swarmnav.sim_hil.world import BatchedWorld
 
 CLOCKS = ("realtime", "lockstep")
-VEHICLE_PORT_BASE = 14580  # PX4 SITL: vehicle i listens and sends on 14580 + i ...
-GCS_PORT_BASE = 14540  # ... to the offboard API's 14540 + i
+STARTS = ("ground", "air")
+VEHICLE_PORT_BASE = px4.SITL_VEHICLE_PORT_BASE  # PX4 SITL: vehicle i listens and sends on 14580 + i ...
+GCS_PORT_BASE = px4.SITL_OFFBOARD_PORT_BASE  # ... to the offboard API's 14540 + i
+POSITION_RATE_HZ = px4.ONBOARD_STREAM_RATES_HZ["LOCAL_POSITION_NED"]
 LOCKSTEP_TIMEOUT_S = 2.0
 LOCKSTEP_RESEND_S = 0.5  # a lockstep wait re-sends the state this often (a lost datagram costs no timeout)
 _MAX_SELECT_S = 0.5
+_FREE_FLIGHT_STEPS = 1 << 62  # free flight is one episode that never times out
+PAD_CLEARANCE_M = 0.05  # a pad keeps this far from obstacles and other pads (surface to surface)
+
+
+def ground_pads(scenario: Scenario, config: WorldConfig, ground_z_m: float) -> np.ndarray:
+    """(N, 3) where the UAVs stand before takeoff: on the floor below their starts, each moved (along a
+    deterministic spiral of 0.1 m steps) off any obstacle or earlier pad it would touch."""
+    size = np.asarray(config.arena_size_m, dtype=np.float64)
+    r_u, r_o = config.uav_radius_m, config.obstacle_radius_m
+    low, high = np.full(2, r_u + PAD_CLEARANCE_M), size[:2] - r_u - PAD_CLEARANCE_M
+    offsets = [np.zeros(2)] + [0.1 * k * np.array([math.cos(0.7 * k), math.sin(0.7 * k)]) for k in range(1, 400)]
+    pads: list[np.ndarray] = []
+    for start in scenario.starts:
+        for offset in offsets:
+            pad = np.array([*np.clip(start[:2] + offset, low, high), ground_z_m])
+            clear_of_obstacles = all(np.linalg.norm(pad - o) >= r_o + r_u + PAD_CLEARANCE_M for o in scenario.obstacles)
+            if clear_of_obstacles and all(np.linalg.norm(pad - q) >= 2 * r_u + PAD_CLEARANCE_M for q in pads):
+                break
+        else:
+            raise SwarmnavError(f"no free spot on the floor for a UAV near {start[:2].round(2).tolist()}: "
+                                "too many obstacles on the floor; use fewer obstacles or --start air")  # fmt: skip
+        pads.append(pad)
+    return np.stack(pads)
 
 
 @dataclass(frozen=True)
@@ -48,14 +80,18 @@ class SimulatedSwarm:
 
     Vehicle i is system i + 1, component 1, on UDP host:vehicle_port_base + i, streaming to
     host:gcs_port_base + i until someone else speaks to it. clock "realtime" steps the world every
-    dt of wall time with each vehicle's latest command; "lockstep" steps it as soon as every armed
-    OFFBOARD vehicle has answered the latest LOCAL_POSITION_NED with a setpoint echoing its
-    time_boot_ms (or after lockstep_timeout_s, counted in `lockstep_timeouts`).
+    dt / speed_factor of wall time with each vehicle's latest command; "lockstep" steps it as soon as
+    every armed OFFBOARD vehicle has answered the latest LOCAL_POSITION_NED with a setpoint echoing
+    its time_boot_ms (or after lockstep_timeout_s, counted in `lockstep_timeouts`).
 
-    start_when_offboard: the world (episode 0's first step) waits until every vehicle is armed in
-    OFFBOARD, so that all start together as in training; False steps from the start.
-    Callbacks run on the swarm's thread, before the first state of the new episode is sent
-    (on_episode_start) and right after an episode's last step (on_episode_end).
+    episodes None: free flight (one endless world, vehicles from `start`, by default on the ground,
+    disarmed). A number: the SIL harness, that many scored episodes from the scenario's starts in the
+    air (armed, in HOLD), vehicles teleported and crashed ones restored between episodes.
+    start_when_offboard (the harness on the lockstep clock): episode 0 waits until every vehicle is
+    armed in OFFBOARD, so that all start together as in training.
+    Callbacks run on the swarm's thread: on_episode_start before the first state of an episode is sent (in free
+    flight once, with the scenario's mission), on_episode_end right after an episode's last step, on_crash(system
+    id, what it hit: one of COLLISION_KINDS) when a vehicle crashes.
     All public methods are thread-safe.
     """
 
@@ -65,17 +101,21 @@ class SimulatedSwarm:
         *,
         seed: int = 0,
         clock: str = "realtime",
-        position_rate_hz: float = 50.0,
+        position_rate_hz: float = POSITION_RATE_HZ,
         episodes: int | None = None,
+        start: str | None = None,
+        limits: VehicleLimits | None = None,
+        speed_factor: float = 1.0,
         host: str = "127.0.0.1",
         vehicle_port_base: int = VEHICLE_PORT_BASE,
         gcs_port_base: int = GCS_PORT_BASE,
-        start_when_offboard: bool = True,
+        start_when_offboard: bool = False,
         lockstep_timeout_s: float = LOCKSTEP_TIMEOUT_S,
-        home: Home = PX4_SITL_HOME,
+        origin: Origin = PX4_SITL_ORIGIN,
         swarm: str = "swarm0",
         on_episode_start: Callable[[EpisodeStart], None] | None = None,
         on_episode_end: Callable[[EpisodeResult], None] | None = None,
+        on_crash: Callable[[int, str], None] | None = None,
     ) -> None:
         if clock not in CLOCKS:
             raise SwarmnavError(f"unknown clock {clock!r}: choose realtime or lockstep")
@@ -85,6 +125,14 @@ class SimulatedSwarm:
             raise SwarmnavError(f"--episodes must be at least 1, got {episodes}")
         if seed < 0:
             raise SwarmnavError(f"--seed must be non-negative, got {seed}")
+        if not (math.isfinite(speed_factor) and 0.1 <= speed_factor <= 20):
+            raise SwarmnavError(f"--speed-factor must be in [0.1, 20], got {speed_factor}")
+        harness = episodes is not None
+        start = start or ("air" if harness else "ground")
+        if start not in STARTS:
+            raise SwarmnavError(f"unknown start {start!r}: choose ground or air")
+        if harness and start != "air":
+            raise SwarmnavError("episodes start in the air at the scenario's starts: --episodes needs --start air")
         n = config.n_uavs
         for base, what in ((vehicle_port_base, "vehicle"), (gcs_port_base, "GCS")):
             if not 1 <= base <= 65535 - n + 1:
@@ -94,12 +142,18 @@ class SimulatedSwarm:
         self.clock = clock
         self.position_rate_hz = position_rate_hz
         self.episodes = episodes
+        self.harness = harness
+        self.start_position = start
+        self.limits = limits or VehicleLimits()
+        self.speed_factor = speed_factor
         self.start_when_offboard = start_when_offboard
         self.lockstep_timeout_s = lockstep_timeout_s
-        self.home = home
+        self.origin = origin
+        self.frame = ArenaFrame(config, self.limits, origin)
         self.swarm_name = swarm
         self.on_episode_start = on_episode_start
         self.on_episode_end = on_episode_end
+        self.on_crash = on_crash
         self.vehicle_ports = [vehicle_port_base + i for i in range(n)]
         self.gcs_ports = [gcs_port_base + i for i in range(n)]
 
@@ -112,12 +166,14 @@ class SimulatedSwarm:
         self._sim_step = 0  # world steps since boot: the lockstep clock
         self._started = False  # the world is stepping
         self._finished = False  # the requested episodes are done
+        self._all_offboard_once = False  # every vehicle was armed in OFFBOARD at some moment
         self._next_step_s = math.inf
         self._wait_since_s = 0.0
         self._last_state_sent_s = 0.0
         self._gating = False  # lockstep: some armed OFFBOARD vehicle holds the world until it echoes
         self.lockstep_timeouts = 0
-        self.late_steps = 0  # realtime: steps more than one dt late (the machine could not keep up)
+        self.late_steps = 0  # realtime: steps more than one step period late (the machine could not keep up)
+        self.crashes: list[tuple[int, int, str]] = []  # (sim step, system id, what it hit)
 
         self._socks: list[socket.socket] = []
         try:
@@ -138,26 +194,46 @@ class SimulatedSwarm:
             for sock in self._socks:
                 sock.close()
             raise
-        self.links = [
-            VehicleLink(i, sock, (host, gcs), config, clock_ms=self._time_boot_ms, position_rate_hz=position_rate_hz,
-                        home=home)
-            for i, (sock, gcs) in enumerate(zip(self._socks, self.gcs_ports))
-        ]  # fmt: skip
-        self._by_fd = {sock.fileno(): link for sock, link in zip(self._socks, self.links)}
 
-        self._world = BatchedWorld(config, 1)  # no seed_source: the swarm starts each episode itself
+        # Free flight never ends an episode by time or arrival: the world's episode is endless and its targets
+        # out of reach; only the harness scores episodes.
+        world_config = config if harness else replace(config, max_steps=_FREE_FLIGHT_STEPS)
+        self._world = BatchedWorld(world_config, 1)  # no seed_source: the swarm starts each episode itself
         self._results: list[EpisodeResult] = []
         self._trajectories: list[np.ndarray] = []
         self._trajectory: list[np.ndarray] = []
         self._episode = -1
         self._announced = -1
-        self._load_episode(0)
+        self._scenario = generate_scenario(config, seed)
+        starts = self._scenario.starts
+        if start == "ground":
+            starts = ground_pads(self._scenario, config, self.frame.ground_z_m)
+        in_air = start == "air"
+        self.links = [
+            VehicleLink(i, sock, (host, gcs), self.frame, clock_ms=self._time_boot_ms, position_rate_hz=position_rate_hz,
+                        start_position=starts[i], in_air=in_air, armed=in_air, speed_factor=speed_factor)
+            for i, (sock, gcs) in enumerate(zip(self._socks, self.gcs_ports))
+        ]  # fmt: skip
+        self._by_fd = {sock.fileno(): link for sock, link in zip(self._socks, self.links)}
+        if harness:
+            self._load_episode(0)
+        else:
+            unreachable = starts - np.array([0.0, 0.0, 1000.0])
+            self._world.load_scenario(0, Scenario(self._scenario.seed, self._scenario.obstacles, starts, unreachable))
+            self._episode = 0
+            self._trajectory = [starts.copy()]
+            self._update_link_states()
 
     # -- clocks ------------------------------------------------------------------------------
     def _time_boot_ms(self) -> int:
         if self.clock == "lockstep":
             return round(self._sim_step * self.config.dt_s * 1000)
-        return int((time.monotonic() - self._boot_s) * 1000) & 0xFFFFFFFF
+        return int((time.monotonic() - self._boot_s) * self.speed_factor * 1000) & 0xFFFFFFFF
+
+    @property
+    def step_period_s(self) -> float:
+        """Wall time between world steps when nobody gates the world."""
+        return self.config.dt_s / self.speed_factor
 
     # -- episodes ----------------------------------------------------------------------------
     def _load_episode(self, index: int) -> None:
@@ -166,10 +242,13 @@ class SimulatedSwarm:
         self._episode = index
         self._scenario = scenario
         self._trajectory = [scenario.starts.copy()]
+        if index > 0:  # teleport: a real swarm would fly to the new starts; a crashed vehicle flies again
+            for i, link in enumerate(self.links):
+                link.restore(scenario.starts[i].copy(), armed=True)
         self._update_link_states()
 
     def _announce_episode(self) -> None:
-        if self._announced == self._episode:
+        if self._announced == self._episode:  # free flight: once, with the scenario's mission
             return
         self._announced = self._episode
         if self.on_episode_start is not None:
@@ -191,22 +270,40 @@ class SimulatedSwarm:
         for i, link in enumerate(self.links):
             link.set_state(p[i].copy(), v[i].copy())
 
+    def _crash_kinds(self) -> np.ndarray:
+        # BatchedWorld keeps each UAV's collisions by kind (COLLISION_KINDS) for its EpisodeResult: the kind of a
+        # crash is the one that grew at the step the UAV stopped being alive.
+        return self._world._collision_kinds[0].copy()
+
     def _step(self) -> None:
         lockstep = self.clock == "lockstep"
         p, v = self._world.positions[0], self._world.velocities[0]
         u = np.stack([link.action(p[i], v[i], lockstep=lockstep) for i, link in enumerate(self.links)])
+        alive_before, kinds_before = self._world.alive[0].copy(), self._crash_kinds()
         result = self._world.step(u[None], observe=False)
         self._sim_step += 1
         self._trajectory.append(self._world.positions[0].copy())
-        for _, episode in result.finished:
+        crashed = alive_before & ~self._world.alive[0]
+        if crashed.any():
+            grew = self._crash_kinds() - kinds_before
+            for i in np.flatnonzero(crashed).tolist():
+                kind = COLLISION_KINDS[int(np.argmax(grew[i]))] if grew[i].any() else "obstacle"
+                self.crashes.append((self._sim_step, i + 1, kind))
+                self.links[i].crash(kind)
+                if self.on_crash is not None:
+                    self.on_crash(i + 1, kind)
+        p, v = self._world.positions[0], self._world.velocities[0]
+        for i, link in enumerate(self.links):
+            link.after_step(p[i].copy(), v[i].copy())
+        for _, episode in result.finished if self.harness else ():  # free flight: every UAV crashed, the world parked
             self._results.append(episode)
             self._trajectories.append(np.stack(self._trajectory))
             if self.on_episode_end is not None:
                 self.on_episode_end(episode)
             if self.episodes is not None and len(self._results) >= self.episodes:
                 self._finished = True
-            else:
-                self._load_episode(self._episode + 1)  # teleport: a real swarm would fly to the new starts
+            elif self.harness:
+                self._load_episode(self._episode + 1)
         self._update_link_states()
         if not self._finished:
             self._announce_episode()
@@ -219,9 +316,11 @@ class SimulatedSwarm:
     def _tick(self, now_s: float) -> None:
         """Everything due at now_s: the start gate, offboard losses, the world step, the streams."""
         lockstep = self.clock == "lockstep"
-        if not self._started and (not self.start_when_offboard or all(link.flying_offboard for link in self.links)):
+        all_offboard = all(link.flying_offboard for link in self.links)
+        self._all_offboard_once |= all_offboard
+        if not self._started and (not self.start_when_offboard or all_offboard):
             self._started = True
-            self._next_step_s = now_s + (0.0 if lockstep else self.config.dt_s)
+            self._next_step_s = now_s + (0.0 if lockstep else self.step_period_s)
             self._wait_since_s = now_s
         for link in self.links:
             link.check_offboard_loss()
@@ -234,10 +333,10 @@ class SimulatedSwarm:
             if not lockstep or not gating:
                 if now_s >= self._next_step_s:
                     self._step()
-                    self._next_step_s += self.config.dt_s
+                    self._next_step_s += self.step_period_s
                     if self._next_step_s < now_s:
                         self.late_steps += not lockstep
-                        self._next_step_s = now_s + self.config.dt_s
+                        self._next_step_s = now_s + self.step_period_s
                     if lockstep:
                         self._send_state(now_s)
             else:
@@ -248,10 +347,10 @@ class SimulatedSwarm:
                     self._step()
                     self._send_state(now_s)
                     self._wait_since_s = now_s
-                    self._next_step_s = now_s + self.config.dt_s
+                    self._next_step_s = now_s + self.step_period_s
                 elif now_s - self._last_state_sent_s >= LOCKSTEP_RESEND_S:
                     self._send_state(now_s)
-        # Lockstep sends the state after each step; its stream schedule runs only while nobody gates the world.
+        # Lockstep sends the step messages after each step; their schedule runs only while nobody gates the world.
         state_on_schedule = not lockstep or not gating
         for link in self.links:
             link.send_due(now_s, state_messages=state_on_schedule)
@@ -367,6 +466,11 @@ class SimulatedSwarm:
         return self._finished
 
     @property
+    def all_offboard_once(self) -> bool:
+        """Every vehicle was armed in OFFBOARD at the same moment at least once."""
+        return self._all_offboard_once
+
+    @property
     def sim_step(self) -> int:
         """World steps since boot (all episodes); in lockstep, time_boot_ms = sim_step * dt."""
         return self._sim_step
@@ -435,23 +539,35 @@ def run_vehicles(
     duration_s: float | None,
     episodes: int | None,
     placement: str | None = None,
+    start: str | None = None,
+    limits_path: str | None = None,
+    speed_factor: float = 1.0,
 ) -> int:
-    """`swarmnav vehicles`: serve the vehicles until ^C / SIGTERM, duration_s or episodes; print the metrics."""
+    """`swarmnav vehicles`: serve the vehicles until ^C / SIGTERM, duration_s or episodes; print what happened."""
     config = scenario_config(scenario, uavs, obstacles, placement)
-    if duration_s is not None and duration_s <= 0:
-        raise SwarmnavError(f"--duration must be positive, got {duration_s}")
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise SwarmnavError(f"--duration must be a positive number of seconds, got {duration_s}")
+    limits = load_limits(limits_path)
 
     def on_end(result: EpisodeResult) -> None:
         print(_episode_line(result), flush=True)
 
+    def on_crash(system_id: int, kind: str) -> None:
+        print(f"vehicle {system_id} crashed: collision with {CRASH_WORDS.get(kind, kind)}", flush=True)
+
     swarm = SimulatedSwarm(config, seed=seed, clock=clock, position_rate_hz=position_rate_hz, episodes=episodes,
-                           on_episode_end=on_end)  # fmt: skip
-    h = swarm.home
-    print(f"{config.n_uavs} simulated PX4 vehicles, scenario {config.scenario} seed {seed}, clock {clock}, "
-          f"home {h.latitude_deg:.6f} {h.longitude_deg:.6f} {h.altitude_m:.1f} m", flush=True)  # fmt: skip
+                           start=start, limits=limits, speed_factor=speed_factor, on_episode_end=on_end,
+                           on_crash=on_crash)  # fmt: skip
+    o = swarm.origin
+    print(f"{config.n_uavs} simulated PX4 vehicles, scenario {config.scenario} seed {seed}, clock {clock}"
+          f"{f' x{speed_factor:g}' if speed_factor != 1 else ''}, start {swarm.start_position}, limits {limits.source}, "
+          f"origin {o.latitude_deg:.6f} {o.longitude_deg:.6f} {o.altitude_m:.1f} m", flush=True)  # fmt: skip
     for link, port, gcs in zip(swarm.links, swarm.vehicle_ports, swarm.gcs_ports):
         print(f"  vehicle {link.system_id}: udp 127.0.0.1:{port} -> 127.0.0.1:{gcs}", flush=True)
-    print("the world starts when every vehicle is armed in OFFBOARD", flush=True)
+    if swarm.harness:
+        print(f"{episodes} episodes, the vehicles teleported to each episode's starts", flush=True)
+    else:
+        print("free flight: each vehicle flies alone; a collision ends its flight", flush=True)
 
     previous = {}
     if threading.current_thread() is threading.main_thread():
@@ -469,11 +585,12 @@ def run_vehicles(
         print(f"{s['episodes']} episodes: average return {s['average_return']:.2f}, success rate "
               f"{s['success_rate']:.1f} %, collision rate {s['collision_rate']:.1f} %, collision frequency "
               f"{s['collision_frequency']:.3f}, mean steps {s['mean_episode_steps']:.1f}")  # fmt: skip
-    else:
+    elif swarm.harness:
         print("no episode finished")
     for link, st in zip(swarm.links, swarm.vehicle_stats()):
         print(f"  vehicle {link.system_id}: {st.setpoints_received} setpoints ({st.setpoints_ignored} ignored, "
-              f"{st.setpoints_unsupported} unsupported), {st.offboard_losses} offboard losses")  # fmt: skip
+              f"{st.setpoints_unsupported} unsupported), {st.offboard_losses} offboard losses, {st.crashes} crashes, "
+              f"{st.envelope_interventions} setpoints changed by the limits")  # fmt: skip
     if clock == "lockstep":
         print(f"lockstep timeouts: {swarm.lockstep_timeouts}")
     elif swarm.late_steps:

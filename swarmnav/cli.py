@@ -476,7 +476,8 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     return run_bridge(
         vehicle=args.vehicle, mavlink=args.mavlink, swarm=args.swarm, zenoh_config=args.zenoh_config,
         zenoh_port=args.zenoh_port, setpoint_rate_hz=args.setpoint_rate, origin_ned=tuple(args.origin_ned),
-        arm_and_offboard=not args.no_arm, duration_s=args.duration,
+        arm_and_offboard=not args.no_arm, duration_s=args.duration, limits_path=args.limits,
+        resume_after_link_loss=args.resume_after_link_loss, telemetry_rate_hz=args.telemetry_rate, on_exit=args.on_exit,
     )  # fmt: skip
 
 
@@ -486,6 +487,7 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
     return run_vehicles(
         scenario=args.scenario, seed=args.seed, uavs=args.uavs, obstacles=args.obstacles, clock=args.clock,
         position_rate_hz=args.position_rate, duration_s=args.duration, episodes=args.episodes, placement=args.placement,
+        start=args.start, limits_path=args.limits, speed_factor=args.speed_factor,
     )  # fmt: skip
 
 
@@ -649,6 +651,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin-ned", type=typed.finite_float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("N", "E", "D"),
                    help="the vehicle's local NED origin relative to the arena corner, m")  # fmt: skip
     p.add_argument("--no-arm", action="store_true", help="do not arm and enter offboard (monitor only)")
+    p.add_argument("--limits", metavar="FILE", default=None,
+                   help="the vehicle's envelope (swarmnav.limits/1 JSON), enforced on every setpoint")  # fmt: skip
+    p.add_argument("--resume-after-link-loss", action="store_true",
+                   help="re-enter OFFBOARD after the vehicle's link-loss failsafe (default: keep its HOLD)")  # fmt: skip
+    p.add_argument("--telemetry-rate", default=50.0, type=typed.float_in(1.0, 250.0, unit=" Hz"),
+                   help="LOCAL_POSITION_NED / ATTITUDE rate requested from the vehicle, Hz")  # fmt: skip
+    p.add_argument("--on-exit", choices=("land", "hold"), default="land",
+                   help="what a stopping bridge leaves a vehicle it flies doing (default: land)")  # fmt: skip
     p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_bridge)
 
@@ -680,10 +690,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_world_args(p)
     p.add_argument("--seed", type=typed.seed, default=0, help="scenario seed (episode i flies seed + i)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--position-rate", type=typed.float_in(0.0, 1000.0, low_open=True, unit=" Hz"), default=50.0,
-                   help="LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate, Hz")  # fmt: skip
+    p.add_argument("--position-rate", type=typed.float_in(0.0, 1000.0, low_open=True, unit=" Hz"), default=30.0,
+                   help="LOCAL_POSITION_NED rate, Hz (PX4's onboard link: 30)")  # fmt: skip
     p.add_argument("--episodes", type=typed.int_in(1, 10_000_000), default=None,
-                   help="stop after this many episodes (default: run until ^C)")  # fmt: skip
+                   help="run as the SIL harness: this many scored episodes from the scenario's starts in the air, "
+                        "teleported between episodes (default: free flight until ^C)")  # fmt: skip
+    p.add_argument("--start", choices=("ground", "air"), default=None,
+                   help="ground: on the floor, disarmed (free flight's default); air: armed in HOLD at the scenario's "
+                        "starts (--episodes)")  # fmt: skip
+    p.add_argument("--limits", metavar="FILE", default=None, help="the vehicles' envelope (swarmnav.limits/1 JSON)")
+    p.add_argument("--speed-factor", type=typed.float_in(0.1, 20.0), default=1.0,
+                   help="realtime clock: simulated seconds per wall second (PX4_SIM_SPEED_FACTOR)")  # fmt: skip
     p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_vehicles)
 
