@@ -185,42 +185,16 @@ class EnvelopeResult:
         return self.braked or self.clamped or self.speed_limited or self.fenced
 
 
-def _fence_speed_limit(distance_m: np.ndarray, brake_mps2: np.ndarray, step_s: float) -> np.ndarray:
+def _speed_limit_one(distance_m: float, brake_mps2: float, step_s: float) -> float:
     """The fastest speed towards a fence `distance_m` away (negative: already beyond it) that a UAV may have after
     this step and still stop before the fence, braking at `brake_mps2` from the next step on.
 
     The world integrates v' = v + a t, p' = p + v' t: from speed w, braking at a stops within
     (w - a t / 2)^2 / (2 a) (exact at whole steps, at most a t^2 / 8 more in between), so p + w t + that <= fence
     gives w = sqrt(2 a d) - a t / 2; closer than a t^2 / 2, one step of w t must not pass the fence."""
-    d = np.asarray(distance_m, dtype=np.float64)
-    near = d < brake_mps2 * step_s**2 / 2.0
-    far = np.sqrt(2.0 * brake_mps2 * np.maximum(d, 0.0)) - brake_mps2 * step_s / 2.0
-    return np.where(near, d / step_s, far)
-
-
-def fence_braking(position, velocity, acceleration, low, high, brake_mps2, step_s: float,
-                  v_max_mps: float = math.inf) -> np.ndarray:  # fmt: skip
-    """Accelerations (..., 3) reduced, axis by axis, exactly as much as needed for the UAV to still be able to stop
-    inside [low, high] braking at `brake_mps2` (per axis) from the next step on; the speed cap `v_max_mps` (the
-    world's, in norm) is part of the prediction. A UAV whose every step goes through this function never crosses
-    the fence; a step that leaves it able to stop is not changed (so braking that a runtime's own, later fence
-    already commanded passes unchanged)."""
-    p, v, out = (np.asarray(x, dtype=np.float64) for x in (position, velocity, acceleration))
-    brake = np.broadcast_to(np.asarray(brake_mps2, dtype=np.float64), out.shape)
-    w_high = _fence_speed_limit(np.asarray(high) - p, brake, step_s)  # the speed up each axis allowed after the step
-    w_low = _fence_speed_limit(p - np.asarray(low), brake, step_s)  # ... and down it
-    # Braking one axis shrinks the speed the cap leaves the others: check again until nothing changes (each pass only
-    # reduces outward accelerations, so this ends in a pass or two).
-    for _ in range(4):
-        v_next = v + out * step_s
-        speed = np.sqrt((v_next * v_next).sum(-1, keepdims=True))
-        v_next = v_next * np.minimum(1.0, v_max_mps / np.maximum(speed, 1e-12))
-        before = out
-        out = np.where(v_next > w_high + 1e-12, np.maximum(np.minimum(out, (w_high - v) / step_s), -brake), out)
-        out = np.where(v_next < -w_low - 1e-12, np.minimum(np.maximum(out, (-w_low - v) / step_s), brake), out)
-        if np.array_equal(out, before):
-            break
-    return out
+    if distance_m < brake_mps2 * step_s * step_s / 2.0:
+        return distance_m / step_s
+    return math.sqrt(2.0 * brake_mps2 * distance_m) - brake_mps2 * step_s / 2.0
 
 
 def enforce_envelope(
@@ -237,48 +211,76 @@ def enforce_envelope(
     """One acceleration setpoint (world frame) for a UAV at `position` with `velocity`, put inside the envelope:
 
     1. not finite (the setpoint or the state): brake, -v / lookahead within the axis limits, and hold;
-    2. the axis and norm limits (`enforce_acceleration`);
+    2. the axis and norm limits (as `enforce_acceleration`);
     3. faster than v_max (beyond a 0.1 % tolerance for float32 telemetry): no acceleration that adds speed, and
        braking back to v_max within the lookahead;
-    4. the geofence (`fence_braking`, the box [fence_low, fence_high], by default the limits' fence with the
-       minimum altitude): braking as late as still stops the UAV inside it, at the axis limits.
+    4. the geofence (the box [fence_low, fence_high], by default the limits' fence with the minimum altitude): each
+       axis's acceleration reduced exactly as much as still lets the UAV stop inside it at the axis limit from the
+       next step on, the speed cap `top_speed_mps` included in the prediction. A UAV whose every step goes through
+       this never crosses the fence; a step that leaves it able to stop is not changed (so braking that a
+       runtime's own, later fence already commanded passes unchanged).
 
     `lookahead_s` is the control period the setpoint holds for (0.1 s, the world's step; a real vehicle's
     controller is continuous, for which braking from the next period on is conservative). `top_speed_mps` is the
-    fastest the vehicle can go, which the fence's prediction counts on (default: the limits' v_max)."""
-    axis = np.asarray(limits.a_max_axis_mps2, dtype=np.float64)
-    p, v, a = (np.asarray(x, dtype=np.float64).reshape(3) for x in (position, velocity, acceleration))
-    if not (np.isfinite(p).all() and np.isfinite(v).all()):
+    fastest the vehicle can go, which the fence's prediction counts on (default: the limits' v_max). One setpoint
+    at a time, in floats: it runs for every setpoint the bridge sends and every step each simulated vehicle flies."""
+    axis = limits.a_max_axis_mps2
+    p = [float(x) for x in np.asarray(position, dtype=np.float64).reshape(3)]
+    v = [float(x) for x in np.asarray(velocity, dtype=np.float64).reshape(3)]
+    a = [float(x) for x in np.asarray(acceleration, dtype=np.float64).reshape(3)]
+    if not all(math.isfinite(x) for x in p + v):
         return EnvelopeResult(np.zeros(3), braked=True)  # no state to brake against: command nothing
-    braked = not np.isfinite(a).all()
+    braked = not all(math.isfinite(x) for x in a)
     if braked:
-        a = np.clip(-v / lookahead_s, -axis, axis)
-    out, changed = enforce_acceleration(limits, a)
-    clamped = bool(changed) and not braked
+        a = [-vi / lookahead_s for vi in v]
+    clipped = [min(max(ai, -ci), ci) for ai, ci in zip(a, axis)]
+    norm = math.sqrt(sum(x * x for x in clipped))
+    if norm > limits.a_max_mps2:
+        clipped = [x * limits.a_max_mps2 / norm for x in clipped]
+    clamped = not braked and any(abs(x - y) > 1e-9 for x, y in zip(clipped, a))
+    out = clipped
     speed_limited = False
-    speed = float(np.sqrt(v @ v))
+    speed = math.sqrt(sum(x * x for x in v))
     if speed > limits.v_max_mps * 1.001:
-        along = v / speed
+        along = [x / speed for x in v]
         allowed = (limits.v_max_mps - speed) / lookahead_s  # negative: slow down
-        a_along = float(out @ along)
+        a_along = sum(x * y for x, y in zip(out, along))
         if a_along > allowed:
-            out = out + (allowed - a_along) * along
-            out, _ = enforce_acceleration(limits, out)
+            out = [x + (allowed - a_along) * u for x, u in zip(out, along)]
+            out = [min(max(x, -ci), ci) for x, ci in zip(out, axis)]
             speed_limited = True
-    low = limits.fence_low if fence_low is None else np.asarray(fence_low, dtype=np.float64)
-    high = limits.fence_high if fence_high is None else np.asarray(fence_high, dtype=np.float64)
+    low = limits.fence_low if fence_low is None else fence_low
+    high = limits.fence_high if fence_high is None else fence_high
     top_speed = limits.v_max_mps if top_speed_mps is None else top_speed_mps
-    fenced_a = fence_braking(p, v, out, low, high, axis, lookahead_s, top_speed)
-    fenced = bool(np.any(np.abs(fenced_a - out) > 1e-12))
+    w_high = [_speed_limit_one(float(high[k]) - p[k], axis[k], lookahead_s) for k in range(3)]
+    w_low = [_speed_limit_one(p[k] - float(low[k]), axis[k], lookahead_s) for k in range(3)]
+    fenced_axes = [False, False, False]
+    # Braking one axis shrinks the speed the cap leaves the others: check again until nothing changes (each pass only
+    # reduces outward accelerations, so this ends in a pass or two).
+    for _ in range(4):
+        v_next = [vi + ai * lookahead_s for vi, ai in zip(v, out)]
+        s_next = math.sqrt(sum(x * x for x in v_next))
+        if s_next > top_speed:
+            v_next = [x * top_speed / s_next for x in v_next]
+        changed = False
+        for k in range(3):
+            if v_next[k] > w_high[k] + 1e-12:
+                reduced = max(min(out[k], (w_high[k] - v[k]) / lookahead_s), -axis[k])
+            elif v_next[k] < -w_low[k] - 1e-12:
+                reduced = min(max(out[k], (-w_low[k] - v[k]) / lookahead_s), axis[k])
+            else:
+                continue
+            if reduced != out[k]:
+                out[k], fenced_axes[k], changed = reduced, True, True
+        if not changed:
+            break
+    fenced = any(fenced_axes)
     if fenced:
-        norm = float(np.sqrt(fenced_a @ fenced_a))
+        norm = math.sqrt(sum(x * x for x in out))
         if norm > limits.a_max_mps2:  # the norm limit: keep the braking axes, shrink the others
-            braking = np.abs(fenced_a - out) > 1e-12
-            budget = max(limits.a_max_mps2**2 - float(fenced_a[braking] @ fenced_a[braking]), 0.0)
-            rest = fenced_a[~braking]
-            rest_norm = float(np.sqrt(rest @ rest))
-            if rest_norm > 0:
-                fenced_a[~braking] = rest * min(1.0, math.sqrt(budget) / rest_norm)
-            fenced_a, _ = enforce_acceleration(limits, fenced_a)
-        out = fenced_a
-    return EnvelopeResult(out, braked=braked, clamped=clamped, speed_limited=speed_limited, fenced=fenced)
+            budget = max(limits.a_max_mps2**2 - sum(out[k] ** 2 for k in range(3) if fenced_axes[k]), 0.0)
+            rest = math.sqrt(sum(out[k] ** 2 for k in range(3) if not fenced_axes[k]))
+            if rest > 0:
+                scale = min(1.0, math.sqrt(budget) / rest)
+                out = [x if fenced_axes[k] else x * scale for k, x in enumerate(out)]
+    return EnvelopeResult(np.array(out), braked=braked, clamped=clamped, speed_limited=speed_limited, fenced=fenced)

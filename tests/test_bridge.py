@@ -497,6 +497,27 @@ def test_every_setpoint_is_put_inside_the_limits_at_the_last_hop(swarm):
         vehicle.close()
 
 
+def test_the_envelope_never_lets_a_hostile_stream_cross_the_fence():
+    """`enforce_envelope` in the world's own integration (per-axis clip, 1.5 m/s cap, 0.1 s steps): from rest anywhere
+    in the box, accelerations that slam every axis back and forth never take the UAV past the fence, and never
+    leave the acceleration limits."""
+    from swarmnav.runtime.limits import enforce_envelope
+
+    rng = np.random.default_rng(0)
+    low, high, worst = LIMITS.fence_low, LIMITS.fence_high, -np.inf
+    for _ in range(150):
+        p, v = rng.uniform(low, high), np.zeros(3)
+        for k in range(60):
+            wanted = rng.choice([-1.0, 1.0], 3) * 2.0 if k % 7 else rng.uniform(-50.0, 50.0, 3)
+            a = enforce_envelope(LIMITS, p, v, wanted).acceleration
+            assert np.abs(a).max() <= 2.0 + 1e-9 and np.linalg.norm(a) <= LIMITS.a_max_mps2 + 1e-9
+            v = v + a * 0.1
+            v *= min(1.0, 1.5 / max(np.linalg.norm(v), 1e-12))
+            p = p + v * 0.1
+            worst = max(worst, (low - p).max(), (p - high).max())
+    assert worst <= 1e-12
+
+
 # -- against PX4 as it is, and against what is not PX4 ----------------------------------------------------------------
 def test_an_autopilot_that_is_not_px4_is_refused_in_one_line_and_never_commanded(swarm, capsys):
     _, listener, make_bridge, logs = swarm
