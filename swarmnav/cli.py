@@ -22,6 +22,7 @@ COLLISION_MODELS = ("crash", "fly-on")  # sim_hil.scenario.COLLISION_MODELS
 BOUNDARIES = ("collision", "stop")  # sim_hil.scenario.BOUNDARIES
 DEFAULT_PLACEMENT = "box"  # sim_hil.scenario.DEFAULT_PLACEMENT
 MAX_OBSTACLES = 1000  # runtime.mission.MAX_OBSTACLES: what a mission may hold
+SHIELD_MODES = ("off", "cbf")  # runtime.shield.SHIELD_MODES
 
 
 def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") -> None:
@@ -110,12 +111,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, max_steps=args.max_steps)
     policy = load_policy(args.policy, config)
     k = getattr(policy, "k", 24)
-    report = evaluate(policy, config, args.episodes, args.seed, n_worlds=args.worlds, k=k, progress=not args.quiet)
+    shield = None
+    if args.shield == "cbf":
+        from swarmnav.sim_hil.evaluate import world_shield
+
+        shield = world_shield(config)
+    report = evaluate(policy, config, args.episodes, args.seed, n_worlds=args.worlds, k=k, progress=not args.quiet,
+                      shield=shield)  # fmt: skip
     s = report.summary
     print(f"{args.policy} on {config.scenario} ({config.n_uavs} UAVs, "
           f"{config.n_obstacles} {config.obstacle_placement} obstacles), "
-          f"{s['episodes']} episodes from seed {args.seed}:")  # fmt: skip
+          f"{s['episodes']} episodes from seed {args.seed}, shield {args.shield}:")  # fmt: skip
     print("\n".join(summary_lines(s)))
+    if shield is not None:
+        sh = s["shield"]
+        print(f"  shield              {sh['interventions']} interventions in {sh['decisions']} decisions, "
+              f"mean |delta a| {sh['mean_delta_a_mps2']:.2f} m/s^2, {sh['infeasible_steps']} infeasible")  # fmt: skip
+    else:
+        s["shield"] = {"mode": "off"}
     meta = getattr(policy, "meta", None) or getattr(getattr(policy, "actor", None), "metadata", None) or {}
     extra = {"label": args.label} if args.label else {}
     if meta.get("trained_env_steps") not in (None, ""):
@@ -216,9 +229,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not args.onnx:
             raise SwarmnavError("bench runtime needs --onnx PATH")
         figures = bench_runtime(args.onnx[0], ticks=args.calls)
-        rows = [{"mode": m, **figures[m]} for m in ("swarm", "one_vehicle")]
-        print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + safety, one thread)", rows,
-                    ["mode", "median_us", "p90_us", "p99_us", "samples"])  # fmt: skip
+        rows = [{"mode": f"{m}{part.replace('_', ' ')}", **figures[f"{m}{part}"]}
+                for m in ("swarm", "one_vehicle") for part in ("", "_shield", "_shield_acting")]  # fmt: skip
+        print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + safety, one thread), and the "
+                    "shield on each tick's state, and acting (every UAV at v_max and full thrust at its nearest obstacle)",
+                    rows, ["mode", "median_us", "p90_us", "p99_us", "samples", "interventions"])  # fmt: skip
     elif args.target == "e2e":
         from swarmnav.sim_hil.bench_e2e import bench_e2e
 
@@ -546,6 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")
     p.add_argument("--label", help="row name in the results table (e.g. EC-InforMAPPO-CL)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--shield", choices=SHIELD_MODES, default="off",
+                   help="cbf: every action through the runtime's safety shield (docs/FLIGHT.md); off: the policy")  # fmt: skip
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")
