@@ -22,7 +22,6 @@ import collections
 import json
 import math
 import select
-import signal
 import socket
 import struct
 import sys
@@ -40,6 +39,7 @@ from swarmnav.bridge.mavlink_link import AUTOPILOT_COMPONENT_ID, VehicleLink, di
 from swarmnav.runtime import wire
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration, enforce_envelope
+from swarmnav.runtime.stopping import stop_on_signals
 from swarmnav.runtime.zenoh_session import open_session
 
 TYPE_MASK_ACCELERATION = px4.TYPE_MASK_ACCELERATION  # 0x0C3F: ignore position, velocity, yaw, yaw rate; use afx, afy, afz
@@ -664,14 +664,13 @@ def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zeno
     resume = ", resumes OFFBOARD after a link loss" if resume_after_link_loss else ""
     _print_to_stderr(f"bridge {vehicle}: MAVLink {bridge.connection} <-> Zenoh {wire.key(swarm, vehicle, '*')}, {mode}"
                      f"{resume}; limits {limits.source}; on exit: {on_exit}")  # fmt: skip
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: bridge.stop())
-    try:
-        bridge.run(duration_s)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        print(f"bridge {vehicle} counters: {json.dumps(bridge.report())}", flush=True)
-    return 0
+    # SIGINT and SIGTERM alike: the bridge lands (--on-exit land) and closes, the counters are printed, and the exit
+    # code says which signal stopped it (128 + its number)
+    with stop_on_signals(bridge.stop) as stopped:
+        try:
+            bridge.run(duration_s)
+        finally:
+            print(f"bridge {vehicle} counters: {json.dumps(bridge.report())}", flush=True)
+    if stopped.stopped:
+        _print_to_stderr(f"bridge {vehicle}: stopped by {stopped.name}")
+    return stopped.exit_code()

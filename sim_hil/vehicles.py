@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import math
 import select
-import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -26,6 +26,7 @@ from swarmnav.bridge import px4
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.limits import VehicleLimits, load_limits
 from swarmnav.runtime.mission import make_mission
+from swarmnav.runtime.stopping import stop_on_signals
 from swarmnav.sim_hil.arena_frame import PX4_SITL_ORIGIN, ArenaFrame, Origin
 from swarmnav.sim_hil.autopilot import CRASH_WORDS
 from swarmnav.sim_hil.metrics import COLLISION_KINDS, EpisodeResult, summarise
@@ -569,16 +570,11 @@ def run_vehicles(
     else:
         print("free flight: each vehicle flies alone; a collision ends its flight", flush=True)
 
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: swarm.stop())
-    try:
-        swarm.run(duration_s=duration_s)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        swarm.close()
+    with stop_on_signals(swarm.stop) as stopped:  # SIGINT and SIGTERM alike: stop, report, exit 128 + the signal
+        try:
+            swarm.run(duration_s=duration_s)
+        finally:
+            swarm.close()
     results = swarm.results
     if results:
         s = summarise(results)
@@ -595,4 +591,6 @@ def run_vehicles(
         print(f"lockstep timeouts: {swarm.lockstep_timeouts}")
     elif swarm.late_steps:
         print(f"late steps (the machine could not keep real time): {swarm.late_steps}")
-    return 0
+    if stopped.stopped:
+        print(f"vehicles: stopped by {stopped.name}", file=sys.stderr, flush=True)
+    return stopped.exit_code()

@@ -895,7 +895,8 @@ def test_cli_bridge_runs_until_sigterm_and_prints_its_counters():
         assert wait_until(lambda: len(listener.telemetry) == 5, 5.0)
         process.send_signal(signal.SIGTERM)
         out, err = process.communicate(timeout=20)
-        assert process.returncode == 0, err
+        assert process.returncode == 128 + signal.SIGTERM, err  # stopped by a signal, as a shell reports it
+        assert "stopped by SIGTERM" in err
         counters = json.loads(out.split("counters:", 1)[1])
         assert counters["telemetry_published"] == 5 and set(counters) - {"flight"} == set(COUNTER_NAMES)
         assert counters["flight"]["state"] in ("CONFIGURING_STREAMS", "MONITORING")
