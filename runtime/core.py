@@ -25,12 +25,14 @@ from swarmnav.runtime.graph import build_neighbour_graph, squared_norm, stall_st
 from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration
 from swarmnav.runtime.mission import SENSOR_RANGE_TOLERANCE_M, Mission, check_mission_within_limits, mission_fence
 from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, geofence
+from swarmnav.runtime.shield import Shield, ShieldCounters
 from swarmnav.runtime.wire import (
     FLAG_CLAMPED,
     FLAG_GEOFENCE,
     FLAG_HOLD_BAD_OUTPUT,
     FLAG_HOLD_STALE_SELF,
     FLAG_POLICY,
+    FLAG_SHIELD,
     Setpoint,
     Telemetry,
 )
@@ -79,6 +81,7 @@ class RuntimeCore:
         if len(set(self.egos)) != len(self.egos):
             raise SwarmnavError(f"ego vehicles {self.egos} are not unique")
         self.counters = SafetyCounters()
+        self.shield_counters = ShieldCounters()  # what the shield did (safety.shield "cbf"); in counters["shield"]
         self._latest: dict[int, _Latest] = {}
         self._seq = 0
         self.set_mission(mission)
@@ -106,6 +109,11 @@ class RuntimeCore:
         self._layout_cache: dict = {}
         self._stall: dict[int, _Stall] = {}  # a new mission is a new episode: the stall memory starts again
         self._fence_low, self._fence_high = low, high
+        # the shield plans with the vehicle's limits, the mission's bodies and fence, and the model's step
+        self._shield = None if self.safety.shield == "off" else Shield(
+            self.limits, uav_radius_m=mission.uav_radius_m, obstacle_radius_m=mission.obstacle_radius_m,
+            sensor_range_m=self.actor.sensor_range_m, dt_s=self.actor.dt_s, fence_low=low, fence_high=high,
+        )  # fmt: skip
         # telemetry of vehicles that left the mission is forgotten
         self._latest = {vid: item for vid, item in self._latest.items() if vid in self._targets}
 
@@ -185,6 +193,14 @@ class RuntimeCore:
                 c.hold_bad_output += int(bad.sum())
                 accel[bad] = brake(v_ego[bad], a_axis, cfg.hold_time_constant_s)
                 flags[bad] |= FLAG_HOLD_BAD_OUTPUT
+            if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
+                policy = flags == 0
+                shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
+                changed = shielded.intervened & policy
+                accel = np.where(changed[:, None], shielded.acceleration, accel)
+                flags[changed] |= FLAG_SHIELD
+                self.shield_counters.add(shielded, counted=policy)
+                c.extra["shield"] = self.shield_counters.as_dict()
             if not self._within_limits(accel):
                 accel, clamped = enforce_acceleration(self.limits, accel)
                 c.clamped += int(clamped.sum())

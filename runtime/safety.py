@@ -14,6 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.shield import SHIELD_MODES
+
 
 @dataclass(frozen=True)
 class SafetyConfig:
@@ -22,6 +25,11 @@ class SafetyConfig:
     hold_time_constant_s: float = 0.4  # braking: a = -v / tau, clamped to a_max
     geofence_margin_m: float = 0.0  # beyond the UAV radius: the fence is where the UAV would touch a wall
     geofence: bool = True  # off only to compare a flight step by step with an evaluation that has no fence
+    shield: str = "off"  # SHIELD_MODES: "cbf" filters every policy setpoint through runtime/shield.py
+
+    def __post_init__(self) -> None:
+        if self.shield not in SHIELD_MODES:
+            raise SwarmnavError(f"unknown shield {self.shield!r}: choose one of {', '.join(SHIELD_MODES)}")
 
 
 @dataclass

@@ -65,6 +65,7 @@ def counters_key(swarm: str, name: str) -> str:
     return f"swarmnav/{swarm}/runtime/{name}/counters"
 
 
+FLAG_SHIELD = 32  # the policy's setpoint was changed by the safety shield (runtime/shield.py)
 def mission_key(swarm: str) -> str:
     """The swarm's current mission (JSON, swarmnav.mission/1): a runtime swaps it in when it changes."""
     return f"swarmnav/{swarm}/mission"

@@ -194,11 +194,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 "worlds": figures["batched_worlds"],
                 "env_steps_per_s": figures["batched_env_steps_per_s"],
             },
-            {
-                "form": "batched, geodesic progress reward",
-                "worlds": figures["batched_worlds"],
-                "env_steps_per_s": figures["batched_geodesic_env_steps_per_s"],
-            },
         ]
         print_table(f"world steps/s ({figures['scenario']}: {figures['uavs']} UAVs, {figures['obstacles']} obstacles, "
                     "graph observations included, one process)", rows, ["form", "worlds", "env_steps_per_s"])  # fmt: skip

@@ -551,3 +551,34 @@ def test_a_crashed_vehicle_gets_no_setpoint_and_is_in_no_graph(model):
     np.testing.assert_allclose(sp[1].acceleration, expected, atol=1e-6)
     with_them = build_neighbour_graph(p, np.zeros((3, 3)), m.targets, m.obstacles, m.arena_size_m, ego=[0])
     assert not np.allclose(actor.accelerations(with_them)[0], actor.accelerations(g)[0], atol=1e-4)  # they mattered
+
+
+def test_the_shield_changes_only_unsafe_setpoints_flags_and_counts_them(linear):
+    """`fly --shield cbf`: two UAVs flying at each other at 1.2 m/s, 0.6 m apart, and a x50 model pushing them on:
+    their setpoints become the shield's (the same as runtime/shield.py gives for that state), flagged 32 and counted;
+    a third UAV far away keeps the policy's setpoint bit for bit. With the shield off nothing changes."""
+    from swarmnav.runtime.shield import Shield
+    from swarmnav.runtime.wire import FLAG_SHIELD
+
+    m = open_mission((1, 2, 3))
+    p = np.array([[2.0, 3.0, 1.0], [2.6, 3.0, 1.0], [5.0, 1.0, 1.0]])
+    v = np.array([[0.6, 0.0, 0.0], [-0.6, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    states = [state(i + 1, p[i], v[i]) for i in range(3)]
+    actor = linear["gentle"]
+    off = one_tick(RuntimeCore(actor, m, [1, 2, 3], SafetyConfig(geofence=False)), states)
+    core = RuntimeCore(actor, m, [1, 2, 3], SafetyConfig(geofence=False, shield="cbf"))
+    on = one_tick(core, states)
+    assert on[3].acceleration == off[3].acceleration and on[3].flags == off[3].flags
+    for vid in (1, 2):
+        assert on[vid].flags & FLAG_SHIELD and not off[vid].flags & FLAG_SHIELD
+        assert on[vid].acceleration != off[vid].acceleration
+    shield = Shield(core.limits, uav_radius_m=m.uav_radius_m, obstacle_radius_m=m.obstacle_radius_m,
+                    sensor_range_m=actor.sensor_range_m, dt_s=actor.dt_s, fence_low=core.fence[0], fence_high=core.fence[1])
+    nominal = np.array([off[vid].acceleration for vid in (1, 2, 3)])
+    expected = shield.filter(p, v, m.obstacles, nominal).acceleration
+    np.testing.assert_allclose([on[vid].acceleration for vid in (1, 2)], expected[:2], atol=1e-5)
+    assert on[1].acceleration[0] < 0 < on[2].acceleration[0]  # both brake, each its share
+    counted = core.counters.as_dict()["shield"]
+    assert counted["decisions"] == 3 and counted["interventions"] == 2
+    with pytest.raises(SwarmnavError, match="unknown shield"):
+        SafetyConfig(shield="maybe")
