@@ -40,7 +40,6 @@ def test_lockstep_sil_reproduces_the_in_process_evaluation(fresh_onnx, stall_mod
     report = harness.run()
     reference = in_process(fresh_onnx, scenario, 3, 1_000_000, uavs)
     assert [e.seed for e in report.episodes] == [1_000_000, 1_000_001, 1_000_002]
-    awaiting_crash_reports = []
     for sil, ref in zip(report.episodes, reference.episodes, strict=True):
         assert outcome_signature(sil) == outcome_signature(ref)
         assert sil.steps == ref.steps
@@ -49,15 +48,12 @@ def test_lockstep_sil_reproduces_the_in_process_evaluation(fresh_onnx, stall_mod
         # runtime tick (0.1 s; a loaded machine), the runtime ticks on a partial round and one step's
         # action differs slightly; seen once in four CI runs here as 7.6e-4 relative on one UAV's return,
         # outcomes and steps unchanged. rtol 2e-3 lets that pass; a wrong action policy-wide would not.
-        close = np.allclose(sil.returns, ref.returns, rtol=2e-3, atol=1e-2)
-        if not close and ref.collisions.any():
-            # In the crash world a crashed UAV leaves every other graph. The runtime takes it out when its telemetry
-            # says disarmed or on the ground; until the simulated vehicles report a crash that way before their
-            # next state (docs/FLIGHT.md, "Crashed vehicles"), the others still see it for a step or more.
-            awaiting_crash_reports.append(sil.seed)
-            continue
+        # In the crash world a crashed UAV leaves every other graph: the vehicle reports it (disarmed, on the ground)
+        # before its next state, and the runtime leaves it out, as the world does.
         np.testing.assert_allclose(sil.returns, ref.returns, rtol=2e-3, atol=1e-2)
     assert report.summary["success_rate"] == reference.summary["success_rate"]
+    if scenario == "hard":  # some UAVs crash (the actor is untrained, the geofence off): crash parity is tested too
+        assert any(ref.collisions.any() for ref in reference.episodes)
     assert report.latency["samples"] > 0 and report.latency["median_us"] > 0
     assert report.counters["vehicles"]["lockstep_timeouts"] == 0
     runtimes = [c for n, c in report.counters.items() if n.startswith("runtime")]
@@ -67,9 +63,6 @@ def test_lockstep_sil_reproduces_the_in_process_evaluation(fresh_onnx, stall_mod
     for name, counters in report.counters.items():
         if name.startswith("bridge"):
             assert counters["setpoints_sent"] > 0 and counters["mavlink_bad_data"] == 0
-    if awaiting_crash_reports:
-        pytest.xfail(f"returns of episodes {awaiting_crash_reports} (with a crash) differ: the simulated vehicles do not "
-                     "report a crash (disarmed, on the ground) before their next state yet")  # fmt: skip
 
 
 def test_sil_refuses_bad_models_before_starting_anything(tmp_path):
@@ -203,18 +196,22 @@ def test_stopping_the_runtime_brings_every_vehicle_to_hold_within_1_s(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_POLICY.exists(), reason="no shipped policy yet")
 def test_killing_one_bridge_does_not_stop_the_others(tmp_path):
-    rig = RealtimeRig(DEFAULT_POLICY, tmp_path)
+    """Bridge 2 killed: its vehicle falls to HOLD (PX4's offboard loss), the others fly on. No obstacles, so that no
+    vehicle crashes first (a crashed vehicle is disarmed and has no offboard loss to react to)."""
+    rig = RealtimeRig(DEFAULT_POLICY, tmp_path, obstacles=0)
     try:
         rig.wait_all("OFFBOARD", 30)
+        assert all(s.armed for s in rig.swarm.vehicle_status())
         rig.procs["bridge2"].kill()
         time.sleep(0.3)
         counts = [s.setpoints_received for s in rig.swarm.vehicle_stats()]
         rig.wait_all("HOLD", 3, which={2})  # its offboard stream is gone: PX4's offboard loss
         time.sleep(0.5)
         after = [s.setpoints_received for s in rig.swarm.vehicle_stats()]
-        status = {s.system_id: s.mode for s in rig.swarm.vehicle_status()}
-        assert status[1] == "OFFBOARD" and status[3] == "OFFBOARD"
-        assert after[0] > counts[0] + 10 and after[2] > counts[2] + 10
+        status = {s.system_id: s for s in rig.swarm.vehicle_status()}
+        assert all(status[i].mode == "OFFBOARD" for i in (1, 3) if status[i].armed)
+        assert after[0] > counts[0] + 10 or not status[1].armed
+        assert after[2] > counts[2] + 10 or not status[3].armed
         assert after[1] == counts[1]
     finally:
         rig.close()
