@@ -98,7 +98,7 @@ class MavlinkBridge:
                  zenoh_port: int | None = None, setpoint_rate_hz: float = 20.0, origin_ned=(0.0, 0.0, 0.0),
                  arm_and_offboard: bool = True, log: Callable[[str], None] | None = None,
                  limits: VehicleLimits | None = None, resume_after_link_loss: bool = False,
-                 telemetry_rate_hz: float = 50.0, on_exit: str = "land") -> None:  # fmt: skip
+                 telemetry_rate_hz: float = 50.0, on_exit: str = "land", keys=None) -> None:  # fmt: skip
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 254:
             raise SwarmnavError(f"vehicle {vehicle!r}: a MAVLink system id is an integer from 1 to 254")
         if not (math.isfinite(setpoint_rate_hz) and setpoint_rate_hz >= MIN_SETPOINT_RATE_HZ):
@@ -118,6 +118,13 @@ class MavlinkBridge:
             raise SwarmnavError(f"swarm {swarm!r}: a swarm name is one Zenoh key segment (no / * $ ? #)")
         self.vehicle = vehicle
         self.swarm = swarm
+        node = None
+        if keys is not None:  # the swarm's keys (runtime/keys.py): join as bridge-<vehicle>, docs/SECURITY.md
+            from swarmnav.runtime.keys import SwarmKeys, bridge_node
+
+            keys, node = SwarmKeys.load(keys), bridge_node(vehicle)
+            keys.check_swarm(swarm)
+            keys.node_dir(node)
         self.origin_ned = origin_ned
         self.setpoint_period_s = 1.0 / setpoint_rate_hz
         self.arm_and_offboard = arm_and_offboard
@@ -180,26 +187,28 @@ class MavlinkBridge:
         self._session = None
         try:
             self._link = VehicleLink(self.connection, vehicle)
-            self._open_zenoh(zenoh_config, zenoh_port)
+            self._open_zenoh(zenoh_config, zenoh_port, keys, node)
         except BaseException:
             for opened in (self._session, self._link, self._wake_r, self._wake_w):
                 if opened is not None:
                     opened.close()
             raise
 
-    def _open_zenoh(self, zenoh_config, zenoh_port) -> None:
-        self._session = open_session(zenoh_config, zenoh_port)
+    def _open_zenoh(self, zenoh_config, zenoh_port, keys=None, node=None) -> None:
+        self._session = open_session(zenoh_config, zenoh_port, keys=keys, node=node)
         k = lambda topic: wire.key(self.swarm, self.vehicle, topic)  # noqa: E731
         self.alive_key = k("alive")
         # Telemetry: DROP, because a fresher record is always on its way and a slow subscriber must not stall
         # the loop that forwards setpoints; express, because batching would only add latency at 50 Hz.
         self._telemetry_pub = self._session.declare_publisher(
-            k("telemetry"), congestion_control=zenoh.CongestionControl.DROP, express=True
+            k("telemetry"), congestion_control=zenoh.CongestionControl.DROP, express=True, encoding=wire.ENCODING_TELEMETRY
         )
         # State is rare and a lost "link down" matters: BLOCK. Counters are diagnostics: DROP.
-        self._state_pub = self._session.declare_publisher(k("state"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._state_pub = self._session.declare_publisher(
+            k("state"), congestion_control=zenoh.CongestionControl.BLOCK, encoding=wire.ENCODING_STATE
+        )
         self._counters_pub = self._session.declare_publisher(
-            k("bridge_counters"), congestion_control=zenoh.CongestionControl.DROP
+            k("bridge_counters"), congestion_control=zenoh.CongestionControl.DROP, encoding=wire.ENCODING_COUNTERS
         )
         self._token = None
         self._setpoint_sub = self._session.declare_subscriber(k("setpoint"), self._on_setpoint_sample)
@@ -648,7 +657,8 @@ class MavlinkBridge:
 
 def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zenoh_port, setpoint_rate_hz: float,
                origin_ned: tuple, arm_and_offboard: bool, duration_s: float | None, limits_path: str | None = None,
-               resume_after_link_loss: bool = False, telemetry_rate_hz: float = 50.0, on_exit: str = "land") -> int:  # fmt: skip
+               resume_after_link_loss: bool = False, telemetry_rate_hz: float = 50.0, on_exit: str = "land",
+               keys=None) -> int:  # fmt: skip
     """`swarmnav bridge`: run one vehicle's bridge until SIGINT/SIGTERM or ``duration_s``; print the counters."""
     from swarmnav.runtime.limits import load_limits
 
@@ -658,7 +668,7 @@ def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zeno
     bridge = MavlinkBridge(
         vehicle, mavlink=mavlink, swarm=swarm, zenoh_config=zenoh_config, zenoh_port=zenoh_port,
         setpoint_rate_hz=setpoint_rate_hz, origin_ned=origin_ned, arm_and_offboard=arm_and_offboard, limits=limits,
-        resume_after_link_loss=resume_after_link_loss, telemetry_rate_hz=telemetry_rate_hz, on_exit=on_exit,
+        resume_after_link_loss=resume_after_link_loss, telemetry_rate_hz=telemetry_rate_hz, on_exit=on_exit, keys=keys,
     )  # fmt: skip
     mode = "arm, take off, offboard" if arm_and_offboard else "monitor only (no arming)"
     resume = ", resumes OFFBOARD after a link loss" if resume_after_link_loss else ""

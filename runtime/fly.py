@@ -18,6 +18,10 @@ Until it has its mission it sends nothing. Every mission, from the file, the sto
 ``swarmnav/<swarm>/mission``, goes through the one validator (runtime/mission.py parse_mission) against the model's
 sensor range and the vehicle's limits; an update that fails is rejected whole, counted (``missions_rejected``) and
 reported on stderr, and the mission before it flies on.
+Keys (``keys``, `fly --keys DIR`, runtime/keys.py): the runtime joins as its node, ``runtime-<id>`` or
+``runtime-swarm``, over mutual TLS with Zenoh's access control. Whatever the transport, a telemetry record whose payload
+names another vehicle than its key is rejected and counted (``telemetry_key_mismatch``), and so is a payload that
+declares another Zenoh encoding than its schema (``wrong_encoding``; docs/WIRE.md).
 The vehicles of a round are the live ones (telemetry fresher than ``stale_neighbour_s``) and
 those that were live or reported at the last tick that anyone reported to; before the first
 such tick and after a new mission, all of the mission's vehicles. So a swarm that was silent
@@ -38,19 +42,29 @@ from pathlib import Path
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.core import RuntimeCore
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.keys import SwarmKeys, runtime_node
 from swarmnav.runtime.limits import VehicleLimits, load_limits
 from swarmnav.runtime.mission import load_mission, parse_mission_bytes
 from swarmnav.runtime.mission_store import fetch_current_mission
 from swarmnav.runtime.safety import SafetyConfig
 from swarmnav.runtime.stopping import stop_on_signals
 from swarmnav.runtime.wire import (
+    ENCODING_COUNTERS,
+    ENCODING_MISSION,
+    ENCODING_MISSION_ACK,
+    ENCODING_SETPOINT,
+    ENCODING_TELEMETRY,
+    Telemetry,
     WireError,
     counters_key,
     decode_telemetry,
     encode_setpoint,
+    encoding_accepted,
     key,
     mission_ack_key,
     mission_key,
+    runtime_name,
+    vehicle_from_key,
 )
 from swarmnav.runtime.zenoh_session import open_session
 
@@ -75,6 +89,7 @@ class FlyProcess:
         limits: VehicleLimits | None = None,
         mission_wait_s: float = MISSION_WAIT_S,
         name: str | None = None,
+        keys: str | Path | None = None,
     ) -> None:
         if not 0 < rate_hz <= MAX_RATE_HZ:
             raise SwarmnavError(f"--rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
@@ -95,8 +110,16 @@ class FlyProcess:
             raise SwarmnavError(f"--round-timeout must be in [{self.period_s:g}, {limit:g}] s (one tick period up to below "
                                 f"the own-state staleness limit), got {self.round_timeout_s:g}")  # fmt: skip
         self.trigger = trigger
-        self.name = name or ("swarm" if vehicle is None else f"vehicle{vehicle}")
+        self.name = name or runtime_name(vehicle)
         self.swarm = self.mission.swarm
+        node = None
+        if keys is not None:
+            keys = SwarmKeys.load(keys)
+            keys.check_swarm(self.swarm)
+            node = runtime_node(vehicle)
+            keys.node_dir(node)
+            if self.name != runtime_name(vehicle):
+                raise SwarmnavError(f"runtime name {self.name!r}: with keys, node {node} speaks as {runtime_name(vehicle)!r}")
         self.mission_wait_s = mission_wait_s
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -106,21 +129,22 @@ class FlyProcess:
         self._reported: set[int] = set()  # vehicles heard from since the last tick
         self._round_started_at: float | None = None  # when the first of them was heard
         self._last_round: set[int] = set(self.mission.vehicle_ids)  # who reported in the last round (see top)
-        self.session = open_session(zenoh_config, zenoh_port)
+        self.session = open_session(zenoh_config, zenoh_port, keys=keys, node=node)
         import zenoh
 
+        block = zenoh.CongestionControl.BLOCK
         self._subscriber = self.session.declare_subscriber(key(self.swarm, "*", "telemetry"), self._on_telemetry)
         self._mission_sub = self.session.declare_subscriber(mission_key(self.swarm), self._on_mission)
         self._mission_ack = self.session.declare_publisher(
-            mission_ack_key(self.swarm, self.name), congestion_control=zenoh.CongestionControl.BLOCK
+            mission_ack_key(self.swarm, self.name), congestion_control=block, encoding=ENCODING_MISSION_ACK
         )
         self._publishers = {
             vid: self.session.declare_publisher(
-                key(self.swarm, vid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
+                key(self.swarm, vid, "setpoint"), congestion_control=block, encoding=ENCODING_SETPOINT
             )
             for vid in egos
         }
-        self._counter_pub = self.session.declare_publisher(counters_key(self.swarm, self.name))
+        self._counter_pub = self.session.declare_publisher(counters_key(self.swarm, self.name), encoding=ENCODING_COUNTERS)
         self._closed = False
         self._fetcher = threading.Thread(target=self._fetch_mission, name="mission-fetch", daemon=True)
         self._fetcher.start()
@@ -145,12 +169,28 @@ class FlyProcess:
             self._mission_ack.put(json.dumps(self.core.mission.scenario))
         self._wake.set()
 
-    def _on_telemetry(self, sample) -> None:
+    @staticmethod
+    def _check_telemetry(sample) -> tuple[Telemetry | None, str | None]:
+        """The sample's telemetry, or None and the counter that says why it was rejected (None: not a valid record)."""
+        if not encoding_accepted(str(sample.encoding), ENCODING_TELEMETRY):
+            return None, "wrong_encoding"
         try:
             telemetry = decode_telemetry(sample.payload.to_bytes())
+            # The key is what Zenoh's access control vouches for (a bridge may publish only its own vehicle's
+            # telemetry); the payload must speak for that vehicle and no other.
+            if telemetry.vehicle != vehicle_from_key(sample.key_expr):
+                return None, "telemetry_key_mismatch"
         except WireError:
+            return None, None
+        return telemetry, None
+
+    def _on_telemetry(self, sample) -> None:
+        telemetry, problem = self._check_telemetry(sample)
+        if telemetry is None:
             with self._lock:
                 self.core.reject()
+                if problem:
+                    self._count(problem)
             return
         with self._lock:
             self.core.accept(telemetry)
@@ -161,6 +201,13 @@ class FlyProcess:
 
     def _on_mission(self, sample) -> None:
         """A new mission (next SIL episode, or a re-plan): swap it in and acknowledge with its scenario."""
+        if not encoding_accepted(str(sample.encoding), ENCODING_MISSION):
+            with self._lock:
+                self._count("missions_rejected")
+                self._count("wrong_encoding")
+            print(f"rejected mission update: encoding {sample.encoding}, expected {ENCODING_MISSION}", file=sys.stderr,
+                  flush=True)  # fmt: skip
+            return
         self._take_mission(sample.payload.to_bytes(), "mission update")
 
     def _take_mission(self, payload: bytes, source: str) -> bool:
@@ -295,6 +342,7 @@ def run_fly(
     round_timeout_s: float | None = None,
     limits_path: str | None = None,
     mission_wait_s: float = MISSION_WAIT_S,
+    keys: str | None = None,
 ) -> int:
     """`swarmnav fly`: run until SIGINT/SIGTERM (exit 128 + the signal's number) or ``duration_s`` (exit 0)."""
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
@@ -302,10 +350,11 @@ def run_fly(
     limits = load_limits(limits_path)
     proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, round_timeout_s=round_timeout_s,
                       zenoh_config=zenoh_config, zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence),
-                      limits=limits, mission_wait_s=mission_wait_s)  # fmt: skip
+                      limits=limits, mission_wait_s=mission_wait_s, keys=keys)  # fmt: skip
     what = "all vehicles" if vehicle is None else f"vehicle {vehicle}"
+    who = "unauthenticated" if keys is None else f"as {runtime_node(vehicle)} with the keys in {keys}"
     print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger), limits from "
-          f"{limits.source}", flush=True)  # fmt: skip
+          f"{limits.source}, {who}", flush=True)  # fmt: skip
     # SIGINT and SIGTERM both end the loop where it stands, so the counters are always printed
     with stop_on_signals(proc.stop) as stopped:
         try:

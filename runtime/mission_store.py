@@ -13,7 +13,7 @@ import time
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.mission import parse_mission_bytes
-from swarmnav.runtime.wire import mission_key
+from swarmnav.runtime.wire import ENCODING_MISSION, encoding_accepted, mission_key
 
 
 class MissionStore:
@@ -24,8 +24,15 @@ class MissionStore:
         self._latest: bytes | None = None
         self.rejected = 0
         self.queries_answered = 0
-        self._sub = session.declare_subscriber(self.key, lambda sample: self._keep(sample.payload.to_bytes()))
+        self._sub = session.declare_subscriber(self.key, self._on_sample)
         self._queryable = session.declare_queryable(self.key, self._on_query)
+
+    def _on_sample(self, sample) -> None:
+        if not encoding_accepted(str(sample.encoding), ENCODING_MISSION):
+            with self._lock:
+                self.rejected += 1
+            return
+        self._keep(sample.payload.to_bytes())
 
     def _keep(self, payload: bytes) -> None:
         try:
@@ -42,13 +49,13 @@ class MissionStore:
             payload = self._latest
             self.queries_answered += payload is not None
         if payload is not None:
-            query.reply(self.key, payload)
+            query.reply(self.key, payload, encoding=ENCODING_MISSION)
 
     def publish(self, payload: bytes | str) -> None:
         """Put a mission on the key and keep it (the subscriber would too, a moment later)."""
         payload = payload.encode() if isinstance(payload, str) else bytes(payload)
         self._keep(payload)
-        self.session.put(self.key, payload)
+        self.session.put(self.key, payload, encoding=ENCODING_MISSION)
 
     @property
     def latest(self) -> bytes | None:
@@ -66,7 +73,7 @@ def fetch_current_mission(session, swarm: str, wait_s: float, stop: threading.Ev
     deadline = time.monotonic() + wait_s
     while True:
         for reply in session.get(mission_key(swarm), timeout=min(0.5, max(wait_s, 0.05))):
-            if reply.ok is not None:
+            if reply.ok is not None and encoding_accepted(str(reply.ok.encoding), ENCODING_MISSION):
                 return reply.ok.payload.to_bytes()
         if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
             return None

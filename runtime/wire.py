@@ -18,6 +18,11 @@ bridge converts from MAVLink NED in bridge/frames.py). Timestamps: ``t_wall_ns``
 sender's ``time.time_ns()`` when it published (staleness and latency across processes);
 ``t_boot_ms`` is the vehicle's MAVLink time_boot_ms of the message it came from, which
 setpoints echo back so a vehicle can match each setpoint to the telemetry that caused it.
+
+Every payload declares its schema as its Zenoh encoding (``ENCODING_*`` below, e.g.
+``application/octet-stream;swarmnav.telemetry/1``). A receiver rejects a payload that declares another one; one that
+declares none (Zenoh's default, ``zenoh/bytes``) is still taken, from senders built before encodings were declared.
+docs/WIRE.md gives every layout, byte by byte, with an example of each.
 """
 
 from __future__ import annotations
@@ -40,6 +45,15 @@ _SETPOINT = struct.Struct("<HIqI3fB")
 # vehicle, t_wall_ns, link_up, armed, custom_mode, heartbeat_age_ms, offboard
 _STATE = struct.Struct("<HqBBIIB")
 
+# Zenoh encodings: the MIME type and the payload's schema, name and version
+ENCODING_TELEMETRY = f"application/octet-stream;swarmnav.telemetry/{WIRE_VERSION}"
+ENCODING_SETPOINT = f"application/octet-stream;swarmnav.setpoint/{WIRE_VERSION}"
+ENCODING_STATE = f"application/octet-stream;swarmnav.state/{WIRE_VERSION}"
+ENCODING_MISSION = "application/json;swarmnav.mission/1"  # runtime/mission.py MISSION_FORMAT
+ENCODING_MISSION_ACK = "application/json;swarmnav.mission_ack/1"  # the swapped-in mission's "scenario" object
+ENCODING_COUNTERS = "application/json;swarmnav.counters/1"  # a flat JSON object of counter names and values
+ENCODING_UNDECLARED = "zenoh/bytes"  # what Zenoh reports for a payload published without an encoding
+
 MAX_ABS_POSITION_M = 10_000.0
 MAX_ABS_VELOCITY_MPS = 100.0
 MAX_ABS_ACCELERATION_MPS2 = 100.0
@@ -51,6 +65,7 @@ FLAG_HOLD_BAD_OUTPUT = 2  # the model's output was not finite: brake and hold
 FLAG_GEOFENCE = 4  # the policy's setpoint was changed by the geofence
 FLAG_CLAMPED = 8  # the policy's setpoint exceeded a_max and was clamped
 FLAG_HOLD_BAD_SELF = 16  # own telemetry rejected (NaN / absurd): brake and hold on the last good state
+FLAG_SHIELD = 32  # the policy's setpoint was changed by the safety shield (runtime/shield.py)
 
 
 class WireError(SwarmnavError):
@@ -61,11 +76,15 @@ def key(swarm: str, vehicle: int | str, topic: str) -> str:
     return f"swarmnav/{swarm}/{vehicle}/{topic}"
 
 
+def runtime_name(vehicle: int | None) -> str:
+    """The name a runtime's counters and mission acks go under: ``vehicle<id>`` onboard, ``swarm`` for `fly --swarm`."""
+    return "swarm" if vehicle is None else f"vehicle{vehicle}"
+
+
 def counters_key(swarm: str, name: str) -> str:
     return f"swarmnav/{swarm}/runtime/{name}/counters"
 
 
-FLAG_SHIELD = 32  # the policy's setpoint was changed by the safety shield (runtime/shield.py)
 def mission_key(swarm: str) -> str:
     """The swarm's current mission (JSON, swarmnav.mission/1): a runtime swaps it in when it changes."""
     return f"swarmnav/{swarm}/mission"
@@ -74,6 +93,11 @@ def mission_key(swarm: str) -> str:
 def mission_ack_key(swarm: str, name: str) -> str:
     """A runtime acknowledges each mission it swapped in with the mission's `scenario` object (JSON)."""
     return f"swarmnav/{swarm}/runtime/{name}/mission_ack"
+
+
+def encoding_accepted(declared: str, expected: str) -> bool:
+    """A payload's declared Zenoh encoding is its schema's, or none at all (an older sender)."""
+    return declared in (expected, ENCODING_UNDECLARED)
 
 
 def vehicle_from_key(key_expr: str) -> int:

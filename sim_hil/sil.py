@@ -126,6 +126,7 @@ class SilHarness:
         placement: str | None = None,
         limits_path: str | Path | None = None,
         on_episode: Callable[[list[EpisodeResult]], None] | None = None,
+        secure: bool = True,
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -150,6 +151,8 @@ class SilHarness:
         self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="swarmnav-sil-"))
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.swarm = f"sil{os.getpid()}"
+        self.secure = secure  # fresh keys for every run (docs/SECURITY.md): every process a node of the swarm
+        self.keys_dir: Path | None = None
         self.children: list[Child] = []
         self.results: list[EpisodeResult] = []  # the episodes finished so far, in the order they finished
         self.on_episode = on_episode
@@ -218,9 +221,15 @@ class SilHarness:
     def run(self) -> SilReport:
         n = self.config.n_uavs
         zenoh_port = _free_port()
+        if self.secure:
+            from swarmnav.runtime.keys import init_keys
+
+            folder = Path(tempfile.mkdtemp(prefix="keys-", dir=self.work_dir))
+            self.keys_dir = init_keys(folder, swarm=self.swarm, vehicles=list(range(1, n + 1))).folder
+        node = {"keys": self.keys_dir, "node": "mission"} if self.keys_dir is not None else {}
         # The harness opens the swarm's Zenoh hub first and holds it for the whole run, with the mission store:
         # a runtime that dies and starts again finds both.
-        session = open_session(port=zenoh_port)
+        session = open_session(port=zenoh_port, **node)
         store = MissionStore(session, self.swarm)
         try:
             return self._run(n, zenoh_port)
@@ -242,6 +251,8 @@ class SilHarness:
                "--trigger", trigger, "--zenoh-port", str(zenoh_port)] + ([] if self.geofence else ["--no-geofence"])  # fmt: skip
         if self.limits_path is not None:
             fly += ["--limits", str(self.limits_path)]
+        keys = [] if self.keys_dir is None else ["--keys", str(self.keys_dir)]
+        fly += keys
         if trigger == "telemetry" and self.clock == "lockstep":
             fly += ["--round-timeout", str(LOCKSTEP_ROUND_TIMEOUT_S)]
         if self.deployment == "swarm":
@@ -258,7 +269,7 @@ class SilHarness:
             self._spawn(f"bridge{i + 1}", [
                 "-m", "swarmnav.cli", "bridge", "--vehicle", str(i + 1), "--swarm", self.swarm,
                 "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port),
-                "--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold", *envelope,
+                "--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold", *envelope, *keys,
             ])  # fmt: skip
         trajectories = self.work_dir / "trajectories.npz"
         world = self._spawn("vehicles", [
@@ -267,7 +278,7 @@ class SilHarness:
             "--seed", str(self.seed), "--episodes", str(self.episodes),
             "--clock", self.clock, "--swarm", self.swarm, "--runtimes", *runtimes, "--zenoh-port", str(zenoh_port),
             "--vehicle-port-base", str(vehicle_base), "--gcs-port-base", str(gcs_base),
-            "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz), *envelope,
+            "--trajectories", str(trajectories), "--position-rate", str(self.position_rate_hz), *envelope, *keys,
         ], stdout=subprocess.PIPE)  # fmt: skip
         cpu_start = self._cpu_times()
         cpu_end: dict[str, float] = {}
@@ -362,12 +373,13 @@ def run_sil(
     policy: str | None, scenario: str, episodes: int, seed: int, clock: str, deployment: str,
     json_path: str | None, plot_path: str | None, uavs: int | None = None, obstacles: int | None = None,
     progress: bool = True, geofence: bool = True, placement: str | None = None, limits_path: str | None = None,
+    secure: bool = True,
 ) -> int:  # fmt: skip
     """`swarmnav sil`: 0 when every episode finished; a stop by SIGINT or SIGTERM exits 128 + the signal's number,
     a failure raises; in both cases the JSON holds every finished episode and ``"interrupted": true``."""
     writer = _ResultsWriter(json_path)
     harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress,
-                         geofence=geofence, placement=placement, limits_path=limits_path,
+                         geofence=geofence, placement=placement, limits_path=limits_path, secure=secure,
                          on_episode=writer.progress)  # fmt: skip
     writer.head = {
         "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({harness.policy.parent.name}/{harness.policy.name})",
@@ -375,9 +387,11 @@ def run_sil(
         "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles,
         "placement": harness.config.obstacle_placement, "episodes_requested": episodes,
         "limits": str(limits_path) if limits_path else "defaults",
+        "zenoh": "mutual TLS and access control, fresh keys" if secure else "unauthenticated (--insecure)",
     }  # fmt: skip
     print(f"sil: {harness.policy.name}, {episodes} episodes of {scenario} from seed {seed}, {clock} clock, "
-          f"{deployment} deployment; logs in {harness.work_dir}", flush=True)  # fmt: skip
+          f"{deployment} deployment, Zenoh {'over mutual TLS with fresh keys' if secure else 'unauthenticated'}; "
+          f"logs in {harness.work_dir}", flush=True)  # fmt: skip
     with stop_on_signals(harness.stop) as stopped:
         try:
             report = harness.run()

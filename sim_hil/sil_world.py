@@ -26,7 +26,7 @@ import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.limits import load_limits
-from swarmnav.runtime.wire import mission_ack_key, mission_key
+from swarmnav.runtime.wire import ENCODING_MISSION, mission_ack_key, mission_key
 from swarmnav.runtime.zenoh_session import open_session
 from swarmnav.sim_hil.metrics import EpisodeResult
 from swarmnav.sim_hil.scenario import OBSTACLE_PLACEMENTS, scenario_config
@@ -73,7 +73,7 @@ class MissionAnnouncer:
                     raise SwarmnavError(f"runtime(s) {missing} did not acknowledge episode {start.index}'s mission "
                                         f"within {self.timeout_s:g} s")  # fmt: skip
                 if now >= next_publish:  # re-publish until acknowledged: a runtime may join late
-                    self.session.put(mission_key(self.swarm), payload)
+                    self.session.put(mission_key(self.swarm), payload, encoding=ENCODING_MISSION)
                     next_publish = now + 0.5
                 self._cond.wait(timeout=0.05)
 
@@ -94,17 +94,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--swarm", default="sil")
     p.add_argument("--runtimes", nargs="+", required=True, help="names of the runtimes that must acknowledge missions")
     p.add_argument("--zenoh-port", type=int, default=None)
+    p.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (default: the loopback mesh on --zenoh-port)")
     p.add_argument("--vehicle-port-base", type=int, default=14580)
     p.add_argument("--gcs-port-base", type=int, default=14540)
     p.add_argument("--connect-timeout", type=float, default=60.0, help="s for every vehicle to be armed in OFFBOARD")
     p.add_argument("--trajectories", required=True, help="where to save every episode's trajectory (.npz)")
     p.add_argument("--position-rate", type=float, default=50.0, help="LOCAL_POSITION_NED rate, Hz (realtime)")
     p.add_argument("--limits", default=None, help="the vehicles' envelope (limits file, runtime/limits.py)")
+    p.add_argument("--keys", default=None, help="the swarm's keys: publish missions as its mission node (docs/SECURITY.md)")
     args = p.parse_args(argv)
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    session = open_session(port=args.zenoh_port)
+    session = open_session(args.zenoh_config, args.zenoh_port, keys=args.keys, node="mission" if args.keys else None)
     announcer = MissionAnnouncer(session, args.swarm, args.runtimes, timeout_s=30.0)
 
     def on_end(result: EpisodeResult) -> None:

@@ -488,6 +488,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         zenoh_port=args.zenoh_port, setpoint_rate_hz=args.setpoint_rate, origin_ned=tuple(args.origin_ned),
         arm_and_offboard=not args.no_arm, duration_s=args.duration, limits_path=args.limits,
         resume_after_link_loss=args.resume_after_link_loss, telemetry_rate_hz=args.telemetry_rate, on_exit=args.on_exit,
+        keys=args.keys,
     )  # fmt: skip
 
 
@@ -508,7 +509,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         raise SwarmnavError("fly needs exactly one of --vehicle ID (onboard, one vehicle) or --swarm (all vehicles)")
     return run_fly(args.onnx, args.mission, args.vehicle, args.rate, args.trigger, args.zenoh_config, args.zenoh_port,
                    args.duration, geofence=not args.no_geofence, round_timeout_s=args.round_timeout,
-                   limits_path=args.limits, mission_wait_s=args.mission_wait)  # fmt: skip
+                   limits_path=args.limits, mission_wait_s=args.mission_wait, keys=args.keys)  # fmt: skip
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
@@ -516,7 +517,33 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
     return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
                    args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence,
-                   placement=args.placement, limits_path=args.limits)  # fmt: skip
+                   placement=args.placement, limits_path=args.limits, secure=not args.insecure)  # fmt: skip
+
+
+def cmd_keys_init(args: argparse.Namespace) -> int:
+    from swarmnav.runtime.keys import init_keys
+
+    keys = init_keys(args.dir, swarm=args.swarm, vehicles=args.vehicles, valid_days=args.days)
+    print(f"keys of swarm {keys.swarm} in {keys.folder}: a certificate authority, {len(keys.nodes)} nodes "
+          f"({', '.join(keys.nodes)}) with their Zenoh configs, MAVLink signing keys for vehicles "
+          f"{', '.join(map(str, keys.vehicles))}. Give each host only its nodes' folders and ca.pem; keep ca.key "
+          "off the vehicles.")  # fmt: skip
+    return 0
+
+
+def _vehicle_ids(text: str) -> list[int]:
+    from swarmnav.runtime.keys import parse_vehicles
+
+    try:
+        return parse_vehicles(text)
+    except SwarmnavError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from swarmnav.runtime.zenoh_session import run_router
+
+    return run_router(args.keys, args.listen, args.zenoh_config, args.duration)
 
 
 # -- the parser ----------------------------------------------------------------------------------
@@ -657,6 +684,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", default="swarm0")
     p.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (default: peer mode on loopback)")
     p.add_argument("--zenoh-port", type=typed.port, default=None, help="loopback hub port (default 7447 or $SWARMNAV_ZENOH_PORT)")
+    p.add_argument("--keys", metavar="DIR", default=None,
+                   help="the swarm's keys (swarmnav keys init): join as bridge-ID over mutual TLS with access control "
+                        "(default: unauthenticated)")  # fmt: skip
     p.add_argument("--setpoint-rate", default=20.0,
                    type=typed.float_in(10.0, 1000.0, unit=" Hz", what=" (PX4 offboard needs a steady stream)"),
                    help="setpoint stream rate to the vehicle, Hz (10 to 1000)")  # fmt: skip
@@ -686,8 +716,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--round-timeout", type=typed.float_in(0.0, 10.0, low_open=True, unit=" s"), default=None,
                    help="telemetry trigger: tick anyway this long after the last tick if some vehicle has not "
                         "reported (s; default one tick period)")  # fmt: skip
-    p.add_argument("--zenoh-config", default=None)
+    p.add_argument("--zenoh-config", default=None,
+                   help="json5 Zenoh config: where to listen and connect (default: the loopback mesh)")  # fmt: skip
     p.add_argument("--zenoh-port", type=typed.port, default=None)
+    p.add_argument("--keys", metavar="DIR", default=None,
+                   help="the swarm's keys (swarmnav keys init): join as runtime-ID or runtime-swarm over mutual TLS "
+                        "with access control (default: unauthenticated)")  # fmt: skip
     p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.add_argument("--no-geofence", action="store_true", help="turn the geofence off (step-by-step comparisons only)")
     p.add_argument("--limits", metavar="FILE", default=None,
@@ -730,7 +764,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fly without the runtime's geofence, to compare step by step with `swarmnav eval`")  # fmt: skip
     p.add_argument("--limits", metavar="FILE", default=None, help="the vehicles' limits, passed to the runtime (fly --limits)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--insecure", action="store_true",
+                   help="run every process unauthenticated, as before keys (default: fresh keys in the log folder, "
+                        "docs/SECURITY.md)")  # fmt: skip
     p.set_defaults(func=cmd_sil)
+
+    p = sub.add_parser("keys", help="the swarm's keys: a CA, a certificate and Zenoh config per node, MAVLink signing keys")
+    keys_sub = p.add_subparsers(dest="keys_command", required=True)
+    k = keys_sub.add_parser("init", help="make a new keys folder (docs/SECURITY.md)")
+    k.add_argument("dir", metavar="DIR", help="a new (or empty) folder")
+    k.add_argument("--swarm", default="swarm0", help="the swarm's name, as in its missions and Zenoh keys")
+    k.add_argument("--vehicles", type=_vehicle_ids, default=[1, 2, 3, 4, 5],
+                   help="MAVLink system ids, e.g. 1-5 (the default) or 1,2,7")  # fmt: skip
+    k.add_argument("--days", type=typed.int_in(1, 3650), default=365, help="the node certificates' validity, days")
+    k.set_defaults(func=cmd_keys_init)
+
+    p = sub.add_parser("router", help="a Zenoh router that joins the swarm's hosts (over mutual TLS with --keys)")
+    p.add_argument("--keys", metavar="DIR", default=None, help="the swarm's keys: the router node's certificate and policy")
+    p.add_argument("--listen", metavar="ENDPOINT", action="append", default=None,
+                   help="an endpoint to listen on, e.g. tls/169.254.10.1:7447 (repeat for several)")  # fmt: skip
+    p.add_argument("--zenoh-config", default=None, help="json5 Zenoh config of the router (endpoints, ...)")
+    p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
+    p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("replicate", help="the paper's Table 2: train the seven systems at 5M env steps, evaluate them")
     p.add_argument("--runs", default="runs/table2", help="folder of the training runs (checkpoints, logs)")

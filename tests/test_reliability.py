@@ -291,6 +291,8 @@ BAD_FLAGS = [
     ["sil", "--policy", "missing.onnx"], ["gate", "--bogus"], ["replicate", "--bogus"], ["curves", "--out", "c.png"],
     ["curves", "nowhere", "--out", "c.png"],
     ["table", "--out", "t.md"], ["table", "--runs", "nowhere", "--out", "t.md"],
+    ["keys", "init", "k", "--vehicles", "0-3"], ["keys", "init", "k", "--days", "0"], ["keys", "bogus"],
+    ["router", "--duration", "nan"],
 ]  # fmt: skip
 
 
