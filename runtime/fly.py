@@ -343,18 +343,19 @@ def run_fly(
     limits_path: str | None = None,
     mission_wait_s: float = MISSION_WAIT_S,
     keys: str | None = None,
+    shield: str = "cbf",
 ) -> int:
     """`swarmnav fly`: run until SIGINT/SIGTERM (exit 128 + the signal's number) or ``duration_s`` (exit 0)."""
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise SwarmnavError(f"--duration must be a positive number of seconds, got {duration_s}")
     limits = load_limits(limits_path)
     proc = FlyProcess(onnx, mission, vehicle=vehicle, rate_hz=rate_hz, trigger=trigger, round_timeout_s=round_timeout_s,
-                      zenoh_config=zenoh_config, zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence),
+                      zenoh_config=zenoh_config, zenoh_port=zenoh_port, safety=SafetyConfig(geofence=geofence, shield=shield),
                       limits=limits, mission_wait_s=mission_wait_s, keys=keys)  # fmt: skip
     what = "all vehicles" if vehicle is None else f"vehicle {vehicle}"
     who = "unauthenticated" if keys is None else f"as {runtime_node(vehicle)} with the keys in {keys}"
     print(f"flying {what} of swarm {proc.swarm} with {onnx} at {rate_hz:g} Hz ({trigger} trigger), limits from "
-          f"{limits.source}, {who}", flush=True)  # fmt: skip
+          f"{limits.source}, shield {shield}, {who}", flush=True)  # fmt: skip
     # SIGINT and SIGTERM both end the loop where it stands, so the counters are always printed
     with stop_on_signals(proc.stop) as stopped:
         try:

@@ -127,6 +127,7 @@ class SilHarness:
         limits_path: str | Path | None = None,
         on_episode: Callable[[list[EpisodeResult]], None] | None = None,
         secure: bool = True,
+        shield: str = "off",
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -145,6 +146,7 @@ class SilHarness:
         self.episodes, self.seed, self.clock, self.deployment = episodes, seed, clock, deployment
         self.progress = progress
         self.geofence = geofence
+        self.shield = shield  # the runtime's safety shield (fly --shield); "off" flies the policy alone, as eval
         self.trigger = trigger or ("telemetry" if clock == "lockstep" else "timer")
         self.position_rate_hz = position_rate_hz
         self.cpu_s: dict[str, float] = {}
@@ -248,7 +250,8 @@ class SilHarness:
                                    scenario={"name": self.config.scenario, "seed": self.seed}), mission_path)  # fmt: skip
         trigger = self.trigger
         fly = ["-m", "swarmnav.cli", "fly", "--onnx", str(self.policy), "--mission", str(mission_path),
-               "--trigger", trigger, "--zenoh-port", str(zenoh_port)] + ([] if self.geofence else ["--no-geofence"])  # fmt: skip
+               "--trigger", trigger, "--zenoh-port", str(zenoh_port), "--shield", self.shield]  # fmt: skip
+        fly += [] if self.geofence else ["--no-geofence"]
         if self.limits_path is not None:
             fly += ["--limits", str(self.limits_path)]
         keys = [] if self.keys_dir is None else ["--keys", str(self.keys_dir)]
@@ -374,16 +377,18 @@ def run_sil(
     json_path: str | None, plot_path: str | None, uavs: int | None = None, obstacles: int | None = None,
     progress: bool = True, geofence: bool = True, placement: str | None = None, limits_path: str | None = None,
     secure: bool = True,
+    shield: str = "off",
 ) -> int:  # fmt: skip
     """`swarmnav sil`: 0 when every episode finished; a stop by SIGINT or SIGTERM exits 128 + the signal's number,
     a failure raises; in both cases the JSON holds every finished episode and ``"interrupted": true``."""
     writer = _ResultsWriter(json_path)
     harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress,
                          geofence=geofence, placement=placement, limits_path=limits_path, secure=secure,
-                         on_episode=writer.progress)  # fmt: skip
+                         on_episode=writer.progress, shield=shield)  # fmt: skip
     writer.head = {
         "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({harness.policy.parent.name}/{harness.policy.name})",
         "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
+        "shield": shield,
         "uavs": harness.config.n_uavs, "obstacles": harness.config.n_obstacles,
         "placement": harness.config.obstacle_placement, "episodes_requested": episodes,
         "limits": str(limits_path) if limits_path else "defaults",

@@ -509,7 +509,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
         raise SwarmnavError("fly needs exactly one of --vehicle ID (onboard, one vehicle) or --swarm (all vehicles)")
     return run_fly(args.onnx, args.mission, args.vehicle, args.rate, args.trigger, args.zenoh_config, args.zenoh_port,
                    args.duration, geofence=not args.no_geofence, round_timeout_s=args.round_timeout,
-                   limits_path=args.limits, mission_wait_s=args.mission_wait, keys=args.keys)  # fmt: skip
+                   limits_path=args.limits, mission_wait_s=args.mission_wait, keys=args.keys,
+                   shield=args.shield)  # fmt: skip
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
@@ -517,7 +518,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
     return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
                    args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence,
-                   placement=args.placement, limits_path=args.limits, secure=not args.insecure)  # fmt: skip
+                   placement=args.placement, limits_path=args.limits, secure=not args.insecure, shield=args.shield)  # fmt: skip
 
 
 def cmd_keys_init(args: argparse.Namespace) -> int:
@@ -724,6 +725,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "with access control (default: unauthenticated)")  # fmt: skip
     p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.add_argument("--no-geofence", action="store_true", help="turn the geofence off (step-by-step comparisons only)")
+    p.add_argument("--shield", choices=SHIELD_MODES, default="cbf",
+                   help="cbf (default): every policy setpoint through the safety shield (docs/FLIGHT.md); off: the "
+                        "policy alone")  # fmt: skip
     p.add_argument("--limits", metavar="FILE", default=None,
                    help="the vehicle's limits (swarmnav.limits/1 JSON, runtime/limits.py; default: the simulated "
                         "vehicles')")  # fmt: skip
@@ -763,6 +767,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-geofence", action="store_true",
                    help="fly without the runtime's geofence, to compare step by step with `swarmnav eval`")  # fmt: skip
     p.add_argument("--limits", metavar="FILE", default=None, help="the vehicles' limits, passed to the runtime (fly --limits)")
+    p.add_argument("--shield", choices=SHIELD_MODES, default="off",
+                   help="the runtime's safety shield, as `swarmnav eval --shield` (the same default, off: the policy "
+                        "alone, so that SIL reproduces eval; cbf: docs/FLIGHT.md)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--insecure", action="store_true",
                    help="run every process unauthenticated, as before keys (default: fresh keys in the log folder, "

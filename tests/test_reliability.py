@@ -558,7 +558,9 @@ def test_the_runtime_killed_and_restarted_holds_then_flies_again_within_the_limi
     mission_file = tmp_path / "stale.json"
     write_mission(make_mission(stale.starts, stale.targets, stale.obstacles, swarm="rig", scenario={"stale": True}), mission_file)
     cli = [sys.executable, "-m", "swarmnav.cli"]
-    fly = cli + ["fly", "--onnx", str(model), "--mission", str(mission_file), "--swarm", "--zenoh-port", str(port)]
+    # the shield off: the runtime's clamp and the bridges' envelope are what this test holds to the limits
+    fly = cli + ["fly", "--onnx", str(model), "--mission", str(mission_file), "--swarm", "--zenoh-port", str(port),
+                 "--shield", "off"]  # fmt: skip
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
 

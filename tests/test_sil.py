@@ -215,3 +215,21 @@ def test_killing_one_bridge_does_not_stop_the_others(tmp_path):
         assert after[1] == counts[1]
     finally:
         rig.close()
+
+
+@pytest.mark.slow
+def test_lockstep_sil_behind_the_shield_reproduces_eval_behind_the_shield(tmp_path):
+    """`sil --shield cbf` (the runtime's shield, on MAVLink's float32 state) flies what `eval --shield cbf` (the same
+    code on the world's state) flies: the same outcomes, steps and returns, and the shield steps in as often."""
+    from swarmnav.sim_hil.evaluate import world_shield
+
+    harness = SilHarness(DEFAULT_POLICY, "hard", episodes=2, seed=1_000_000, clock="lockstep", work_dir=tmp_path,
+                         progress=False, shield="cbf")  # fmt: skip
+    report = harness.run()
+    config = scenario_config("hard")
+    reference = evaluate(OnnxPolicy(DEFAULT_POLICY), config, 2, 1_000_000, shield=world_shield(config))
+    for sil, ref in zip(report.episodes, reference.episodes, strict=True):
+        assert outcome_signature(sil) == outcome_signature(ref) and sil.steps == ref.steps
+        np.testing.assert_allclose(sil.returns, ref.returns, rtol=2e-3, atol=1e-2)
+    flown = report.counters["runtime"]["shield"]["interventions"]
+    assert flown > 0 and flown == reference.summary["shield"]["interventions"]
