@@ -660,7 +660,9 @@ def test_a_link_cut_ends_in_the_vehicles_hold_which_only_resume_after_link_loss_
         cut_at = time.monotonic()
         assert wait_until(lambda: all(s.mode == "HOLD" for s in sim.vehicle_status()), 2.0)  # COM_OF_LOSS_T on both
         assert wait_until(lambda: keep.flight.state == S.LINK_LOST and not listener.last_state().link_up, 4.0)
-        assert time.monotonic() - cut_at >= 2.5 and listener.alive[-1][1] == zenoh.SampleKind.DELETE
+        assert time.monotonic() - cut_at >= 2.5
+        # the token's withdrawal reaches the listener through Zenoh a moment after the bridge's own state changes
+        assert wait_until(lambda: listener.alive[-1][1] == zenoh.SampleKind.DELETE, 1.0)
         time.sleep(max(0.0, cut_at + 4.0 - time.monotonic()))
         for cutter in cutters:
             cutter.cut.clear()

@@ -139,12 +139,27 @@ class RealtimeRig:
         self.procs = {"runtime": subprocess.Popen(cli + ["fly", "--onnx", str(onnx), "--mission", str(mission), "--swarm",
                                                          "--zenoh-port", str(self.zenoh_port)],
                                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)}  # fmt: skip
+        self._bridge_cli = lambda i: (
+            cli
+            + [
+                "bridge",
+                "--vehicle",
+                str(i),
+                "--swarm",
+                "rig",
+                "--mavlink",
+                f"udpin:127.0.0.1:{gcs_base + i - 1}",
+                "--zenoh-port",
+                str(self.zenoh_port),
+            ]
+        )
         for i in range(uavs):
-            self.procs[f"bridge{i + 1}"] = subprocess.Popen(
-                cli + ["bridge", "--vehicle", str(i + 1), "--swarm", "rig", "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}",
-                       "--zenoh-port", str(self.zenoh_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            )  # fmt: skip
+            self.start_bridge(i + 1)
         self.swarm.start()
+
+    def start_bridge(self, vehicle: int) -> None:
+        self.procs[f"bridge{vehicle}"] = subprocess.Popen(self._bridge_cli(vehicle), stdout=subprocess.DEVNULL,
+                                                          stderr=subprocess.DEVNULL)  # fmt: skip
 
     def wait_all(self, mode, timeout_s, which=None):
         deadline = time.monotonic() + timeout_s
@@ -213,6 +228,14 @@ def test_killing_one_bridge_does_not_stop_the_others(tmp_path):
         assert after[0] > counts[0] + 10 or not status[1].armed
         assert after[2] > counts[2] + 10 or not status[3].armed
         assert after[1] == counts[1]
+        # A bridge started again on a vehicle armed in the air takes it over (docs/BRIDGE.md): OFFBOARD again and
+        # setpoints flowing (1.3-1.4 s after the restart here, the bridge's process start included).
+        restarted = time.monotonic()
+        rig.start_bridge(2)
+        back = rig.wait_all("OFFBOARD", 20, which={2})
+        assert back - restarted < 20
+        time.sleep(0.5)
+        assert rig.swarm.vehicle_stats()[1].setpoints_received > after[1] + 5
     finally:
         rig.close()
 

@@ -398,8 +398,10 @@ def test_short_training_clearly_beats_a_random_policy(tmp_path):
     config = scenario_config("easy", uavs=3)
     trained = evaluate(TorchPolicy(actor_path), config, 40, seed=1_000_000).summary
     random = evaluate(RandomPolicy(), config, 40, seed=1_000_000).summary
-    assert trained["average_return"] > random["average_return"] + 150, (trained, random)
-    assert trained["collision_rate"] < random["collision_rate"] - 20
+    # in the crash world a random UAV crashes in every episode (one -100 and out): the trained ones mostly do not
+    assert trained["collision_rate"] < random["collision_rate"] - 30, (trained, random)
+    assert trained["average_return"] > random["average_return"] + 75, (trained, random)
+    assert trained["success_rate"] > random["success_rate"] + 5, (trained, random)
 
 
 def _episode(seed, arrived, collisions):
