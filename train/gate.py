@@ -32,10 +32,13 @@ STEPS = {"easy": 1_000_000, "hard": 2_000_000}
 class Arm:
     name: str
     what: str  # the one thing this arm changes, in words
-    overrides: tuple[str, ...]  # `--set KEY=VALUE` of MAPPOConfig
-    lr_schedule: str | None = None
+    overrides: tuple[str, ...]  # `--set KEY=VALUE` of MAPPOConfig, on top of BASE_WORLD
+    lr_schedule: str = "curriculum"  # explicit, so that a later change of a default does not change an arm
     baseline: str | None = None  # the arm it is compared with (same seeds, one change)
 
+
+# Every arm states the world it trains in, so that adopting a winner as the default never changes an arm's meaning.
+BASE_WORLD = ("boundary=collision", "d_other=surface")
 
 WORLD_ARMS = (
     Arm("crash", "a collision ends the UAV's flight (the paper's world)", ("collision_model=crash",)),
@@ -82,10 +85,10 @@ def train_arm(out: Path, arm: Arm, scenario: str, fast: bool = True) -> Path:
     if (folder / "checkpoint.pt").exists():
         args.append("--resume")
     else:
-        for pair in arm.overrides:
-            args += ["--set", pair]
-        if arm.lr_schedule:
-            args += ["--lr-schedule", arm.lr_schedule]
+        overrides = dict(pair.split("=", 1) for pair in BASE_WORLD + arm.overrides)  # the arm's own settings win
+        for key, value in overrides.items():
+            args += ["--set", f"{key}={value}"]
+        args += ["--lr-schedule", arm.lr_schedule]
     run_swarmnav(*args)
     return actor
 
