@@ -337,7 +337,7 @@ def test_cli_trains_resumes_and_evaluates_a_baseline(tmp_path):
 def test_cli_lr_schedule_reaches_the_ppo_configs_and_is_refused_for_off_policy(tmp_path, capsys):
     parse = build_parser().parse_args
     for algo in ("ec-informappo", "rmappo"):
-        assert train_config(parse(["train", "--algo", algo, "--out", "x"])).lr_schedule == "curriculum"  # the default
+        assert train_config(parse(["train", "--algo", algo, "--out", "x"])).lr_schedule == "constant"  # the default (the gate)
         assert train_config(parse(["train", "--algo", algo, "--lr-schedule", "stage", "--out", "x"])).lr_schedule == "stage"
     assert train_config(parse(["train", "--algo", "rmatd3", "--worlds", "4", "--out", "x"])).n_worlds == 4
     assert main(["train", "--algo", "rmaddpg", "--lr-schedule", "stage", "--out", str(tmp_path / "off"), "--quiet"]) == 2

@@ -34,7 +34,7 @@ class RMAPPOConfig:
     huber_delta: float = 10.0
     value_clip: float = 0.2
     advantage_norm: bool = True
-    lr_schedule: str = "curriculum"  # see MAPPOConfig
+    lr_schedule: str = "constant"  # see MAPPOConfig
     # Recurrence (marlbenchmark/on-policy's rmappo: data_chunk_length 10, one GRU layer)
     chunk_length: int = 10  # BPTT chunk, env steps; a rollout is cut into chunks of this length
     k: int = 24  # graph slots flattened into the observation

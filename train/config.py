@@ -43,10 +43,10 @@ class MAPPOConfig:
     value_norm: bool = True
     value_clip: float = 0.2
     advantage_norm: bool = True
-    # Learning-rate schedule: "curriculum" decays linearly to 5 % over the whole curriculum; "stage" restarts the
-    # decay in every stage (the first shipped run: it starved the short easy stage, docs/TRAINING.md);
-    # "constant" is MAPPO's default.
-    lr_schedule: str = "curriculum"
+    # Learning-rate schedule: "constant" (MAPPO's default, and ours since the gate: +3.8 points of validation success
+    # on easy and +2.1 on hard against the decay, docs/TRAINING.md); "curriculum" decays linearly to 5 % over the
+    # whole curriculum; "stage" restarts the decay in every stage (it starved the short easy stage).
+    lr_schedule: str = "constant"
     # The training worlds' collision reward (WorldConfig.collision_reward): "event" pays -100 when a contact begins,
     # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
     collision_reward: str = "event"

@@ -204,6 +204,8 @@ def plot_gate(out: str | Path, png: str | Path) -> Path:
 
     out = Path(out)
     fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex="col")
+    names = sorted({f.name.rsplit("-", 1)[0] for f in out.glob("*-*") if f.is_dir()})
+    colour = {name: f"C{i}" for i, name in enumerate(names)}  # one colour per arm in every panel
     for col, scenario in enumerate(STEPS):
         for folder in sorted(out.glob(f"*-{scenario}")):
             log = folder / "progress.csv"
@@ -214,8 +216,13 @@ def plot_gate(out: str | Path, png: str | Path) -> Path:
             steps = np.array([int(r["env_steps"]) for r in rows]) / 1e6
             for row, key in enumerate(("success_rate", "collision_rate")):
                 y = np.array([float(r[key]) for r in rows])
-                smooth = np.convolve(y, np.ones(5) / 5, mode="same") if len(y) >= 5 else y
-                axes[row, col].plot(steps, smooth, label=folder.name.removesuffix(f"-{scenario}"))
+                if len(y) >= 5:  # a running mean of 5 updates, only where all 5 exist
+                    y, steps_at = np.convolve(y, np.ones(5) / 5, mode="valid"), steps[4:]
+                else:
+                    steps_at = steps
+                arm = folder.name.removesuffix(f"-{scenario}")
+                label = arm if (folder / "actor.pt").exists() else f"{arm} (unfinished)"
+                axes[row, col].plot(steps_at, y, label=label, color=colour[arm])
         for row, key in enumerate(("training success %", "training collision %")):
             axes[row, col].set_ylabel(key)
             axes[row, col].set_title(f"{scenario}, {STEPS[scenario] / 1e6:g}M env steps")
