@@ -572,8 +572,15 @@ def test_the_shield_changes_only_unsafe_setpoints_flags_and_counts_them(linear):
     for vid in (1, 2):
         assert on[vid].flags & FLAG_SHIELD and not off[vid].flags & FLAG_SHIELD
         assert on[vid].acceleration != off[vid].acceleration
-    shield = Shield(core.limits, uav_radius_m=m.uav_radius_m, obstacle_radius_m=m.obstacle_radius_m,
-                    sensor_range_m=actor.sensor_range_m, dt_s=actor.dt_s, fence_low=core.fence[0], fence_high=core.fence[1])
+    shield = Shield(
+        core.limits,
+        uav_radius_m=m.uav_radius_m,
+        obstacle_radius_m=m.obstacle_radius_m,
+        sensor_range_m=actor.sensor_range_m,
+        dt_s=actor.dt_s,
+        fence_low=core.fence[0],
+        fence_high=core.fence[1],
+    )
     nominal = np.array([off[vid].acceleration for vid in (1, 2, 3)])
     expected = shield.filter(p, v, m.obstacles, nominal).acceleration
     np.testing.assert_allclose([on[vid].acceleration for vid in (1, 2)], expected[:2], atol=1e-5)
