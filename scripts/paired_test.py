@@ -19,6 +19,7 @@ import sys
 import numpy as np
 
 from swarmnav.sim_hil.results import episode_outcomes
+from swarmnav.train.gate import sign_flip_p
 
 
 def episode_success(path: str) -> tuple[dict, dict[int, float]]:
@@ -29,18 +30,6 @@ def episode_success(path: str) -> tuple[dict, dict[int, float]]:
     if not outcomes:
         sys.exit(f"{path}: not a `swarmnav eval --json` report (no per_episode)")
     return report, {seed: float(np.mean([a and not c for a, c in uavs])) for seed, uavs in outcomes.items()}
-
-
-def sign_flip_p(diff: np.ndarray, flips: int, seed: int) -> float:
-    """Two-sided p of the mean of ``diff`` under random sign flips of its entries."""
-    rng = np.random.default_rng(seed)
-    observed = abs(diff.mean())
-    hits = 0
-    for start in range(0, flips, 10_000):
-        n = min(10_000, flips - start)
-        signs = rng.choice((-1.0, 1.0), size=(n, len(diff)))
-        hits += int((np.abs((signs * diff).mean(axis=1)) >= observed - 1e-12).sum())
-    return (hits + 1) / (flips + 1)
 
 
 def main() -> None:

@@ -143,6 +143,11 @@ def paired_difference(a: Path, b: Path, flips: int = 100_000, seed: int = 0) -> 
     ea, eb = per_episode(a), per_episode(b)
     seeds = sorted(set(ea) & set(eb))
     diff = np.array([ea[s] - eb[s] for s in seeds]) * 100.0
+    return float(diff.mean()), sign_flip_p(diff, flips, seed)
+
+
+def sign_flip_p(diff: np.ndarray, flips: int, seed: int) -> float:
+    """Two-sided p of the mean of ``diff`` under random sign flips of its entries."""
     rng = np.random.default_rng(seed)
     observed = abs(diff.mean())
     hits = 0
@@ -150,7 +155,7 @@ def paired_difference(a: Path, b: Path, flips: int = 100_000, seed: int = 0) -> 
         n = min(10_000, flips - start)
         signs = rng.choice((-1.0, 1.0), size=(n, len(diff)))
         hits += int((np.abs((signs * diff).mean(axis=1)) >= observed - 1e-12).sum())
-    return float(diff.mean()), (hits + 1) / (flips + 1)
+    return (hits + 1) / (flips + 1)
 
 
 def gate_rows(out: str | Path) -> list[dict]:
