@@ -1,14 +1,18 @@
-"""The results table (docs/RESULTS.md), regenerated from evaluation JSONs, with the paper's Table 2 beside ours.
+"""docs/RESULTS.md, regenerated from evaluation JSONs: the Table 2 replica, the shipped policy, the paper's claims,
+why our returns are on another scale, and an appendix of every evaluation.
 
-Every evaluation JSON written by `swarmnav eval --json` (or the training deliverables) carries
-its policy, scenario and metrics. Rows are labelled by the JSON's ``label`` (set for trained
-policies: the algorithm and curriculum) or else its ``policy``.
+Every evaluation JSON written by `swarmnav eval --json` (or `swarmnav sil --json`) carries its policy, world,
+scenario and metrics. Rows are labelled by the JSON's ``label`` (set for trained policies: the algorithm and
+curriculum) or else its ``policy``, and marked by the world they flew where it is not the paper's: "[P placement]"
+for another obstacle placement, "[fly-on world]" where a collided UAV flew on (every JSON written before the
+collision model was recorded), "[walls stop]" where the walls were no collision. Only evaluations from the
+evaluation seed (1,000,000) are results; validation runs (seeds from 1,500,000) belong to the runs table of
+docs/TRAINING.md (`swarmnav runs`).
 
-Below the table, the paper's claims: each is two rows compared on one scenario's success rate,
-judged by a permutation test over episodes (a difference is called at p < 0.05; success_p_value),
-with the paper's two figures beside ours. Rows named "ALGO (BUDGET, SCENARIO only)" (a from-scratch run of
-one scenario, scripts/train_budget.sh) are grouped by budget and scenario, and each group is
-checked against the paper's ordering EC-InforMAPPO > InforMAPPO > RMAPPO > RMATD3, RMADDPG.
+The paper's claims: each is two rows compared on one scenario's success rate, judged by a permutation test over
+episodes (a difference is called at p < 0.05; success_p_value), with the paper's two figures beside ours. Rows
+named "ALGO (BUDGET, SCENARIO only)" (a from-scratch run of one scenario) are grouped by budget and scenario, and
+each group is checked against the paper's ordering EC-InforMAPPO > InforMAPPO > RMAPPO > RMATD3, RMADDPG.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.metrics import COLLISION_KINDS, outcome_split
-from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, LEGACY_PLACEMENT
+from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, EVALUATION_SEED_START, LEGACY_PLACEMENT
 
 SCENARIOS = ("easy", "medium", "hard")
 METRICS = (
@@ -95,14 +99,14 @@ def paper_row(label: str) -> dict:
     return PAPER_TABLE_2.get(label) or PAPER_TABLE_2.get(label.split(" (", 1)[0], {})
 
 
-PLACEMENT_MARK = re.compile(r"\s*\[\w+ placement\]")
+WORLD_MARK = re.compile(r"\s*\[(?:\w+ placement|fly-on world|walls stop)\]")
 TRAINED_ON = re.compile(r" \(trained on \w+ worlds\)$")  # rows of runs trained on other worlds than the first runs
 
 
 def split_mark(label: str) -> tuple[str, str]:
-    """A row label as (label without its placement mark, the mark with its leading space or "")."""
-    m = PLACEMENT_MARK.search(label)
-    return (label, "") if m is None else (label[: m.start()] + label[m.end() :], m.group(0))
+    """A row label as (label without its world marks, the marks with their leading spaces or "")."""
+    marks = "".join(m.group(0) for m in WORLD_MARK.finditer(label))
+    return WORLD_MARK.sub("", label), marks
 
 
 def placement_of(e: dict) -> str:
@@ -110,35 +114,74 @@ def placement_of(e: dict) -> str:
     return e.get("placement", LEGACY_PLACEMENT)
 
 
+def collision_model_of(e: dict) -> str:
+    """What a collision did in the evaluation's world (JSONs written before it was recorded: "fly-on")."""
+    return e.get("collision_model", "fly-on")
+
+
+def is_papers_world(e: dict) -> bool:
+    """The paper's world: obstacles anywhere in the box, a collision ends that UAV's flight, walls a collision."""
+    return (
+        placement_of(e) == DEFAULT_PLACEMENT
+        and collision_model_of(e) == "crash"
+        and e.get("boundary", "collision") == "collision"
+    )
+
+
 def row_label(e: dict) -> str:
-    """An evaluation's row: its label, marked "[P placement]" unless its worlds used the default placement."""
+    """An evaluation's row: its label, marked by every way its world was not the paper's."""
     label = e.get("label") or e.get("policy", "?")
     placement = placement_of(e)
-    if placement != DEFAULT_PLACEMENT and not split_mark(label)[1]:
+    if placement != DEFAULT_PLACEMENT and "placement]" not in label:
         label = f"{label} [{placement} placement]"
+    if collision_model_of(e) == "fly-on" and "world]" not in label:
+        label = f"{label} [fly-on world]"
+    if e.get("boundary", "collision") == "stop" and "[walls stop]" not in label:
+        label = f"{label} [walls stop]"
     return label
 
 
+def is_result(e: dict) -> bool:
+    """An evaluation from the evaluation seed: validation runs (seeds from 1,500,000) are not results."""
+    return int(e.get("seed", EVALUATION_SEED_START)) == EVALUATION_SEED_START
+
+
 def render_table(evaluations: list[dict]) -> str:
+    from swarmnav.sim_hil.table2 import render_table2, table2_cells
+
+    evaluations = [e for e in evaluations if is_result(e)]
     rows: dict[str, dict[str, dict]] = {}
     for e in evaluations:
         rows.setdefault(row_label(e), {})[e["scenario"]] = e
-    rows = dict(sorted(rows.items(), key=lambda row: split_mark(row[0])[1]))  # the default placement's rows first
+    rows = dict(sorted(rows.items(), key=lambda row: split_mark(row[0])[1]))  # the paper's world's rows first
     lines = [
         "# Results",
         "",
-        "Generated by `swarmnav table`; do not edit by hand. Each cell: ours (paper's Table 2 in brackets).",
-        "Evaluation: deterministic actions, episode i on scenario seed `seed + i`. Unmarked rows flew the default "
-        f"obstacle placement, `{DEFAULT_PLACEMENT}` (every centre anywhere in the 6 x 6 x 2 box, the paper's words); "
-        "rows marked [separated placement] flew worlds whose obstacles lie fully inside the arena and never overlap "
-        "(the default of sessions 1-7), [uniform placement] fully inside and placed independently (docs/WORLD.md). "
-        "The mark names the worlds a row was evaluated on, not those it was trained on (docs/TRAINING.md says which).",
+        "Generated by `swarmnav table --runs results policies --out docs/RESULTS.md` from the evaluation JSONs "
+        "committed under results/ and policies/; do not edit by hand. Evaluation: 1000 episodes per cell unless "
+        "said, episode i on scenario seed 1,000,000 + i, deterministic actions, the policy alone (no safety shield). "
+        "The paper's world is obstacles anywhere in the 6 x 6 x 2 box (`--placement box`), a collision ends that "
+        "UAV's flight (`--collision-model crash`) and the walls are a collision (docs/WORLD.md).",
         "",
     ]
-    from swarmnav.sim_hil.table2 import render_table2, table2_cells
-
     lines.extend(render_table2(table2_cells(evaluations)))
-    lines.extend(["## Every evaluation", ""])
+    lines.extend(render_shipped(evaluations))
+    lines.extend(render_claims(rows))
+    lines.append("")
+    lines.extend(render_return_scale(evaluations))
+    lines.extend([
+        "## Appendix: the other worlds and runs",
+        "",
+        "Every evaluation, the other worlds included. A row is marked by each way its world was not the paper's: "
+        "[separated placement] obstacles fully inside the arena, never overlapping (the first default), [uniform "
+        "placement] fully inside and placed independently, [fly-on world] a collided UAV flew on (every evaluation "
+        "written before the collision model was recorded), [walls stop] the walls stopped a UAV without a "
+        "collision. The marks name the world a row was evaluated in, not the one it was trained in (docs/TRAINING.md "
+        "says which). Each cell: ours (the paper's Table 2).",
+        "",
+        "### Every evaluation",
+        "",
+    ])  # fmt: skip
     header = ["policy", "budget"] + [f"{s} {m[1]}" for s in SCENARIOS for m in METRICS]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "---|" * len(header))
@@ -157,8 +200,6 @@ def render_table(evaluations: list[dict]) -> str:
                 cells.append(ours)
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
-    lines.extend(render_claims(rows))
-    lines.append("")
     lines.extend(render_failures(rows))
     lines.extend(render_distillation(evaluations))
     lines.extend(render_sil_agreement(evaluations))
@@ -168,6 +209,134 @@ def render_table(evaluations: list[dict]) -> str:
         parts = [f"{s}: {e['episodes']} from seed {e.get('seed', '?')}" for s, e in sorted(by_scenario.items())]
         lines.append(f"- {label}: " + "; ".join(parts))
     return "\n".join(lines) + "\n"
+
+
+# -- the shipped policy ------------------------------------------------------------------------------------------
+SHIPPED_ROLES = (("actor.pt", "teacher (torch)"), ("student.pt", "student (torch)"), ("student.onnx", "student (ONNX)"))
+
+
+def shipped_evaluations(evaluations: list[dict], folder: str) -> list[tuple[str, dict]]:
+    """(role, evaluation) of the shipped policy folder's files, in-process first, then SIL."""
+    found = []
+    for e in evaluations:
+        run, name = policy_key(e).split("/", 1)
+        if run != folder:
+            continue
+        if "clock" in e:
+            found.append((f"SIL {e['clock']} (ONNX)", e))
+        else:
+            found.extend((role, e) for file, role in SHIPPED_ROLES if file == name)
+    order = [role for _, role in SHIPPED_ROLES]
+    return sorted(found, key=lambda r: (not is_papers_world(r[1]), "SIL" in r[0], r[0] not in order or order.index(r[0]),
+                                        SCENARIOS.index(r[1]["scenario"])))  # fmt: skip
+
+
+def render_shipped(evaluations: list[dict]) -> list[str]:
+    """The policy `swarmnav sil` flies: teacher, student, ONNX and SIL, the paper's world first."""
+    from swarmnav.policies import FLOWN_POLICY_FOLDER
+
+    found = shipped_evaluations(evaluations, FLOWN_POLICY_FOLDER)
+    if not found:
+        return []
+    paper = PAPER_TABLE_2["EC-InforMAPPO-CL"]
+    lines = [
+        "## The shipped policy",
+        "",
+        f"policies/{FLOWN_POLICY_FOLDER}/: its teacher (actor.pt), the student distilled from it (student.pt) and the "
+        "student's ONNX export (student.onnx), which `swarmnav sil` flies through the runtime, Zenoh, the bridges "
+        "and the simulated MAVLink vehicles (docs/FLIGHT.md). It was trained longer than the paper's 5M env steps "
+        "(docs/TRAINING.md); the paper's column is EC-InforMAPPO-CL. Rows in the paper's world first; the others "
+        "flew the fly-on world, where the policy was fine-tuned.",
+        "",
+        "| flown | world | scenario | episodes | success % | collision % | coll. freq | timeout % | return | paper "
+        "(success / collision %) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for role, e in found:
+        world = split_mark(row_label({**e, "label": "-"}))[1].replace("] [", ", ").strip(" []") or "the paper's"
+        p = paper.get(e["scenario"])
+        timeout = f"{e['timeout_rate']:.1f}" if "timeout_rate" in e else "-"
+        lines.append(
+            f"| {role} | {world} | {e['scenario']} | {e['episodes']} | {e['success_rate']:.1f} | "
+            f"{e['collision_rate']:.1f} | {e['collision_frequency']:.3f} | {timeout} | {e['average_return']:.1f} | "
+            f"{f'{p[1]:.1f} / {p[2]:.1f}' if p else '-'} |"
+        )
+    lines.append("")
+    parity = Path(found[0][1]["_path"]).parent / "parity_student.json" if "_path" in found[0][1] else None
+    if parity is not None and parity.exists():
+        report = json.loads(parity.read_text())
+        loops = report.get("closed_loop") or {}
+        differ = sum(v.get("differing_episodes", 0) for v in loops.values())
+        episodes = sum(v.get("episodes", 0) for v in loops.values())
+        lines.append(
+            f"Parity of student.pt and student.onnx ({parity.name}, `swarmnav parity`): largest action difference "
+            f"{report['max_abs_diff']:.2g} {report.get('units', '')} over {report['observations']:,} observations; "
+            f"closed loop, {differ} of {episodes} episodes end differently (docs/EXPORT.md)."
+        )
+        lines.append("")
+    return lines
+
+
+# -- the return scale --------------------------------------------------------------------------------------------
+def mean_start_to_target_m(scenario: str, seed: int, episodes: int) -> float:
+    """The mean straight-line distance from a UAV's start to its target over the scenarios of these seeds."""
+    from swarmnav.sim_hil.scenario import generate_scenario, scenario_config
+
+    config = scenario_config(scenario)
+    distances = [np.linalg.norm(s.targets - s.starts, axis=-1).mean()
+                 for s in (generate_scenario(config, seed + i) for i in range(episodes))]  # fmt: skip
+    return float(np.mean(distances))
+
+
+def render_return_scale(evaluations: list[dict]) -> list[str]:
+    """Why our returns are about 115 where the paper's best are about 197: the same seven terms, summed over
+    fewer steps of holding at the target. Worked on the shipped teacher's hard evaluation in the paper's world."""
+    from swarmnav.policies import FLOWN_POLICY_FOLDER
+    from swarmnav.sim_hil.scenario import WorldConfig
+    from swarmnav.sim_hil.world import ARRIVAL_REWARD, HOLD_REWARD
+
+    shipped = shipped_evaluations(evaluations, FLOWN_POLICY_FOLDER)
+    teacher = [e for role, e in shipped if role.startswith("teacher") and e["scenario"] == "hard" and is_papers_world(e)]
+    teacher = [e for e in teacher if e.get("per_episode")]
+    if not teacher:
+        return []
+    e = teacher[0]
+    config = WorldConfig()
+    successful = [r for x in e["per_episode"] for r, a, c in zip(x["returns"], x["arrived"], x["collisions"]) if a and c == 0]
+    ours = float(np.mean(successful))
+    d0 = mean_start_to_target_m("hard", int(e["seed"]), len(e["per_episode"]))
+    move = 10.0 * (d0 - config.d_min_m)  # w_move 10 times the distance flown down to d_min
+    fixed = ARRIVAL_REWARD + move
+    paper_return, paper_success = PAPER_TABLE_2["EC-InforMAPPO-CL"]["hard"][:2]
+    paper_per_success = paper_return / (paper_success / 100.0)  # an upper bound on what its failures cost it
+    hold_steps = (paper_per_success - ours) / HOLD_REWARD
+    return [
+        "## Why our returns are on another scale",
+        "",
+        "The reward is the paper's, term for term and weight for weight (sim_hil/world.py `reward_terms`): arrival "
+        f"{ARRIVAL_REWARD:g} once, move 10 x the metres gained, orientation 0.5 x cos per step, time -0.05 per step "
+        f"away, hold {HOLD_REWARD:g} per step at the target, collision -100, safety 2.5 x (d_other - d_safe). What "
+        "differs is how many steps a UAV spends holding at its target, which no figure of the paper fixes:",
+        "",
+        f"- Arrival and move are fixed by the world: {ARRIVAL_REWARD:g} + 10 x {d0 - config.d_min_m:.2f} m (the mean "
+        f"start-to-target distance over these {len(e['per_episode'])} hard worlds, {d0:.2f} m, less d_min) = {fixed:.1f} "
+        "for every UAV that arrives.",
+        f"- A successful UAV of the shipped teacher (hard, the paper's world) returns {ours:.1f} on average: "
+        f"{ours - fixed:.1f} from orientation and hold. Its episodes last {e.get('mean_episode_steps', float('nan')):.1f} "
+        "steps on average and end when the last UAV has arrived or crashed; at its top speed, "
+        f"{config.v_max_mps:g} m/s with steps of {config.dt_s:g} s (ours: the paper gives neither), a UAV needs at least "
+        f"{math.ceil((d0 - config.d_min_m) / (config.v_max_mps * config.dt_s))} steps to cover that distance, so it "
+        "holds for few.",
+        f"- The paper's EC-InforMAPPO-CL returns {paper_return:.2f} on hard with {paper_success:.1f} % success: at "
+        f"least {paper_per_success:.1f} per successful UAV, {paper_per_success - fixed:.1f} from orientation and hold, "
+        f"about {hold_steps:.0f} more steps of holding at {HOLD_REWARD:g} per step than ours. Its UAVs wait at their "
+        "targets far longer: longer episodes (its step length and speeds are not given) or episodes that run to the "
+        "100-step limit.",
+        "",
+        "So returns compare only within one column of our tables; success, collision rate and collision frequency "
+        "are on the paper's scale.",
+        "",
+    ]
 
 
 def uav_outcomes(e: dict) -> dict[str, float] | None:
@@ -186,7 +355,7 @@ def render_failures(rows: dict[str, dict[str, dict]], scenario: str = "hard") ->
         return []
     names = list(next(iter(outcomes.values())))
     lines = [
-        f"## How the UAVs end ({scenario})",
+        f"### How the UAVs end ({scenario})",
         "",
         "Every UAV of every episode is one of these (% of UAVs); success and collision rate above are the first "
         "column and the sum of the middle two. The paper reports no such split. The last column splits the "
@@ -253,7 +422,7 @@ def render_distillation(evaluations: list[dict]) -> list[str]:
     if not rows:
         return []
     lines = [
-        "## Distillation and export: teacher, student and ONNX on the same episodes",
+        "### Distillation and export: teacher, student and ONNX on the same episodes",
         "",
         "Success / collision % of a run's teacher (actor.pt), its distilled student (student.pt) and the student's "
         "ONNX export (student.onnx, run by onnxruntime), each evaluated in process on the same scenario seeds; "
@@ -289,7 +458,7 @@ def render_sil_agreement(evaluations: list[dict]) -> list[str]:
     if not sil:
         return []
     lines = [
-        "## SIL against the in-process evaluation",
+        "### SIL against the in-process evaluation",
         "",
         "Each `swarmnav sil` run (the exported actor flown through the runtime, Zenoh, the bridges and MAVLink "
         "vehicles, docs/FLIGHT.md) beside `swarmnav eval` of the same ONNX file on the same scenario seeds, and a "

@@ -6,9 +6,8 @@ system has several such evaluations of a scenario, the one with the most episode
 writes this table first in docs/RESULTS.md and the cells as docs/table2.json:
 ``{system: {scenario: {success_rate, collision_rate, collision_frequency, average_return, env_steps, episodes, seed}}}``.
 
-Our returns are not on the paper's scale: the paper's returns (about 190-200 for its best systems) come from its own
-step length and episode length, which it does not give; ours sum the same seven terms over at most 100 steps of
-0.1 s (docs/WORLD.md). Compare success, collisions and their frequency, and returns only within one column.
+Our returns are not on the paper's scale (docs/RESULTS.md, "Why our returns are on another scale", works it out
+from the reward terms): compare success, collisions and their frequency, and returns only within one column.
 """
 
 from __future__ import annotations
@@ -59,16 +58,18 @@ def table2_json(cells: dict[str, dict[str, dict]]) -> dict:
 
 
 def render_table2(cells: dict[str, dict[str, dict]]) -> list[str]:
+    """The seven systems, each row ours (the paper's); a system not trained yet is a row that says so, with the
+    paper's figures and the command that trains it."""
     lines = [
         "## Table 2, replicated",
         "",
         "The paper's seven systems, each trained for 5M env steps (curricula inside those 5M) and evaluated over "
-        "1000 episodes per scenario from seed 1,000,000 in the paper's world (a collision ends that UAV's flight), "
-        "deterministic actions, the policy alone (no safety shield). Each cell: ours (the paper's). Returns are on "
-        "different scales (sim_hil/table2.py says why): compare them within a column.",
+        "1000 episodes per scenario from seed 1,000,000 in the paper's world, deterministic actions, the policy "
+        "alone (no safety shield). `swarmnav replicate` trains and evaluates them. Each cell: ours (the paper's). "
+        "Returns are on another scale than the paper's (the section below says why): compare them within a column.",
         "",
     ]
-    header = ["system"] + [f"{s} {m[1]}" for s in SCENARIOS for m in METRICS]
+    header = ["system"] + [f"{s} {m[1]}" for s in SCENARIOS for m in METRICS] + ["ours"]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "---|" * len(header))
     for system in TABLE2_SYSTEMS:
@@ -77,10 +78,15 @@ def render_table2(cells: dict[str, dict[str, dict]]) -> list[str]:
         for s in SCENARIOS:
             e = row.get(s)
             for i, (key, _, fmt) in enumerate(METRICS):
-                text = fmt.format(e[key]) if e else "not yet run"
+                text = fmt.format(e[key]) if e else "-"
                 if s in paper:
                     text += f" ({fmt.format(paper[s][i])})"
                 out.append(text)
+        if row:
+            missing = [s for s in SCENARIOS if s not in row]
+            out.append("trained" + (f"; {', '.join(missing)} not evaluated yet" if missing else ""))
+        else:
+            out.append(f"**not yet trained** (`swarmnav replicate --only {system}`)")
         lines.append("| " + " | ".join(out) + " |")
     lines.append("")
     return lines

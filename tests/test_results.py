@@ -11,7 +11,7 @@ from swarmnav.sim_hil.results import render_table, write_results_table
 def evaluation(label, scenario, success, steps=5_000_000):
     return {"label": label, "scenario": scenario, "episodes": 1000, "seed": 1_000_000, "success_rate": success,
             "average_return": 1.0, "collision_rate": 2.0, "collision_frequency": 0.03, "trained_env_steps": steps,
-            "placement": "box"}  # fmt: skip
+            "placement": "box", "collision_model": "crash", "boundary": "collision"}  # fmt: skip
 
 
 def row(table, label):
@@ -242,3 +242,39 @@ def test_distillation_and_sil_sections_count_the_episodes_that_end_differently()
     assert by[("| realtime, run-a/student.onnx", "SIL lockstep")][6] == "1 of 4"
     assert by[("| realtime, run-a/student.onnx", "in-process eval")][6] == "0 of 4"
     assert by[("| realtime, run-a/student.onnx", "in-process eval")][7] == "- |"  # no latency recorded
+
+
+def test_a_system_not_trained_yet_is_a_row_that_says_so_beside_the_papers_figures():
+    table = render_table([evaluation("scripted:apf", "hard", 50.0)])
+    table2 = table.split("## Table 2, replicated")[1].split("## ")[0]
+    rmaddpg = next(line for line in table2.splitlines() if line.startswith("| RMADDPG |")).split(" | ")
+    assert rmaddpg[-1] == "**not yet trained** (`swarmnav replicate --only RMADDPG`) |"
+    assert rmaddpg[1 + 2 * 4 + 1] == "- (25.7)"  # hard success (no budget column): none of ours, the paper's beside it
+
+
+def test_validation_runs_are_not_results_and_other_worlds_are_marked():
+    validation = {**evaluation("EC-InforMAPPO-CL", "hard", 50.0), "seed": 1_500_000}
+    fly_on = {k: v for k, v in evaluation("RMAPPO", "hard", 20.0).items() if k != "collision_model"}  # before it was recorded
+    walls = {**evaluation("InforMAPPO", "hard", 30.0), "boundary": "stop"}
+    table = render_table([validation, fly_on, walls])
+    assert "50.0" not in table
+    assert row(table, "RMAPPO [fly-on world]")[2 + 2 * 4 + 1] == "20.0 (77.8)"
+    assert row(table, "InforMAPPO [walls stop]")[2 + 2 * 4 + 1] == "30.0 (93.0)"
+
+
+def test_the_shipped_policy_comes_second_with_the_return_scale_worked_out_on_its_teacher():
+    from swarmnav.policies import FLOWN_POLICY_FOLDER
+
+    seeds = {1_000_000 + i: True for i in range(4)}
+    teacher = flown(f"policies/{FLOWN_POLICY_FOLDER}/actor.pt", "T", seeds, mean_episode_steps=40.0)
+    onnx = {**flown(f"policies/{FLOWN_POLICY_FOLDER}/student.onnx", "S", seeds), "collision_model": "fly-on"}
+    other = flown("policies/another-run/actor.pt", "other", seeds)
+    table = render_table([teacher, onnx, other])
+    assert table.index("## Table 2") < table.index("## The shipped policy") < table.index("## Why our returns")
+    shipped = [line.split(" | ") for line in table.split("## The shipped policy")[1].split("## ")[0].splitlines()
+               if line.startswith("| ")][1:]  # fmt: skip
+    assert [(r[0], r[1]) for r in shipped] == [("| teacher (torch)", "the paper's"), ("| student (ONNX)", "fly-on world")]
+    assert "another-run" not in table.split("## The shipped policy")[1].split("## ")[0]
+    scale = table.split("## Why our returns are on another scale")[1].split("## ")[0]
+    assert "returns 0.0 on average" in scale  # the records' returns, not a figure typed in
+    assert "196.66" in scale
