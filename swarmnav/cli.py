@@ -430,6 +430,26 @@ def cmd_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_runs(args: argparse.Namespace) -> int:
+    from swarmnav.train.runs import write_runs_table
+
+    table = write_runs_table(args.manifest, args.out)
+    print(f"wrote the runs table into {args.out}" if args.out else table)
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from swarmnav.train.runs import compare_evaluations
+
+    c = compare_evaluations(args.a, args.b, args.flips, args.seed)
+    print(f"{c['episodes']} shared episodes ({c['scenario']}, seeds {c['first_seed']}-{c['last_seed']})")
+    print(f"  A {args.a}: success {c['a_success']:.2f} %")
+    print(f"  B {args.b}: success {c['b_success']:.2f} %")
+    print(f"  B - A: {c['b_minus_a_points']:+.2f} points; episodes B better {c['b_better']}, worse {c['b_worse']}, "
+          f"same {c['same']}; sign-flip p = {c['p']:.3g} ({c['flips']:,} flips)")  # fmt: skip
+    return 0
+
+
 # -- export --------------------------------------------------------------------------------------
 def cmd_distill(args: argparse.Namespace) -> int:
     from swarmnav.export.distill import DistillConfig, distill
@@ -817,6 +837,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", required=True, nargs="+", help="folders searched recursively for evaluation JSONs")
     p.add_argument("--out", required=True, metavar="MD")
     p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("runs", help="the table of training runs (docs/TRAINING.md) from the run folders and policies/runs.json")
+    p.add_argument("--manifest", default="policies/runs.json", help="the runs, their recipes and verdicts (JSON)")
+    p.add_argument("--out", metavar="MD", default=None, help="write it between the runs markers of this file (default: print)")
+    p.set_defaults(func=cmd_runs)
+
+    p = sub.add_parser("compare", help="two evaluations of the same episodes: the difference in success, sign-flip test")
+    p.add_argument("a", metavar="A.json", help="`swarmnav eval --json` report")
+    p.add_argument("b", metavar="B.json", help="the other policy's report, on the same scenario and seeds")
+    p.add_argument("--flips", type=int, default=100_000, help="random sign flips of the test")
+    p.add_argument("--seed", type=int, default=0, help="seed of the flips")
+    p.set_defaults(func=cmd_compare)
     return parser
 
 
