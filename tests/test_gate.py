@@ -40,6 +40,20 @@ def test_the_gate_compares_each_arm_with_its_baseline_on_the_same_episodes(tmp_p
     assert "| fly-on |" in table and "vs crash" in table
 
 
+def test_an_arm_that_changes_the_world_is_judged_in_both_readings_against_its_baseline(tmp_path):
+    rng = np.random.default_rng(1)
+    (tmp_path / "winner.txt").write_text("crash\n")
+    crash = rng.choice([0.6, 0.8, 1.0], size=200)
+    write_validation(run_dir(tmp_path, "crash", "easy") / "validation.json", crash)
+    write_validation(run_dir(tmp_path, "crash", "easy") / "validation_walls_stop.json", crash)
+    write_validation(run_dir(tmp_path, "crash+walls-stop", "easy") / "validation.json", np.clip(crash - 0.4, 0, 1))
+    write_validation(run_dir(tmp_path, "crash+walls-stop", "easy") / "validation_walls_stop.json", np.clip(crash + 0.2, 0, 1))
+    rows = [r for r in gate_rows(tmp_path) if r["arm"] == "crash+walls-stop"]
+    assert [r["judged"] for r in rows] == ["the paper's world", "--boundary stop"]
+    assert rows[0]["difference"] < -30 and rows[1]["difference"] > 0  # each against the baseline in the same reading
+    assert "| --boundary stop |" in gate_table(rows)
+
+
 @pytest.mark.slow
 def test_the_table_2_driver_trains_evaluates_labels_and_never_repeats_finished_work(tmp_path):
     """One system end to end at a tiny budget (the real one is 5M env steps and 1000 episodes per scenario)."""

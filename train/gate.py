@@ -35,6 +35,10 @@ class Arm:
     overrides: tuple[str, ...]  # `--set KEY=VALUE` of MAPPOConfig, on top of BASE_WORLD
     lr_schedule: str = "curriculum"  # explicit, so that a later change of a default does not change an arm
     baseline: str | None = None  # the arm it is compared with (same seeds, one change)
+    # A second reading of the world that the arm changes: the arm and its baseline are also judged in it, because an
+    # arm that changes the world itself (walls that stop) is otherwise only judged by the world it left.
+    also_judged: tuple[str, ...] = ()  # extra `swarmnav eval` flags
+    also_judged_as: str = ""  # the reading's name, the suffix of its validation JSON
 
 
 # Every arm states the world it trains in, so that adopting a winner as the default never changes an arm's meaning.
@@ -53,7 +57,7 @@ def variant_arms(winner: str) -> tuple[Arm, ...]:
         Arm(f"{winner}+lr-constant", "a constant learning rate (MAPPO's default) instead of a linear decay to 5 %",
             (world,), lr_schedule="constant", baseline=winner),
         Arm(f"{winner}+walls-stop", "walls stop the UAV, no penalty, not a collision",
-            (world, "boundary=stop"), baseline=winner),
+            (world, "boundary=stop"), baseline=winner, also_judged=("--boundary", "stop"), also_judged_as="walls_stop"),
         Arm(f"{winner}+d-other-centre", "the safety term's d_other between centres (the paper's d_ij)",
             (world, "d_other=centre"), baseline=winner),
     )  # fmt: skip
@@ -94,12 +98,21 @@ def train_arm(out: Path, arm: Arm, scenario: str, fast: bool = True) -> Path:
 
 
 def validate_arm(out: Path, arm: Arm, scenario: str) -> Path:
-    """1000 validation episodes of the arm's final actor on its scenario, in the paper's world."""
-    folder = run_dir(out, arm.name, scenario)
-    report = folder / "validation.json"
+    """1000 validation episodes of the arm's final actor on its scenario, in the paper's world (and, for an arm that
+    changes the world, the arm and its baseline in that arm's reading too)."""
+    report = validate(run_dir(out, arm.name, scenario), scenario)
+    if arm.also_judged:
+        for name in (arm.name, arm.baseline):
+            validate(run_dir(out, name, scenario), scenario, arm.also_judged, arm.also_judged_as)
+    return report
+
+
+def validate(folder: Path, scenario: str, flags: tuple[str, ...] = (), reading: str = "") -> Path:
+    report = folder / (f"validation_{reading}.json" if reading else "validation.json")
     if not report.exists():
         run_swarmnav("eval", "--policy", str(folder / "actor.pt"), "--scenario", scenario, "--episodes",
-                  str(VALIDATION_EPISODES), "--seed", str(VALIDATION_SEED), "--quiet", "--json", str(report))  # fmt: skip
+                     str(VALIDATION_EPISODES), "--seed", str(VALIDATION_SEED), "--quiet", "--json", str(report),
+                     *flags)  # fmt: skip
     return report
 
 
@@ -167,32 +180,37 @@ def gate_rows(out: str | Path) -> list[dict]:
         arms += list(variant_arms(winner_file.read_text().strip()))
     rows = []
     for arm in arms:
+        readings = [("", "")] + ([(arm.also_judged_as, " ".join(arm.also_judged))] if arm.also_judged else [])
         for scenario in STEPS:
-            report = run_dir(out, arm.name, scenario) / "validation.json"
-            if not report.exists():
-                continue
-            s = json.loads(report.read_text())
-            row = {"arm": arm.name, "what": arm.what, "scenario": scenario, "env_steps": STEPS[scenario],
-                   "success_rate": s["success_rate"], "collision_rate": s["collision_rate"],
-                   "timeout_rate": s["timeout_rate"], "collision_frequency": s["collision_frequency"],
-                   "average_return": s["average_return"], "baseline": arm.baseline}  # fmt: skip
-            base = None if arm.baseline is None else run_dir(out, arm.baseline, scenario) / "validation.json"
-            if base is not None and base.exists():
-                row["difference"], row["p"] = paired_difference(report, base)
-            rows.append(row)
+            for reading, flags in readings:
+                name = f"validation_{reading}.json" if reading else "validation.json"
+                report = run_dir(out, arm.name, scenario) / name
+                if not report.exists():
+                    continue
+                s = json.loads(report.read_text())
+                row = {"arm": arm.name, "what": arm.what, "scenario": scenario, "env_steps": STEPS[scenario],
+                       "judged": flags or "the paper's world", "success_rate": s["success_rate"],
+                       "collision_rate": s["collision_rate"], "timeout_rate": s["timeout_rate"],
+                       "collision_frequency": s["collision_frequency"], "average_return": s["average_return"],
+                       "baseline": arm.baseline}  # fmt: skip
+                base = None if arm.baseline is None else run_dir(out, arm.baseline, scenario) / name
+                if base is not None and base.exists():
+                    row["difference"], row["p"] = paired_difference(report, base)
+                rows.append(row)
     return rows
 
 
 def gate_table(rows: list[dict]) -> str:
     lines = [
-        "| arm | what it changes | trained | validation: success / collision / timeout % | collision freq. | "
-        "against its baseline (success, points) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| arm | what it changes | trained | judged in | validation: success / collision / timeout % | "
+        "collision freq. | against its baseline (success, points) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         against = "-" if "difference" not in r else f"{r['difference']:+.2f} vs {r['baseline']}, p = {r['p']:.2g}"
         lines.append(
-            f"| {r['arm']} | {r['what']} | {r['env_steps'] / 1e6:g}M {r['scenario']} | {r['success_rate']:.1f} / "
+            f"| {r['arm']} | {r['what']} | {r['env_steps'] / 1e6:g}M {r['scenario']} | {r['judged']} | "
+            f"{r['success_rate']:.1f} / "
             f"{r['collision_rate']:.1f} / {r['timeout_rate']:.1f} | {r['collision_frequency']:.3f} | {against} |"
         )
     return "\n".join(lines) + "\n"
