@@ -4,8 +4,8 @@ Each round the student flies the world (all three scenarios; the teacher flies t
 round), the teacher labels every observation with its deterministic action tanh(mu), the
 labelled observations join the dataset, and the student fits the whole dataset by MSE on
 the action (as rsl_rl's distillation does). Rounds continue until ``steps`` env steps
-have been flown. Options (off by default; session 9 measured them no better for the shipped
-student, docs/EXPORT.md): ``scenario_mix`` flies more worlds of some scenarios, ``lr_final``
+have been flown. Options (off by default; measured no better for the shipped student,
+docs/EXPORT.md): ``scenario_mix`` flies more worlds of some scenarios, ``lr_final``
 decays the learning rate by a cosine over every epoch, and ``final_epochs`` more epochs fit
 the whole dataset after the last round.
 """

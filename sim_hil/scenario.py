@@ -16,7 +16,7 @@ from swarmnav.runtime.graph import squared_norm
 SCENARIO_OBSTACLES = {"easy": 15, "medium": 30, "hard": 45}
 OBSTACLE_PLACEMENTS = ("box", "separated", "uniform")
 DEFAULT_PLACEMENT = "box"  # the paper's words; see WorldConfig.obstacle_placement and docs/WORLD.md
-# Evaluation JSONs and training checkpoints written before the placement was recorded (sessions 1-5) flew this one.
+# Evaluation JSONs and training checkpoints written before the placement was recorded flew this one (the first default).
 LEGACY_PLACEMENT = "separated"
 # When the collision term's -100 is paid: "event" once when a contact begins (per thing touched), "contact" for
 # every step in contact (per thing touched). Evaluation counts events either way (docs/WORLD.md).
@@ -69,9 +69,9 @@ class WorldConfig:
     min_target_distance_m: float = 2.0
     clearance_m: float = 0.2  # extra free space around starts and targets
     # How obstacles are placed. The paper: "randomly placed in a 3D bounding box of size 6 x 6 x 2". "box" (the
-    # default since session 8) reads it literally: every centre drawn uniformly anywhere in the box, so obstacles may
+    # default) reads it literally: every centre drawn uniformly anywhere in the box, so obstacles may
     # overlap and an obstacle near a wall, the floor or the ceiling reaches through it. "uniform" keeps every
-    # obstacle fully inside the arena (overlaps allowed); "separated" (sessions 1-7's default) also never lets two
+    # obstacle fully inside the arena (overlaps allowed); "separated" (the first default) also never lets two
     # overlap (random sequential addition, the densest reading). docs/WORLD.md.
     obstacle_placement: str = DEFAULT_PLACEMENT
     # w = [arrival, move, orientation, time, hold, collision, safety] (paper section 2.3)

@@ -60,7 +60,7 @@ class MAPPOConfig:
     replay_failed: float = 0.0
     # The observation's stall memory (WorldConfig.stall_horizon_s, runtime/graph.py stall_update): 0 is the paper's
     # memoryless observation; a horizon in seconds adds the self feature "stall". A fine-tune from a run without it
-    # starts with that input's weights at zero (the same actions). docs/TRAINING.md, session 13.
+    # starts with that input's weights at zero (the same actions). docs/TRAINING.md, "Decisions".
     stall_horizon_s: float = 0.0
     k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
     torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
