@@ -35,10 +35,17 @@ import zenoh
 from swarmnav.bridge import px4
 from swarmnav.bridge.flight import Command, Flight, FlightState
 from swarmnav.bridge.frames import local_ned_to_world_position, ned_to_world, world_to_ned
-from swarmnav.bridge.mavlink_link import AUTOPILOT_COMPONENT_ID, VehicleLink, dialect, to_pymavlink_connection
+from swarmnav.bridge.mavlink_link import (
+    AUTOPILOT_COMPONENT_ID,
+    DEFAULT_BIND_HOST,
+    VehicleLink,
+    dialect,
+    to_pymavlink_connection,
+)
 from swarmnav.runtime import wire
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration, enforce_envelope
+from swarmnav.runtime.replay import SetpointFilter
 from swarmnav.runtime.stopping import stop_on_signals
 from swarmnav.runtime.zenoh_session import open_session
 
@@ -73,6 +80,9 @@ COUNTER_NAMES = (
     "heartbeat_losses", "setpoints_clamped", "setpoints_speed_limited", "setpoints_fenced", "setpoints_braked",
     "streams_short", "streams_refused", "holds_commanded", "offboard_reentries", "holds_respected",
     "link_loss_resumes", "link_loss_holds_kept", "disarms_respected", "landings_commanded",
+    "mavlink_other_endpoint", "mavlink_before_heartbeat", "mavlink1_rejected", "mavlink_unsigned_rejected",
+    "mavlink_signature_rejected", "setpoints_wrong_encoding", "setpoints_wrong_vehicle", "setpoints_replayed",
+    "setpoints_stale", "setpoints_future", "setpoints_sender_restarts",
 )  # fmt: skip
 
 
@@ -91,14 +101,18 @@ class MavlinkBridge:
     The constructor validates its arguments and opens the MAVLink link and the Zenoh session (raising
     SwarmnavError with the reason); ``run()`` loops until ``stop()`` or ``duration_s`` and then closes
     everything; ``start()`` runs it in a background thread, ``join()`` waits for it. ``limits`` is the
-    operator's envelope (runtime/limits.py), enforced on every setpoint before it becomes MAVLink.
+    operator's envelope (runtime/limits.py), enforced on every setpoint before it becomes MAVLink. ``keys`` (a
+    `swarmnav keys init` folder) makes the bridge the node bridge-<vehicle> on Zenoh and signs its MAVLink with the
+    vehicle link's key; ``mavlink_bind`` is where a UDP link listens when ``mavlink`` names no host (loopback);
+    ``accept_mavlink1`` reads MAVLink 1 frames too (refused and counted otherwise).
     """
 
     def __init__(self, vehicle: int, mavlink: str | None = None, swarm: str = "swarm0", zenoh_config=None,
                  zenoh_port: int | None = None, setpoint_rate_hz: float = 20.0, origin_ned=(0.0, 0.0, 0.0),
                  arm_and_offboard: bool = True, log: Callable[[str], None] | None = None,
                  limits: VehicleLimits | None = None, resume_after_link_loss: bool = False,
-                 telemetry_rate_hz: float = 50.0, on_exit: str = "land", keys=None) -> None:  # fmt: skip
+                 telemetry_rate_hz: float = 50.0, on_exit: str = "land", keys=None, mavlink_bind: str = DEFAULT_BIND_HOST,
+                 accept_mavlink1: bool = False) -> None:  # fmt: skip
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 254:
             raise SwarmnavError(f"vehicle {vehicle!r}: a MAVLink system id is an integer from 1 to 254")
         if not (math.isfinite(setpoint_rate_hz) and setpoint_rate_hz >= MIN_SETPOINT_RATE_HZ):
@@ -118,19 +132,24 @@ class MavlinkBridge:
             raise SwarmnavError(f"swarm {swarm!r}: a swarm name is one Zenoh key segment (no / * $ ? #)")
         self.vehicle = vehicle
         self.swarm = swarm
-        node = None
+        node, signing_key = None, None
         if keys is not None:  # the swarm's keys (runtime/keys.py): join as bridge-<vehicle>, docs/SECURITY.md
             from swarmnav.runtime.keys import SwarmKeys, bridge_node
 
             keys, node = SwarmKeys.load(keys), bridge_node(vehicle)
             keys.check_swarm(swarm)
             keys.node_dir(node)
+            signing_key = keys.signing_key(vehicle)
+        self.signed = signing_key is not None
+        if self.signed and accept_mavlink1:
+            raise SwarmnavError("--accept-mavlink1 with --keys: MAVLink 1 frames cannot be signed, so a signed link "
+                                "refuses them anyway; leave one out")  # fmt: skip
         self.origin_ned = origin_ned
         self.setpoint_period_s = 1.0 / setpoint_rate_hz
         self.arm_and_offboard = arm_and_offboard
         self.limits = limits or VehicleLimits()
         self.on_exit = on_exit
-        self.connection = to_pymavlink_connection(mavlink, vehicle)
+        self.connection = to_pymavlink_connection(mavlink, vehicle, mavlink_bind)
         self._log_line = log or _print_to_stderr
 
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
@@ -168,7 +187,10 @@ class MavlinkBridge:
         self._stream_check_at: float | None = None
         self._streams_checked = False
         # setpoints
-        self._inbox: collections.deque[bytes] = collections.deque(maxlen=1024)
+        # What the setpoint intake (the Zenoh callback) let through, or why it refused it (wire.WireError)
+        self._inbox: collections.deque[wire.Setpoint | wire.WireError] = collections.deque(maxlen=1024)
+        self._replay_filter = SetpointFilter()
+        self._intake_counters = {"setpoints_wrong_encoding": 0, "setpoints_wrong_vehicle": 0}  # the intake's thread only
         self._latest_setpoint: wire.Setpoint | None = None
         self._latest_setpoint_at = -math.inf
         self._vehicle_ms: int | None = None  # the vehicle's clock: time_boot_ms of its latest LOCAL_POSITION_NED
@@ -186,7 +208,7 @@ class MavlinkBridge:
         self._link: VehicleLink | None = None
         self._session = None
         try:
-            self._link = VehicleLink(self.connection, vehicle)
+            self._link = VehicleLink(self.connection, vehicle, signing_key=signing_key, accept_mavlink1=accept_mavlink1)
             self._open_zenoh(zenoh_config, zenoh_port, keys, node)
         except BaseException:
             for opened in (self._session, self._link, self._wake_r, self._wake_w):
@@ -220,6 +242,15 @@ class MavlinkBridge:
         counters["mavlink_bad_data"] = self._link.bad_data
         counters["mavlink_wrong_system"] = self._link.wrong_system
         counters["mavlink_other_component"] = self._link.other_component
+        counters["mavlink_other_endpoint"] = self._link.other_endpoint
+        counters["mavlink_before_heartbeat"] = self._link.before_heartbeat
+        counters["mavlink1_rejected"] = self._link.mavlink1
+        counters["mavlink_unsigned_rejected"] = self._link.unsigned
+        counters["mavlink_signature_rejected"] = self._link.bad_signature
+        counters.update(self._intake_counters)
+        f = self._replay_filter.counters
+        counters.update(setpoints_replayed=f.replayed, setpoints_stale=f.stale, setpoints_future=f.future,
+                        setpoints_sender_restarts=f.sender_restarts)  # fmt: skip
         counters["commands_acked"] = self.flight.commands_acked
         counters["commands_failed"] = self.flight.commands_failed
         counters["streams_refused"] = len(self.flight.streams_refused)
@@ -367,8 +398,26 @@ class MavlinkBridge:
         except OSError:
             pass
 
-    def _on_setpoint_sample(self, sample) -> None:  # Zenoh's thread: queue and wake, nothing else
-        self._inbox.append(sample.payload.to_bytes())
+    def _on_setpoint_sample(self, sample) -> None:
+        """The setpoint intake, on Zenoh's thread: the checks the runtime makes of telemetry (the declared encoding,
+        the payload, the vehicle it names), then the replay filter (runtime/replay.py: replayed, reordered, stale and
+        future-dated setpoints dropped and counted). What passes, or why it failed, is queued for the loop."""
+        received_ns = time.time_ns()
+        encoding = str(sample.encoding)
+        try:
+            if not wire.encoding_accepted(encoding, wire.ENCODING_SETPOINT):
+                self._intake_counters["setpoints_wrong_encoding"] += 1
+                raise wire.WireError(f"a setpoint declaring encoding {encoding!r}, not {wire.ENCODING_SETPOINT!r}")
+            setpoint = wire.decode_setpoint(sample.payload.to_bytes())
+            if setpoint.vehicle != self.vehicle:
+                self._intake_counters["setpoints_wrong_vehicle"] += 1
+                raise wire.WireError(f"setpoint for vehicle {setpoint.vehicle} on vehicle {self.vehicle}'s key")
+        except wire.WireError as exc:
+            self._inbox.append(exc)
+        else:
+            if not self._replay_filter.accept(setpoint, received_ns):
+                return  # a copy of one already flown, or overtaken, or too old: nothing a live runtime sends now
+            self._inbox.append(setpoint)
         self._wake()
 
     def _next_deadline(self, now: float) -> float:
@@ -540,12 +589,9 @@ class MavlinkBridge:
     # -- setpoints -----------------------------------------------------------------------------
     def _handle_setpoints(self, now: float) -> None:
         while self._inbox:
-            payload = self._inbox.popleft()
-            try:
-                setpoint = wire.decode_setpoint(payload)
-                if setpoint.vehicle != self.vehicle:
-                    raise wire.WireError(f"setpoint for vehicle {setpoint.vehicle} on vehicle {self.vehicle}'s key")
-            except wire.WireError as exc:
+            setpoint = self._inbox.popleft()
+            if isinstance(setpoint, wire.WireError):
+                exc = setpoint
                 self._counters["setpoints_rejected"] += 1
                 self._warn_throttled("setpoint", f"setpoint rejected: {exc}", now)
                 if self._setpoint_age_s(now) <= SETPOINT_MAX_AGE_S:
@@ -655,10 +701,19 @@ class MavlinkBridge:
         self._counters_pub.put(json.dumps(self.report()).encode())
 
 
+def _loopback_only(connection: str) -> bool:
+    """A UDP or TCP link whose host is a loopback address (serial links are their own wire: counted as local)."""
+    kind, _, rest = connection.partition(":")
+    if kind not in ("udpin", "udpout", "udp", "tcp", "tcpin"):
+        return True
+    host = rest.rpartition(":")[0]
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
 def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zenoh_port, setpoint_rate_hz: float,
                origin_ned: tuple, arm_and_offboard: bool, duration_s: float | None, limits_path: str | None = None,
                resume_after_link_loss: bool = False, telemetry_rate_hz: float = 50.0, on_exit: str = "land",
-               keys=None) -> int:  # fmt: skip
+               keys=None, mavlink_bind: str = DEFAULT_BIND_HOST, accept_mavlink1: bool = False) -> int:  # fmt: skip
     """`swarmnav bridge`: run one vehicle's bridge until SIGINT/SIGTERM or ``duration_s``; print the counters."""
     from swarmnav.runtime.limits import load_limits
 
@@ -669,11 +724,16 @@ def run_bridge(vehicle: int, mavlink: str | None, swarm: str, zenoh_config, zeno
         vehicle, mavlink=mavlink, swarm=swarm, zenoh_config=zenoh_config, zenoh_port=zenoh_port,
         setpoint_rate_hz=setpoint_rate_hz, origin_ned=origin_ned, arm_and_offboard=arm_and_offboard, limits=limits,
         resume_after_link_loss=resume_after_link_loss, telemetry_rate_hz=telemetry_rate_hz, on_exit=on_exit, keys=keys,
+        mavlink_bind=mavlink_bind, accept_mavlink1=accept_mavlink1,
     )  # fmt: skip
     mode = "arm, take off, offboard" if arm_and_offboard else "monitor only (no arming)"
     resume = ", resumes OFFBOARD after a link loss" if resume_after_link_loss else ""
-    _print_to_stderr(f"bridge {vehicle}: MAVLink {bridge.connection} <-> Zenoh {wire.key(swarm, vehicle, '*')}, {mode}"
-                     f"{resume}; limits {limits.source}; on exit: {on_exit}")  # fmt: skip
+    signing = "signed with the vehicle link's key" if bridge.signed else "unsigned"
+    _print_to_stderr(f"bridge {vehicle}: MAVLink {bridge.connection} ({signing}) <-> Zenoh {wire.key(swarm, vehicle, '*')}, "
+                     f"{mode}{resume}; limits {limits.source}; on exit: {on_exit}")  # fmt: skip
+    if not bridge.signed and not _loopback_only(bridge.connection):
+        _print_to_stderr(f"warning: MAVLink {bridge.connection} is unsigned and reachable from other hosts: give --keys "
+                         "to sign it (docs/SECURITY.md)")  # fmt: skip
     # SIGINT and SIGTERM alike: the bridge lands (--on-exit land) and closes, the counters are printed, and the exit
     # code says which signal stopped it (128 + its number)
     with stop_on_signals(bridge.stop) as stopped:

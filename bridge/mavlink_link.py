@@ -1,11 +1,13 @@
-"""One vehicle's MAVLink link: the pymavlink connection, datagram-framed parsing, system-id filtering.
+"""One vehicle's MAVLink link: the pymavlink connection, datagram-framed parsing, the vehicle's endpoint, signing.
 
 UDP is parsed one datagram at a time: each datagram is a fresh start for the parser, so a
 truncated or lying frame (a wrong length field) cannot swallow the valid frame that comes in
 the next datagram, which a byte-stream parser would do. Only frames from the expected system
-id and its autopilot component (1) get through; on ``udpin`` links replies go to the address the vehicle's last valid frame
-came from, never to whoever else sent us a datagram (pymavlink's own udpin writes to every
-address it ever heard from).
+id and its autopilot component (1) get through. On UDP the link locks onto the vehicle's endpoint: the address of
+the first HEARTBEAT from that autopilot; from then on every datagram from another address is dropped unread and
+counted, and replies go to that endpoint only, never to whoever else sent us a datagram (pymavlink's own udpin writes
+to every address it ever heard from). MAVLink 1 frames are refused unless asked for. With a signing key, frames are
+signed and only signed ones read (bridge/mavlink_signing.py, pymavlink's signing).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import development as dialect  # noqa: E402  (PX4's dialect: common + CURRENT_MODE etc.)
 
 from swarmnav.bridge import px4  # noqa: E402
+from swarmnav.bridge.mavlink_signing import codec_class, enable_signing, is_mavlink1, parse_frame, refusal  # noqa: E402
 from swarmnav.runtime.errors import SwarmnavError  # noqa: E402
 
 PX4_SITL_FIRST_PORT = px4.SITL_OFFBOARD_PORT_BASE  # vehicle with system id i sends to 14540 + i - 1
@@ -28,24 +31,37 @@ PX4_SITL_FIRST_PORT = px4.SITL_OFFBOARD_PORT_BASE  # vehicle with system id i se
 BRIDGE_SYSTEM_ID = 245
 BRIDGE_COMPONENT_ID = dialect.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPONENT_ID = px4.AUTOPILOT_COMPONENT_ID  # 1, MAV_COMP_ID_AUTOPILOT1
+BRIDGE_SIGNING_LINK_ID = 0  # the link id of the bridge's signed frames (its stream at the vehicle: 0, 245, 191)
+DEFAULT_BIND_HOST = "127.0.0.1"  # where the bridge's UDP link listens unless told: loopback, the vehicle on this host
 _MAX_DATAGRAM = 65535
 _RECEIVE_BUFFER_BYTES = 1 << 20  # best effort: absorbs bursts while the loop is busy
 
 
-def default_connection(vehicle: int) -> str:
+def default_connection(vehicle: int, bind_host: str = DEFAULT_BIND_HOST) -> str:
     """PX4 SITL: the vehicle with system id ``vehicle`` (1-based) sends to UDP port 14540 + vehicle - 1."""
-    return f"udpin:0.0.0.0:{PX4_SITL_FIRST_PORT + vehicle - 1}"
+    return f"udpin:{bind_host}:{PX4_SITL_FIRST_PORT + vehicle - 1}"
 
 
-def to_pymavlink_connection(connection: str | None, vehicle: int) -> str:
+def check_bind_host(bind_host: str) -> str:
+    """An address to listen on: an IPv4 or IPv6 address of this host (0.0.0.0: every interface)."""
+    try:
+        socket.getaddrinfo(bind_host, None, type=socket.SOCK_DGRAM, flags=socket.AI_NUMERICHOST)
+    except (socket.gaierror, UnicodeError, TypeError):
+        raise SwarmnavError(f"--mavlink-bind {bind_host!r}: give an IP address to listen on, e.g. 127.0.0.1 (this host) "
+                            "or 0.0.0.0 (every interface)") from None  # fmt: skip
+    return bind_host
+
+
+def to_pymavlink_connection(connection: str | None, vehicle: int, bind_host: str = DEFAULT_BIND_HOST) -> str:
     """The pymavlink form of a connection string; accepts MAVSDK-style URLs (``udpin://host:port``) too.
 
-    ``udpin://`` and ``udp://`` listen (an empty host means 0.0.0.0), ``udpout://`` sends to host:port,
-    ``tcp://`` connects, ``serial:///dev/ttyACM0:57600`` opens a serial port.
+    ``udpin://`` and ``udp://`` listen (an empty host means ``bind_host``, loopback unless told), ``udpout://`` sends
+    to host:port, ``tcp://`` connects, ``serial:///dev/ttyACM0:57600`` opens a serial port.
     Anything without ``://`` is taken to be pymavlink syntax already (``udpin:0.0.0.0:14540``).
     """
+    check_bind_host(bind_host)
     if connection is None:
-        return default_connection(vehicle)
+        return default_connection(vehicle, bind_host)
     scheme, sep, rest = connection.partition("://")
     if not sep:
         return connection
@@ -65,7 +81,7 @@ def to_pymavlink_connection(connection: str | None, vehicle: int) -> str:
     if not host:
         if prefixes[scheme] in ("udpout", "tcp"):
             raise SwarmnavError(f"--mavlink {connection!r}: {scheme}:// needs the host to send to")
-        host = "0.0.0.0"
+        host = bind_host
     return f"{prefixes[scheme]}:{host}:{port}"
 
 
@@ -74,12 +90,17 @@ class VehicleLink:
 
     ``receive()`` drains what is waiting without blocking and returns the decoded messages from the
     vehicle's autopilot; everything else is counted in ``bad_data`` (undecodable: bad CRC, bad length,
-    truncated, unknown message id, garbage), ``wrong_system`` (a valid frame from another system id) or
-    ``other_component`` (from the vehicle's system but not its autopilot, component 1).
+    truncated, unknown message id, garbage), ``wrong_system`` (a valid frame from another system id),
+    ``other_component`` (from the vehicle's system but not its autopilot, component 1), ``mavlink1`` (a MAVLink 1
+    frame, unless ``accept_mavlink1``), ``unsigned`` and ``bad_signature`` (with ``signing_key``: an unsigned frame,
+    or one signed with another key or an old timestamp), ``other_endpoint`` (on UDP, a datagram from another address
+    than the vehicle's endpoint) and ``before_heartbeat`` (on UDP, the vehicle's frames before its first HEARTBEAT
+    told us its endpoint).
     """
 
     def __init__(self, connection: str, vehicle: int, source_system: int = BRIDGE_SYSTEM_ID,
-                 source_component: int = BRIDGE_COMPONENT_ID) -> None:  # fmt: skip
+                 source_component: int = BRIDGE_COMPONENT_ID, signing_key: bytes | None = None,
+                 accept_mavlink1: bool = False) -> None:  # fmt: skip
         self.connection = connection
         self.vehicle = vehicle
         try:
@@ -92,9 +113,14 @@ class VehicleLink:
         self._udp_server = self._udp and self._link.udp_server
         # Our own codec (PX4's dialect, robust parsing) for both directions, independent of whatever
         # dialect mavutil was set to globally by other code in this process.
-        self.codec = dialect.MAVLink(self, srcSystem=source_system, srcComponent=source_component)
+        self.codec = codec_class(dialect.MAVLink)(self, srcSystem=source_system, srcComponent=source_component)
         self.codec.robust_parsing = True
+        self.signed = signing_key is not None
+        if self.signed:
+            enable_signing(self.codec, signing_key, BRIDGE_SIGNING_LINK_ID)
+        self.accept_mavlink1 = accept_mavlink1
         self.peer: tuple | None = None  # where frames to the vehicle go (UDP)
+        self.endpoint: tuple | None = None  # UDP: the vehicle's address, from its first HEARTBEAT; then locked
         if self._udp:
             try:
                 self._link.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RECEIVE_BUFFER_BYTES)
@@ -105,6 +131,11 @@ class VehicleLink:
         self.bad_data = 0
         self.wrong_system = 0
         self.other_component = 0
+        self.mavlink1 = 0
+        self.unsigned = 0
+        self.bad_signature = 0
+        self.other_endpoint = 0
+        self.before_heartbeat = 0
         self.frames_sent = 0
 
     # -- receiving -----------------------------------------------------------------------------
@@ -135,6 +166,9 @@ class VehicleLink:
                 break
             except OSError:  # ECONNREFUSED after a send to a closed port, and the like
                 break
+            if self.endpoint is not None and address != self.endpoint:
+                self.other_endpoint += 1  # not the vehicle: not even parsed, so nothing of it can reach any state
+                continue
             self._reset_parser()
             self._parse(data, accepted, address)
             if self.codec.buf_len() > 0:  # the datagram ended inside a frame: truncated or a lying length
@@ -150,24 +184,44 @@ class VehicleLink:
         chunk = data
         for _ in range(len(data) + 1):  # every message consumes at least one byte
             try:
-                message = self.codec.parse_char(chunk)
+                message = parse_frame(self.codec, chunk)
             except Exception:  # robust parsing turns MAVError into bad data; this is for anything else
                 message = dialect.MAVLink_bad_data(b"", "undecodable")
             chunk = b""
             if message is None:
                 return
-            if isinstance(message, dialect.MAVLink_bad_data | dialect.MAVLink_unknown):
+            refused = refusal(message)
+            if refused == "mavlink1":
+                self.mavlink1 += 1
+            elif refused == "unsigned":
+                self.unsigned += 1
+            elif refused == "signature":
+                self.bad_signature += 1
+            elif isinstance(message, dialect.MAVLink_bad_data | dialect.MAVLink_unknown):
                 self.bad_data += 1
+            elif is_mavlink1(message) and not self.accept_mavlink1:
+                self.mavlink1 += 1
             elif message.get_srcSystem() != self.vehicle:
                 self.wrong_system += 1
             elif message.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
                 self.other_component += 1  # a camera, gimbal or companion of the vehicle: not the autopilot's word
+            elif self._udp and self.endpoint is None and not _is_autopilot_heartbeat(message):
+                self.before_heartbeat += 1  # from an address that has not shown itself to be the vehicle's
+            elif self.signed and not message.get_signed():
+                self.unsigned += 1  # PX4's whitelist of unsigned messages: none of them is the bridge's business
             else:
-                if self._udp_server and address is not None:
-                    self.peer = address
+                if self._udp and self.endpoint is None:
+                    self.endpoint = address
+                    if self._udp_server:
+                        self.peer = address
                 accepted.append(message)
 
     # -- sending ------------------------------------------------------------------------------
+    @property
+    def locked(self) -> bool:
+        """UDP: the vehicle's endpoint is known (from its first HEARTBEAT); other links: always."""
+        return self.endpoint is not None or not self._udp
+
     @property
     def can_send(self) -> bool:
         """False on a udpin link until the vehicle's first valid frame told us where it is."""
@@ -195,3 +249,9 @@ class VehicleLink:
             self._link.close()
         except OSError:
             pass
+
+
+def _is_autopilot_heartbeat(message) -> bool:
+    """A HEARTBEAT that an autopilot sends (not one of a ground station or companion sharing its ids)."""
+    return (message.get_type() == "HEARTBEAT" and message.type != dialect.MAV_TYPE_GCS
+            and message.autopilot != dialect.MAV_AUTOPILOT_INVALID)  # fmt: skip

@@ -196,3 +196,15 @@ def interval_us(rate_hz: float) -> int:
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"a stream rate is a positive number of Hz, got {rate_hz}")
     return round(1e6 / rate_hz)
+
+
+# -- MAVLink 2 signing (src/modules/mavlink/mavlink_sign_control.cpp and its MAV_SIGN_CFG parameter) ---------------
+# MAV_SIGN_CFG: 0 signing off, every frame accepted (PX4's default); 1 unsigned frames accepted on USB only; 2 never.
+# With a key, PX4 signs what it sends and, in modes 1 and 2 on a UDP link, accepts unsigned only these messages
+# (mavlink_sign_control.cpp `unsigned_messages`, PX4 up to v1.17; v1.18 dropped MAV_SIGN_CFG and accepts HEARTBEAT and
+# RADIO_STATUS unsigned, ADSB_VEHICLE and COLLISION only on a traffic receiver's link). docs/SECURITY.md has our choices.
+MSG_ID_RADIO_STATUS, MSG_ID_ADSB_VEHICLE, MSG_ID_COLLISION = 109, 246, 247
+SIGNING_ACCEPTED_UNSIGNED = (MSG_ID_RADIO_STATUS, MSG_ID_ADSB_VEHICLE, MSG_ID_COLLISION)
+SIGN_CFG_OFF, SIGN_CFG_NON_USB, SIGN_CFG_ALWAYS = 0, 1, 2
+# PX4 signs with its MAVLink instance as the link id; SITL's onboard link (14580 + i) is its second instance.
+SIGNING_LINK_ID_ONBOARD = 1

@@ -30,7 +30,7 @@ from swarmnav.runtime.wire import ENCODING_MISSION, mission_ack_key, mission_key
 from swarmnav.runtime.zenoh_session import open_session
 from swarmnav.sim_hil.metrics import EpisodeResult
 from swarmnav.sim_hil.scenario import OBSTACLE_PLACEMENTS, scenario_config
-from swarmnav.sim_hil.vehicles import EpisodeStart, SimulatedSwarm
+from swarmnav.sim_hil.vehicles import EpisodeStart, SimulatedSwarm, load_signing_keys
 
 
 def _emit(payload: dict) -> None:
@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trajectories", required=True, help="where to save every episode's trajectory (.npz)")
     p.add_argument("--position-rate", type=float, default=50.0, help="LOCAL_POSITION_NED rate, Hz (realtime)")
     p.add_argument("--limits", default=None, help="the vehicles' envelope (limits file, runtime/limits.py)")
-    p.add_argument("--keys", default=None, help="the swarm's keys: publish missions as its mission node (docs/SECURITY.md)")
+    p.add_argument("--keys", default=None, help="the swarm's keys: publish missions as its mission node, sign each "
+                   "vehicle's MAVLink with its link's key (docs/SECURITY.md)")  # fmt: skip
     args = p.parse_args(argv)
 
     stop = threading.Event()
@@ -114,11 +115,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # The harness: episodes from the scenario's starts in the air; on the lockstep clock episode 0 waits until every
     # vehicle is armed in OFFBOARD, so that all start together as in training.
+    config = scenario_config(args.scenario, args.uavs, args.obstacles, args.placement)
     swarm = SimulatedSwarm(
-        scenario_config(args.scenario, args.uavs, args.obstacles, args.placement), seed=args.seed, clock=args.clock,
+        config, seed=args.seed, clock=args.clock,
         episodes=args.episodes, start="air", limits=load_limits(args.limits), start_when_offboard=args.clock == "lockstep",
         position_rate_hz=args.position_rate, vehicle_port_base=args.vehicle_port_base, gcs_port_base=args.gcs_port_base,
         swarm=args.swarm, on_episode_start=announcer.announce, on_episode_end=on_end,
+        signing_keys=None if args.keys is None else load_signing_keys(args.keys, config.n_uavs),
     )  # fmt: skip
     code = 0
     try:

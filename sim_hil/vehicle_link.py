@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from swarmnav.bridge import px4
 from swarmnav.bridge.frames import ned_to_world, world_position_to_local_ned, world_to_ned
+from swarmnav.bridge.mavlink_signing import codec_class, enable_signing, parse_frame, refusal
 from swarmnav.sim_hil.arena_frame import ArenaFrame
 from swarmnav.sim_hil.autopilot import ACCEPTED, DENIED, UNSUPPORTED, Autopilot, CommandResult
 from swarmnav.sim_hil.flight_control import TrajectorySetpoint, body_to_ned
@@ -76,6 +77,9 @@ class VehicleStats:
     offboard_losses: int = 0  # the COM_OBL_RC_ACT failsafe after COM_OF_LOSS_T without setpoints
     envelope_interventions: int = 0  # accelerations the limits file changed (clamp, speed, fence, brake)
     crashes: int = 0
+    # with a signing key (PX4 with a key and MAV_SIGN_CFG 2, docs/SECURITY.md): frames refused before they were read
+    unsigned_rejected: int = 0  # unsigned (or MAVLink 1), and not on PX4's whitelist
+    signature_rejected: int = 0  # signed, but with another key or a timestamp already seen (a replay)
 
 
 @dataclass(frozen=True)
@@ -168,6 +172,7 @@ class VehicleLink:
         armed: bool,
         origin_ned=(0.0, 0.0, 0.0),
         speed_factor: float = 1.0,
+        signing_key: bytes | None = None,
     ) -> None:
         self.index = index
         self.speed_factor = speed_factor  # vehicle seconds per wall second (PX4_SIM_SPEED_FACTOR)
@@ -181,8 +186,12 @@ class VehicleLink:
         self.origin_ned = np.asarray(origin_ned, dtype=np.float64)
         self.stats = VehicleStats()
         self._writer = _DatagramWriter(self)
-        self.mav = mavlink.MAVLink(self._writer, srcSystem=self.system_id, srcComponent=px4.AUTOPILOT_COMPONENT_ID)
+        self.mav = codec_class(mavlink.MAVLink)(self._writer, srcSystem=self.system_id,
+                                                srcComponent=px4.AUTOPILOT_COMPONENT_ID)  # fmt: skip
         self.mav.robust_parsing = True
+        self.signed = signing_key is not None
+        if self.signed:
+            enable_signing(self.mav, signing_key, px4.SIGNING_LINK_ID_ONBOARD)
         self.params = ParameterStore(frame.limits, self.system_id)
         self.mission = MissionServer(self.mav, self.system_id, self.mav.send, self.say, self._on_new_mission)
         self.autopilot = Autopilot(self.system_id, frame, self.params, lambda: self.mission.items, start_position,
@@ -336,9 +345,19 @@ class VehicleLink:
             # Each datagram parses from a clean state: a truncated frame cannot swallow the next datagram's.
             mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mavlink.HEADER_LEN_V1 + 2
             mav.have_prefix_error = False
-            msgs = mav.parse_buffer(data) or []
-            good = [m for m in msgs if m.get_type() not in ("BAD_DATA", "UNKNOWN")]
-            if good and (addr != self.peer or not self._peer_spoke):
+            good, chunk = [], data
+            for _ in range(len(data) + 1):  # every message consumes at least one byte
+                msg, chunk = parse_frame(mav, chunk), b""
+                if msg is None:
+                    break
+                refused = refusal(msg)
+                if refused is not None:
+                    self.stats.signature_rejected += refused == "signature"
+                    self.stats.unsigned_rejected += refused != "signature"
+                elif msg.get_type() not in ("BAD_DATA", "UNKNOWN"):
+                    good.append(msg)
+            speaks = [m for m in good if m.get_signed()] if self.signed else good
+            if speaks and (addr != self.peer or not self._peer_spoke):
                 self.peer, self._peer_spoke = addr, True  # reply to whoever spoke last, like PX4
                 self.send_message(_ID["HEARTBEAT"])  # a new peer knows us at once, not in up to 1 s
             for msg in good:
@@ -397,6 +416,11 @@ class VehicleLink:
             self._send(self.mav.ping_encode(msg.time_usec, msg.seq, sender[0], sender[1]))
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             self._send(self.mav.timesync_encode(self.clock_ms() * 1_000_000, msg.ts1))
+        elif kind == "SETUP_SIGNING" and self._for_me(msg):
+            # PX4 takes a new key from SETUP_SIGNING; here the key is the keys folder's (swarmnav keys init), so that
+            # no MAVLink sender can switch signing off or on
+            self.stats.messages_refused += 1
+            self.say(mavlink.MAV_SEVERITY_WARNING, "SETUP_SIGNING refused: the signing key comes from the keys folder")
 
     def _on_new_mission(self) -> None:
         self.autopilot.mission_changed()

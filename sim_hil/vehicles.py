@@ -17,8 +17,9 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -93,7 +94,9 @@ class SimulatedSwarm:
     Callbacks run on the swarm's thread: on_episode_start before the first state of an episode is sent (in free
     flight once, with the scenario's mission), on_episode_end right after an episode's last step, on_crash(system
     id, what it hit: one of COLLISION_KINDS) when a vehicle crashes.
-    All public methods are thread-safe.
+    signing_keys (system id -> 32-byte secret, e.g. SwarmKeys.signing_key): each vehicle signs its MAVLink and reads only
+    frames signed with its own key, as PX4 with a key and MAV_SIGN_CFG 2 (docs/SECURITY.md); None: unsigned, as PX4's
+    default. All public methods are thread-safe.
     """
 
     def __init__(
@@ -117,6 +120,7 @@ class SimulatedSwarm:
         on_episode_start: Callable[[EpisodeStart], None] | None = None,
         on_episode_end: Callable[[EpisodeResult], None] | None = None,
         on_crash: Callable[[int, str], None] | None = None,
+        signing_keys: Mapping[int, bytes] | None = None,
     ) -> None:
         if clock not in CLOCKS:
             raise SwarmnavError(f"unknown clock {clock!r}: choose realtime or lockstep")
@@ -138,6 +142,11 @@ class SimulatedSwarm:
         for base, what in ((vehicle_port_base, "vehicle"), (gcs_port_base, "GCS")):
             if not 1 <= base <= 65535 - n + 1:
                 raise SwarmnavError(f"{what} port base {base} leaves no room for {n} vehicles")
+        if signing_keys is not None:
+            missing = [i + 1 for i in range(n) if i + 1 not in signing_keys]
+            if missing:
+                raise SwarmnavError(f"no MAVLink signing key for vehicle(s) {missing}: make keys for vehicles 1-{n}")
+        self.signing_keys = signing_keys
         self.config = config
         self.seed = seed
         self.clock = clock
@@ -212,7 +221,8 @@ class SimulatedSwarm:
         in_air = start == "air"
         self.links = [
             VehicleLink(i, sock, (host, gcs), self.frame, clock_ms=self._time_boot_ms, position_rate_hz=position_rate_hz,
-                        start_position=starts[i], in_air=in_air, armed=in_air, speed_factor=speed_factor)
+                        start_position=starts[i], in_air=in_air, armed=in_air, speed_factor=speed_factor,
+                        signing_key=None if signing_keys is None else signing_keys[i + 1])
             for i, (sock, gcs) in enumerate(zip(self._socks, self.gcs_ports))
         ]  # fmt: skip
         self._by_fd = {sock.fileno(): link for sock, link in zip(self._socks, self.links)}
@@ -523,6 +533,14 @@ class SimulatedSwarm:
             return [VehicleStats(**vars(link.stats)) for link in self.links]
 
 
+def load_signing_keys(keys: str | Path, n_vehicles: int) -> dict[int, bytes]:
+    """Vehicles 1..n's MAVLink signing keys from a `swarmnav keys init` folder (a one-line SwarmnavError if one is missing)."""
+    from swarmnav.runtime.keys import SwarmKeys
+
+    folder = SwarmKeys.load(keys)
+    return {vehicle: folder.signing_key(vehicle) for vehicle in range(1, n_vehicles + 1)}
+
+
 def _episode_line(result: EpisodeResult) -> str:
     s = summarise([result])
     return (f"episode seed {result.seed}: {result.steps} steps, success {s['success_rate']:.0f} %, "
@@ -543,12 +561,15 @@ def run_vehicles(
     start: str | None = None,
     limits_path: str | None = None,
     speed_factor: float = 1.0,
+    keys: str | None = None,
 ) -> int:
-    """`swarmnav vehicles`: serve the vehicles until ^C / SIGTERM, duration_s or episodes; print what happened."""
+    """`swarmnav vehicles`: serve the vehicles until ^C / SIGTERM, duration_s or episodes; print what happened. With
+    ``keys`` (a `swarmnav keys init` folder) each vehicle signs with its own link's key and reads only signed frames."""
     config = scenario_config(scenario, uavs, obstacles, placement)
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise SwarmnavError(f"--duration must be a positive number of seconds, got {duration_s}")
     limits = load_limits(limits_path)
+    signing_keys = None if keys is None else load_signing_keys(keys, config.n_uavs)
 
     def on_end(result: EpisodeResult) -> None:
         print(_episode_line(result), flush=True)
@@ -558,13 +579,14 @@ def run_vehicles(
 
     swarm = SimulatedSwarm(config, seed=seed, clock=clock, position_rate_hz=position_rate_hz, episodes=episodes,
                            start=start, limits=limits, speed_factor=speed_factor, on_episode_end=on_end,
-                           on_crash=on_crash)  # fmt: skip
+                           on_crash=on_crash, signing_keys=signing_keys)  # fmt: skip
     o = swarm.origin
     print(f"{config.n_uavs} simulated PX4 vehicles, scenario {config.scenario} seed {seed}, clock {clock}"
           f"{f' x{speed_factor:g}' if speed_factor != 1 else ''}, start {swarm.start_position}, limits {limits.source}, "
           f"origin {o.latitude_deg:.6f} {o.longitude_deg:.6f} {o.altitude_m:.1f} m", flush=True)  # fmt: skip
+    signing = f", MAVLink signed with the keys in {keys}" if keys is not None else ", MAVLink unsigned (no --keys)"
     for link, port, gcs in zip(swarm.links, swarm.vehicle_ports, swarm.gcs_ports):
-        print(f"  vehicle {link.system_id}: udp 127.0.0.1:{port} -> 127.0.0.1:{gcs}", flush=True)
+        print(f"  vehicle {link.system_id}: udp 127.0.0.1:{port} -> 127.0.0.1:{gcs}{signing}", flush=True)
     if swarm.harness:
         print(f"{episodes} episodes, the vehicles teleported to each episode's starts", flush=True)
     else:
@@ -586,7 +608,9 @@ def run_vehicles(
     for link, st in zip(swarm.links, swarm.vehicle_stats()):
         print(f"  vehicle {link.system_id}: {st.setpoints_received} setpoints ({st.setpoints_ignored} ignored, "
               f"{st.setpoints_unsupported} unsupported), {st.offboard_losses} offboard losses, {st.crashes} crashes, "
-              f"{st.envelope_interventions} setpoints changed by the limits")  # fmt: skip
+              f"{st.envelope_interventions} setpoints changed by the limits"
+              + (f", refused {st.unsigned_rejected} unsigned and {st.signature_rejected} wrongly signed frames"
+                 if signing_keys is not None else ""))  # fmt: skip
     if clock == "lockstep":
         print(f"lockstep timeouts: {swarm.lockstep_timeouts}")
     elif swarm.late_steps:

@@ -508,7 +508,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         zenoh_port=args.zenoh_port, setpoint_rate_hz=args.setpoint_rate, origin_ned=tuple(args.origin_ned),
         arm_and_offboard=not args.no_arm, duration_s=args.duration, limits_path=args.limits,
         resume_after_link_loss=args.resume_after_link_loss, telemetry_rate_hz=args.telemetry_rate, on_exit=args.on_exit,
-        keys=args.keys,
+        keys=args.keys, mavlink_bind=args.mavlink_bind, accept_mavlink1=args.accept_mavlink1,
     )  # fmt: skip
 
 
@@ -518,7 +518,7 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
     return run_vehicles(
         scenario=args.scenario, seed=args.seed, uavs=args.uavs, obstacles=args.obstacles, clock=args.clock,
         position_rate_hz=args.position_rate, duration_s=args.duration, episodes=args.episodes, placement=args.placement,
-        start=args.start, limits_path=args.limits, speed_factor=args.speed_factor,
+        start=args.start, limits_path=args.limits, speed_factor=args.speed_factor, keys=args.keys,
     )  # fmt: skip
 
 
@@ -701,13 +701,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bridge", help="MAVLink <-> Zenoh bridge for one vehicle (PX4 SITL conventions)")
     p.add_argument("--vehicle", type=typed.system_id, required=True, help="MAVLink system id of the vehicle (1-254)")
-    p.add_argument("--mavlink", default=None, help="pymavlink connection (default udpin://0.0.0.0:14540+id-1)")
+    p.add_argument("--mavlink", default=None, help="pymavlink connection (default udpin://127.0.0.1:14540+id-1)")
+    p.add_argument("--mavlink-bind", metavar="HOST", default="127.0.0.1",
+                   help="where a UDP link listens when --mavlink names no host (default 127.0.0.1, this host only; "
+                        "0.0.0.0: every interface)")  # fmt: skip
+    p.add_argument("--accept-mavlink1", action="store_true",
+                   help="read MAVLink 1 frames too (default: refused and counted; never with --keys, MAVLink 1 cannot "
+                        "be signed)")  # fmt: skip
     p.add_argument("--swarm", default="swarm0")
     p.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (default: peer mode on loopback)")
     p.add_argument("--zenoh-port", type=typed.port, default=None, help="loopback hub port (default 7447 or $SWARMNAV_ZENOH_PORT)")
     p.add_argument("--keys", metavar="DIR", default=None,
                    help="the swarm's keys (swarmnav keys init): join as bridge-ID over mutual TLS with access control "
-                        "(default: unauthenticated)")  # fmt: skip
+                        "and sign MAVLink with the vehicle link's key (default: unauthenticated)")  # fmt: skip
     p.add_argument("--setpoint-rate", default=20.0,
                    type=typed.float_in(10.0, 1000.0, unit=" Hz", what=" (PX4 offboard needs a steady stream)"),
                    help="setpoint stream rate to the vehicle, Hz (10 to 1000)")  # fmt: skip
@@ -771,6 +777,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limits", metavar="FILE", default=None, help="the vehicles' envelope (swarmnav.limits/1 JSON)")
     p.add_argument("--speed-factor", type=typed.float_in(0.1, 20.0), default=1.0,
                    help="realtime clock: simulated seconds per wall second (PX4_SIM_SPEED_FACTOR)")  # fmt: skip
+    p.add_argument("--keys", metavar="DIR", default=None,
+                   help="the swarm's keys (swarmnav keys init): each vehicle signs its MAVLink with its link's key and "
+                        "reads only frames signed with it (default: unsigned, as PX4's MAV_SIGN_CFG 0)")  # fmt: skip
     p.add_argument("--duration", type=typed.duration_s, default=None, help="exit after this many seconds")
     p.set_defaults(func=cmd_vehicles)
 

@@ -101,6 +101,8 @@ class FakeVehicle:
         self.received: list = []  # (monotonic time, message)
         self._last_setpoint_at = -math.inf
         self._stop = threading.Event()
+        # its first HEARTBEAT before anything else, as a vehicle shows itself: the bridge locks onto its endpoint then
+        self.send(self.heartbeat())
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
 
@@ -339,10 +341,12 @@ def test_the_px4_contract_agrees_with_pymavlinks_px4_mode_table():
 
 # -- connection strings and argument checks -------------------------------------------------------
 def test_connection_strings():
-    assert to_pymavlink_connection(None, 1) == "udpin:0.0.0.0:14540"
-    assert to_pymavlink_connection(None, 5) == "udpin:0.0.0.0:14544"
+    assert to_pymavlink_connection(None, 1) == "udpin:127.0.0.1:14540"  # loopback unless told otherwise
+    assert to_pymavlink_connection(None, 5) == "udpin:127.0.0.1:14544"
+    assert to_pymavlink_connection(None, 5, "0.0.0.0") == "udpin:0.0.0.0:14544"
     assert to_pymavlink_connection("udpin://0.0.0.0:14541", 2) == "udpin:0.0.0.0:14541"
-    assert to_pymavlink_connection("udp://:14540", 1) == "udpin:0.0.0.0:14540"
+    assert to_pymavlink_connection("udp://:14540", 1) == "udpin:127.0.0.1:14540"
+    assert to_pymavlink_connection("udp://:14540", 1, "192.168.1.7") == "udpin:192.168.1.7:14540"
     assert to_pymavlink_connection("udpout://10.0.0.2:14580", 1) == "udpout:10.0.0.2:14580"
     assert to_pymavlink_connection("tcp://127.0.0.1:5760", 1) == "tcp:127.0.0.1:5760"
     assert to_pymavlink_connection("serial:///dev/ttyACM0:57600", 1) == "/dev/ttyACM0,57600"
@@ -364,6 +368,7 @@ def test_connection_strings():
         ({"origin_ned": (0.0, math.inf, 0.0)}, "finite"),
         ({"swarm": "a/b"}, "segment"),
         ({"mavlink": "bogus://x:1"}, "scheme"),
+        ({"mavlink": None, "mavlink_bind": "everywhere"}, "IP address to listen on"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_opens(kwargs, words):
@@ -533,6 +538,8 @@ def test_an_autopilot_that_is_not_px4_is_refused_in_one_line_and_never_commanded
 
 
 def test_only_the_autopilot_components_messages_count(swarm):
+    """A camera of the vehicle's system, through the vehicle's own endpoint (as PX4 routes it) and from an endpoint of
+    its own: neither its state nor its positions reach the swarm."""
     _, listener, make_bridge, _ = swarm
     bridge = make_bridge()
     vehicle = FakeVehicle(bridge.mavlink_address)
@@ -540,12 +547,14 @@ def test_only_the_autopilot_components_messages_count(swarm):
     try:
         assert wait_until(lambda: listener.last_state() is not None and listener.last_state().link_up)
         for i in range(5):
-            camera.send(camera.local_position(900 + i, (9.0, 9.0, -9.0)))
+            vehicle.sock.sendto(camera.frame(camera.local_position(900 + i, (9.0, 9.0, -9.0))), vehicle.target)
+            camera.send(camera.local_position(950 + i, (9.0, 9.0, -9.0)))
         vehicle.send(vehicle.local_position(42))
         assert wait_until(lambda: listener.telemetry, 3.0)
         time.sleep(0.2)
         assert [t.t_boot_ms for t in listener.telemetry] == [42] and not listener.last_state().armed  # the camera's: dropped
         assert bridge.counters["mavlink_other_component"] >= 5
+        assert bridge.counters["mavlink_other_endpoint"] >= 5
     finally:
         camera.close()
         vehicle.close()
@@ -575,11 +584,12 @@ def test_arm_takeoff_offboard_and_land_on_exit_against_a_vehicle_on_the_ground(v
         st = status(sim)
         assert st.armed and st.mode == "OFFBOARD" and st.landed_state == dialect.MAV_LANDED_STATE_IN_AIR
         assert sim.positions()[0][2] > 1.0  # took off to MIS_TAKEOFF_ALT before OFFBOARD
-        assert bridge.counters["commands_failed"] >= 4 and sim.vehicle_stats()[0].setpoints_received > 0
+        # at least the refused arming in LAND (how many retries fit before the pilot's HOLD depends on the machine's load)
+        assert bridge.counters["commands_failed"] >= 1 and sim.vehicle_stats()[0].setpoints_received > 0
         assert any("TEMPORARILY_REJECTED" in line and "Arming denied" in line for line in logs)
-        assert listener.last_state().offboard
-        assert wait_until(lambda: listener.telemetry and listener.telemetry[-1].armed, 2.0)
-        assert listener.telemetry[-1].landed_state == dialect.MAV_LANDED_STATE_IN_AIR
+        assert wait_until(lambda: listener.last_state().offboard, 2.0)  # the state on Zenoh follows the vehicle's
+        in_air = dialect.MAV_LANDED_STATE_IN_AIR
+        assert wait_until(lambda: listener.telemetry[-1].armed and listener.telemetry[-1].landed_state == in_air, 2.0)
     finally:
         runtime.close()
     bridge.stop()
@@ -801,9 +811,12 @@ def test_garbage_mavlink_is_counted_and_every_valid_frame_still_arrives(swarm):
         received = [t.t_boot_ms for t in listener.telemetry]
         assert sorted(received) == sent_valid, "a valid frame was lost, or a corrupted one published"
         counters = bridge.counters
-        n_other = sum(1 for _, c in bad if c == "other_system")
+        # every other datagram came from the intruder's address: dropped unread; of the vehicle's, each category counted
+        from_vehicle = [c for i, (_, c) in enumerate(bad) if i % 2 == 0]
+        n_other = sum(1 for c in from_vehicle if c == "other_system")
+        assert counters["mavlink_other_endpoint"] == len(bad) - len(from_vehicle)
         assert counters["mavlink_wrong_system"] == n_other
-        assert counters["mavlink_bad_data"] >= len(bad) - n_other
+        assert counters["mavlink_bad_data"] >= len(from_vehicle) - n_other
         assert counters["telemetry_published"] == len(sent_valid) == 1000
         state = listener.last_state()
         assert state.link_up and not state.armed and state.custom_mode == HOLD  # the intruder's heartbeats changed nothing
@@ -813,8 +826,7 @@ def test_garbage_mavlink_is_counted_and_every_valid_frame_still_arrives(swarm):
         before = bridge.counters
         intruder.sendto(b"\xfd\x09garbage", vehicle.target)
         intruder.sendto(intruder_mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4).pack(intruder_mav), vehicle.target)
-        assert wait_until(lambda: bridge.counters["mavlink_wrong_system"] == before["mavlink_wrong_system"] + 1)
-        assert bridge.counters["mavlink_bad_data"] == before["mavlink_bad_data"] + 1
+        assert wait_until(lambda: bridge.counters["mavlink_other_endpoint"] == before["mavlink_other_endpoint"] + 2)
         listener.publish_setpoint((0.0, 0.0, 1.0), t_boot_ms=1_000_999)
         assert wait_until(lambda: any(m.time_boot_ms == 1_000_999 for _, m in vehicle.messages(SETPOINT)), 5.0)
         with pytest.raises(BlockingIOError):

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from onnx_models import write_linear_actor
+from pymavlink.dialects.v20 import common as mav_common
 
 from swarmnav.cli import main
 from swarmnav.runtime.errors import SwarmnavError
@@ -319,6 +320,268 @@ def test_a_replayed_reordered_stale_or_future_setpoint_is_dropped_and_counted():
         SetpointFilter(max_age_s=0)
 
 
+# -- MAVLink: signing, the vehicle's endpoint, MAVLink 1 ---------------------------------------------------------------
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def simulated_vehicle(signing_key: bytes | None):
+    """One simulated PX4 vehicle (system 1) on the ground, free flight, on loopback; signed with ``signing_key``."""
+    from swarmnav.sim_hil.scenario import scenario_config
+    from swarmnav.sim_hil.vehicles import SimulatedSwarm
+
+    config = scenario_config("easy", uavs=1, obstacles=0)
+    keys = None if signing_key is None else {1: signing_key}
+    swarm = SimulatedSwarm(config, seed=5, vehicle_port_base=free_udp_port(), gcs_port_base=free_udp_port(),
+                           signing_keys=keys).start()  # fmt: skip
+    try:
+        yield swarm
+    finally:
+        swarm.close()
+
+
+def mavlink_sender(port: int, key: bytes | None = None, link_id: int = 0, initial_timestamp: int | None = None,
+                   system: int = 245, component: int = 191):  # fmt: skip
+    """A pymavlink connection sending to 127.0.0.1:port from a port of its own, signed with ``key`` by mavutil's own
+    setup_signing (its default clock, or ``initial_timestamp`` in 10 us units since 2015)."""
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=system, source_component=component)
+    # MAVLink 2 whatever dialect mavutil was left at by the process (it reads MAVLINK20 once, when first imported)
+    conn.mav = mav_common.MAVLink(conn, srcSystem=system, srcComponent=component)
+    conn.mav.robust_parsing = True
+    conn.first_byte, conn.WIRE_PROTOCOL_VERSION = False, "2.0"  # no auto-switch that would replace it (and its signing)
+    if key is not None:
+        conn.setup_signing(key, sign_outgoing=True, link_id=link_id, initial_timestamp=initial_timestamp)
+    return conn
+
+
+def request_version(conn) -> None:
+    """A command every PX4 answers (MAV_CMD_REQUEST_MESSAGE AUTOPILOT_VERSION) and an acceleration setpoint."""
+    mav = conn.mav
+    mav.command_long_send(1, 1, mav_common.MAV_CMD_REQUEST_MESSAGE, 0, mav_common.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                          0, 0, 0, 0, 0, 0)  # fmt: skip
+    mav.set_position_target_local_ned_send(0, 1, 1, 1, 3135, 0, 0, 0, 0, 0, 0, 0.1, 0, 0, 0, 0)
+
+
+def test_a_vehicle_with_a_key_obeys_only_frames_signed_with_it_and_signs_what_it_sends(keys):
+    """As PX4 with a key and MAV_SIGN_CFG 2: a command and a setpoint signed with the vehicle link's key are obeyed
+    and answered with signed frames; unsigned, signed with another key, replayed, or signed with a timestamp more than
+    the replay window old (a new stream), they are refused before they are read, and counted. PX4's whitelist
+    (RADIO_STATUS) still gets in unsigned; SETUP_SIGNING cannot change the key."""
+    from swarmnav.bridge.mavlink_signing import REPLAY_WINDOW_TICKS, timestamp_now
+
+    key = keys.signing_key(1)
+    with simulated_vehicle(key) as swarm:
+        port = swarm.vehicle_ports[0]
+        stats = lambda: swarm.vehicle_stats()[0]  # noqa: E731
+
+        genuine = mavlink_sender(port, key)
+        request_version(genuine)
+        ack = genuine.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and ack.result == mav_common.MAV_RESULT_ACCEPTED and ack.get_signed()
+        assert wait_for(lambda: stats().setpoints_received == 1, 5.0)
+        heartbeat = genuine.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        assert heartbeat is not None and heartbeat.get_signed()  # the vehicle signs its streams
+
+        before = stats()
+        unsigned, wrong_key = mavlink_sender(port), mavlink_sender(port, bytes(32 * [7]))
+        stale = mavlink_sender(port, key, link_id=9, initial_timestamp=timestamp_now() - 2 * REPLAY_WINDOW_TICKS)
+        for conn in (unsigned, wrong_key, stale):
+            request_version(conn)
+        # the genuine sender's command again, byte for byte (its timestamp already seen)
+        replay = genuine.mav.command_long_encode(1, 1, mav_common.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                 mav_common.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)  # fmt: skip
+        frame = replay.pack(genuine.mav)
+        genuine.write(frame)
+        assert genuine.recv_match(type="COMMAND_ACK", blocking=True, timeout=5) is not None  # the first copy: obeyed
+        commands = stats().commands_received
+        genuine.write(frame)
+        unsigned.mav.radio_status_send(200, 190, 10, 5, 4, 0, 0)  # PX4's whitelist: accepted unsigned
+        genuine.mav.setup_signing_send(1, 1, [0] * 32, 0)  # signed, asking to switch signing off
+        assert wait_for(lambda: stats().unsigned_rejected - before.unsigned_rejected == 2
+                        and stats().signature_rejected - before.signature_rejected == 5, 5.0), stats()  # fmt: skip
+        time.sleep(0.2)
+        after = stats()
+        assert after.commands_received == commands and after.setpoints_received == 1  # none of theirs was read
+        assert after.messages_refused == before.messages_refused + 1  # the SETUP_SIGNING, refused
+        assert unsigned.recv_match(blocking=False) is None and wrong_key.recv_match(blocking=False) is None
+        request_version(genuine)  # and the genuine sender is still obeyed: no forged frame locked its stream
+        assert genuine.recv_match(type="COMMAND_ACK", blocking=True, timeout=5) is not None
+        for conn in (genuine, unsigned, wrong_key, stale):
+            conn.close()
+
+
+def test_a_vehicle_without_a_key_obeys_unsigned_frames_as_px4_does_by_default():
+    with simulated_vehicle(None) as swarm:
+        conn = mavlink_sender(swarm.vehicle_ports[0])
+        request_version(conn)
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and ack.result == mav_common.MAV_RESULT_ACCEPTED and not ack.get_signed()
+        assert wait_for(lambda: swarm.vehicle_stats()[0].setpoints_received == 1, 5.0)
+        conn.close()
+
+
+@contextlib.contextmanager
+def bridge_on(port: int | None = None, **kwargs):
+    """Vehicle 1's bridge (monitor only) listening on 127.0.0.1:port (a free one if None), started, closed afterwards."""
+    from swarmnav.bridge.mavlink_bridge import MavlinkBridge
+
+    kwargs = {"arm_and_offboard": False, "on_exit": "hold", "log": lambda line: None, "zenoh_port": free_port(), **kwargs}
+    bridge = MavlinkBridge(1, mavlink=f"udpin:127.0.0.1:{port or 0}", swarm=SWARM, **kwargs)
+    bridge.start()
+    try:
+        yield bridge
+    finally:
+        bridge.stop()
+        bridge.join()
+
+
+def test_a_signed_bridge_flies_a_signed_vehicle_and_refuses_unsigned_frames_posing_as_it(keys):
+    """The bridge with the swarm's keys signs its MAVLink with vehicle 1's key: the keyed vehicle obeys its requests
+    (the streams it asks for arrive) and the bridge reads the vehicle's signed telemetry. Unsigned frames with the
+    vehicle's system id, sent before the vehicle speaks, are refused: the bridge locks onto no one of them."""
+    from swarmnav.sim_hil.scenario import scenario_config
+    from swarmnav.sim_hil.vehicles import SimulatedSwarm
+
+    gcs_port = free_udp_port()
+    zenoh_port = free_port()
+    runtime = open_session(port=zenoh_port, keys=keys, node="runtime-1")
+    telemetry = []
+    sub = runtime.declare_subscriber(
+        key(SWARM, 1, "telemetry"), lambda s: telemetry.append(decode_telemetry(s.payload.to_bytes()))
+    )
+    spoof = mavlink_sender(gcs_port, system=1, component=1)
+    try:
+        with bridge_on(gcs_port, keys=keys.folder, zenoh_port=zenoh_port) as bridge:
+            for i in range(5):
+                spoof.mav.heartbeat_send(2, 12, 129, 0, 4)
+                spoof.mav.local_position_ned_send(900 + i, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)
+            assert wait_for(lambda: bridge.counters["mavlink_unsigned_rejected"] >= 10, 5.0), bridge.counters
+            assert not bridge._link.locked
+            config = scenario_config("easy", uavs=1, obstacles=0)
+            swarm = SimulatedSwarm(config, seed=5, vehicle_port_base=free_udp_port(), gcs_port_base=gcs_port,
+                                   signing_keys={1: keys.signing_key(1)}).start()  # fmt: skip
+            try:
+                assert wait_for(lambda: len(telemetry) >= 5 and bridge.flight.state.value == "MONITORING", 10.0)
+                stats = swarm.vehicle_stats()[0]
+                assert stats.commands_received >= 5 and stats.unsigned_rejected == stats.signature_rejected == 0
+                assert all(t.t_boot_ms < 900 or t.position[0] != 9.0 for t in telemetry)  # nothing of the spoof's
+                counters = bridge.counters
+                assert counters["mavlink_signature_rejected"] == 0 and counters["mavlink_other_endpoint"] == 0
+            finally:
+                swarm.close()
+    finally:
+        spoof.close()
+        sub.undeclare()
+        runtime.close()
+
+
+def test_the_bridge_locks_onto_its_vehicles_endpoint_and_ignores_every_other_one():
+    """The first HEARTBEAT of system 1's autopilot makes its address the vehicle's endpoint. A spoofer from another
+    port with the same ids is dropped unread and counted: its positions are never telemetry, its HEARTBEATs change no
+    state, and the bridge sends it nothing (its own heartbeats and the stream requests go to the vehicle)."""
+    port = free_udp_port()
+    with bridge_on(port) as bridge:
+        vehicle, spoof = mavlink_sender(port, system=1, component=1), mavlink_sender(port, system=1, component=1)
+        try:
+            spoof.mav.local_position_ned_send(1, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)  # before any HEARTBEAT: not telemetry
+            assert wait_for(lambda: bridge.counters["mavlink_before_heartbeat"] == 1, 5.0)
+            vehicle.mav.heartbeat_send(2, 12, 1, 0, 3)
+            assert wait_for(lambda: bridge._link.locked, 5.0)
+            for i in range(10):
+                spoof.mav.heartbeat_send(2, 12, 129 | 128, 393216, 4)  # armed, OFFBOARD
+                spoof.mav.local_position_ned_send(100 + i, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)
+                vehicle.mav.local_position_ned_send(200 + i, 1.0, 1.0, -1.0, 0.0, 0.0, 0.0)
+            assert wait_for(lambda: bridge.counters["telemetry_published"] == 10 and
+                            bridge.counters["mavlink_other_endpoint"] == 20, 5.0), bridge.counters  # fmt: skip
+            assert not bridge.state().armed and not bridge.state().offboard
+            assert vehicle.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is not None  # the bridge's, to it
+            assert spoof.recv_match(blocking=True, timeout=1.5) is None  # and nothing at all to the spoofer
+        finally:
+            vehicle.close()
+            spoof.close()
+
+
+def test_mavlink_1_is_refused_unless_asked_for():
+    from swarmnav.bridge.mavlink_link import dialect
+
+    for accept, rejected, published in ((False, 4, 0), (True, 0, 3)):
+        port = free_udp_port()
+        with bridge_on(port, accept_mavlink1=accept) as bridge:
+            vehicle = mavlink_sender(port, system=1, component=1)
+            mav = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+            try:
+                frames = [mav.heartbeat_encode(2, 12, 1, 0, 3).pack(mav, force_mavlink1=True)]
+                frames += [mav.local_position_ned_encode(i, 1.0, 1.0, -1.0, 0, 0, 0).pack(mav, force_mavlink1=True)
+                           for i in range(3)]  # fmt: skip
+                assert all(frame[0] == 0xFE for frame in frames)
+                for frame in frames:
+                    vehicle.write(frame)
+
+                def counted(bridge=bridge, rejected=rejected, published=published) -> bool:
+                    c = bridge.counters
+                    return (c["mavlink1_rejected"], c["telemetry_published"]) == (rejected, published)
+
+                assert wait_for(counted, 5.0), bridge.counters
+                assert bridge._link.locked == accept
+            finally:
+                vehicle.close()
+
+
+def test_the_bridge_drops_replayed_stale_mislabelled_and_other_vehicles_setpoints_and_counts_them():
+    """At the bridge's setpoint intake: a replayed setpoint (the same seq and stamp), one overtaken by a newer one,
+    a stale one, one declaring another encoding and one naming vehicle 2 never reach the vehicle."""
+    port = free_udp_port()
+    zenoh_port = free_port()
+    with bridge_on(port, zenoh_port=zenoh_port) as bridge:
+        runtime = open_session(port=zenoh_port)
+        vehicle = mavlink_sender(port, system=1, component=1)
+        try:
+            vehicle.mav.heartbeat_send(2, 12, 1, 0, 3)
+            assert wait_for(lambda: bridge._link.locked, 5.0)
+            pub = runtime.declare_publisher(key(SWARM, 1, "setpoint"), encoding=ENCODING_SETPOINT)
+            assert wait_for(lambda: pub.matching_status.matching, 5.0)
+            now = time.time_ns()
+            newer, older = setpoint(1, 11, now), setpoint(1, 10, now - 10_000_000)
+            for sp in (newer, newer, older, setpoint(1, 12, now - 2_000_000_000)):  # accepted, replayed, overtaken, stale
+                pub.put(encode_setpoint(sp))
+            runtime.put(key(SWARM, 1, "setpoint"), encode_setpoint(setpoint(1, 13)), encoding="application/json")
+            pub.put(encode_setpoint(setpoint(2, 14)))
+            expected = {"setpoints_received": 1, "setpoints_replayed": 2, "setpoints_stale": 1,
+                        "setpoints_wrong_encoding": 1, "setpoints_wrong_vehicle": 1, "setpoints_rejected": 2}  # fmt: skip
+            assert wait_for(lambda: all(bridge.counters[k] == v for k, v in expected.items()), 5.0), bridge.counters
+            pub.undeclare()
+        finally:
+            vehicle.close()
+            runtime.close()
+
+
+def test_mavlink_options_and_keys_refused_in_one_line(keys, tmp_path, capsys):
+    fewer = init_keys(tmp_path / "fewer", swarm=SWARM, vehicles=[1])
+    cases = (
+        (["vehicles", "--keys", str(tmp_path / "nowhere"), "--duration", "0.1"], "no swarm.json here"),
+        (["vehicles", "--keys", str(fewer.folder), "--uavs", "2", "--duration", "0.1"], "no MAVLink signing key for vehicle 2"),
+        (["bridge", "--vehicle", "1", "--swarm", SWARM, "--keys", str(keys.folder), "--accept-mavlink1",
+          "--mavlink", f"udpin://127.0.0.1:{free_udp_port()}", "--zenoh-port", str(free_port())], "cannot be signed"),
+        (["bridge", "--vehicle", "1", "--mavlink-bind", "anywhere", "--zenoh-port", str(free_port())], "IP address"),
+    )  # fmt: skip
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_px4s_unsigned_whitelist_names_the_messages_pymavlink_knows():
+    from swarmnav.bridge import px4
+
+    ids = {mav_common.MAVLINK_MSG_ID_RADIO_STATUS, mav_common.MAVLINK_MSG_ID_ADSB_VEHICLE, mav_common.MAVLINK_MSG_ID_COLLISION}
+    assert set(px4.SIGNING_ACCEPTED_UNSIGNED) == ids
+
+
 # -- the wire, documented ---------------------------------------------------------------------------------------------
 WIRE_EXAMPLES = [
     (decode_telemetry, encode_telemetry,
@@ -350,7 +613,8 @@ def test_every_example_in_the_wire_docs_decodes_to_its_description_and_encodes_b
 @pytest.mark.slow
 def test_sil_secures_its_own_run_with_fresh_keys_by_default(model, tmp_path):
     """Every process of a SIL run a node of fresh keys in its log folder: nobody warns that control is unauthenticated,
-    and the runtime says which node it is."""
+    the runtime says which node it is, and every vehicle's MAVLink is signed end to end: the bridges sign with their
+    vehicle link's key, the vehicles refuse no frame of theirs and fly their setpoints."""
     from swarmnav.sim_hil.sil import SilHarness
 
     harness = SilHarness(model, "easy", episodes=1, uavs=3, obstacles=0, work_dir=tmp_path, progress=False)
@@ -361,6 +625,12 @@ def test_sil_secures_its_own_run_with_fresh_keys_by_default(model, tmp_path):
     assert {"runtime.log", "vehicles.log", "bridge1.log"} <= set(logs)
     assert not any(UNAUTHENTICATED_WARNING in text for text in logs.values()), logs
     assert "as runtime-swarm with the keys in" in logs["runtime.log"]
+    assert all("(signed with the vehicle link's key)" in logs[f"bridge{i}.log"] for i in (1, 2, 3))
+    for i, vehicle in enumerate(report.counters["vehicles"]["per_vehicle"], start=1):
+        assert vehicle["setpoints_received"] > 0 and vehicle["unsigned_rejected"] == vehicle["signature_rejected"] == 0
+        bridge = report.counters[f"bridge{i}"]
+        assert bridge["telemetry_published"] > 0 and bridge["setpoints_sent"] > 0
+        assert bridge["mavlink_unsigned_rejected"] == bridge["mavlink_signature_rejected"] == 0
 
 
 # -- across hosts -----------------------------------------------------------------------------------------------------
