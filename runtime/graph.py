@@ -24,6 +24,7 @@ cannot avoid them. Distances are between centres (for walls: to the plane).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,30 +110,159 @@ def stall_feature(since_s: np.ndarray, horizon_s: float) -> np.ndarray:
     return np.minimum(np.asarray(since_s, dtype=np.float64) / horizon_s, 1.0)
 
 
-def _template(n: int, m: int, a: int, ego: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Constant parts of the entity table: one-hot type per entity, an inf at each ego's own slot."""
-    kinds = np.concatenate([np.zeros(n), np.ones(m), [2], np.full(N_WALLS, 3)]).astype(np.int64)
-    types = np.eye(len(ENTITY_TYPES), dtype=np.float32)[kinds]
-    self_inf = np.zeros((a, n + m + 1 + N_WALLS))
-    self_inf[np.arange(a), list(ego)] = np.inf
-    return types, self_inf
-
-
-_TEMPLATES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 _EDGE_COLUMNS = np.array([0, 1, 2, 3, 4, 5, 9])
 _WALL_AXIS_SELECT = np.repeat(np.eye(3), 2, axis=0)  # wall w lies across axis w // 2
 _WALL_HIGH = np.tile([0.0, 1.0], 3)[:, None]  # odd walls are at the far side of the arena
+_SELF_ROWS = np.array([6, 7, 8, 3, 4, 5])  # the entity table's rows that are the self features
+_BUILDERS = threading.local()  # per thread: build_neighbour_graph's builders, one per layout (scratch is not shared)
+_MAX_CACHED_BUILDERS = 32
 
 
-_OFFSETS: dict[tuple, np.ndarray] = {}
+class NeighbourGraphBuilder:
+    """`build_neighbour_graph` for one layout (N UAVs, M obstacles, the arena, K, the range, the egos), prepared once:
+    the obstacle part, the entity types and every scratch array live in buffers that each `build` refills.
 
+    The onboard runtime keeps one per mission (its obstacles never move); build_neighbour_graph keeps one per layout
+    and thread and copies the obstacles in. Not thread-safe: a builder's scratch belongs to one caller at a time.
+    The graphs it returns are fresh arrays, never its buffers.
 
-def _row_offsets(rows_shape: tuple[int, ...], row_length: int) -> np.ndarray:
-    """Offsets that turn per-row indices into indices of the flattened (rows, row_length) array."""
-    key = (rows_shape, row_length)
-    if key not in _OFFSETS:
-        _OFFSETS[key] = (np.arange(int(np.prod(rows_shape))) * row_length).reshape(rows_shape + (1,))
-    return _OFFSETS[key]
+    How (the cost of a build is the number of numpy operations, not their size): every entity is a column of one
+    float64 table of absolute values, [position, velocity, target - position] (..., 9, C): the UAVs, the obstacles,
+    every UAV's target and a point of each wall plane. Seen from all egos at once that is one subtraction, entity
+    minus ego, into the node table (..., A, 14, C + 1), feature by feature over whole rows; a wall's offset is then
+    kept on its axis only. An ego sees its own target only, never itself (a range of -1 at those columns). Then
+    the distances, one sort of each ego's keys, and the K nearest columns gathered (a masked slot gathers the last
+    column, all zeros) and rounded to float32 once. Each feature is the float64 operation the first builder did,
+    so a graph is value for value the one it built (tests/test_graph.py keeps that builder and checks); the
+    slot order of two entities at exactly the same distance may differ (both are nearest first), and so may the
+    sign of a zero.
+    """
+
+    def __init__(
+        self,
+        n_uavs: int,
+        obstacles: np.ndarray,
+        arena_size_m: np.ndarray | tuple[float, float, float],
+        *,
+        k: int = DEFAULT_K,
+        sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
+        ego: np.ndarray | list[int] | tuple[int, ...] | None = None,
+    ) -> None:
+        obs = np.asarray(obstacles, dtype=np.float64)
+        n, m = int(n_uavs), obs.shape[-2]
+        lead = obs.shape[:-2]
+        ego_key = tuple(range(n)) if ego is None else tuple(int(i) for i in np.atleast_1d(ego))
+        if any(not -n <= i < n for i in ego_key):
+            raise IndexError(f"ego indices {list(ego_key)} out of range for {n} UAVs")
+        self.ego = tuple(i % n for i in ego_key)
+        self._all_egos = self.ego == tuple(range(n))
+        self._ego_index = np.array(self.ego, dtype=np.int64)
+        a, nm = len(self.ego), n + m
+        walls = nm + n  # the first wall's column
+        c = walls + N_WALLS  # columns: UAVs, obstacles, the UAVs' targets, walls
+        self.n_uavs, self.k, self.sensor_range_m, self.lead = n, int(k), float(sensor_range_m), lead
+        self._n_entities = nm + 1 + N_WALLS  # what each ego may see: everything but itself and the others' targets
+        self._kk = min(int(k), self._n_entities)
+        self._positions_shape = lead + (n, 3)
+        entities = np.zeros(lead + (9, c))
+        entities[..., 0:3, n:nm] = np.swapaxes(obs, -1, -2)
+        entities[..., 0:3, walls:] = (_WALL_HIGH * np.asarray(arena_size_m, dtype=np.float64)).T
+        self._entities = entities
+        table = np.zeros(lead + (a, NODE_DIM, c + 1))  # the last column stays zero: the empty slot
+        for kind, (lo, hi) in enumerate(((0, n), (n, nm), (nm, walls), (walls, c))):
+            table[..., 10 + kind, lo:hi] = 1.0
+        self._table = table
+        self._flat_table = table.reshape(-1)
+        rows = int(np.prod(lead + (a,), dtype=np.int64))
+        # where feature f of ego row r starts in the flat table: slot s then gathers column order[r, s] of it
+        self._feature_start = (np.arange(rows * NODE_DIM) * (c + 1)).reshape(lead + (a, 1, NODE_DIM))
+        self._empty_column = c
+        # an entity is in range when its distance is at most this: the range; -1 (never) at each ego's own column
+        # and at the other UAVs' targets
+        self._range = np.full((a, c), float(sensor_range_m))
+        self._range[:, nm:walls] = -1.0
+        self._range[np.arange(a), self._ego_index] = -1.0
+        self._range[np.arange(a), nm + self._ego_index] = float(sensor_range_m)
+        self._slots = np.arange(self._kk)
+        self._squares = np.empty(lead + (a, 3, c))
+        self._distance_sq = np.empty(lead + (a, c))
+        # views into the buffers, made once (slicing costs as much as a small operation)
+        self._uav_position, self._uav_velocity = entities[..., 0:3, :n], entities[..., 3:6, :n]
+        self._uav_to_target, self._target = entities[..., 6:9, :n], entities[..., 0:3, nm:walls]
+        self._obstacles = entities[..., 0:3, n:nm]
+        self._motion = entities[..., None, 0:6, :]
+        self._uav_motion = entities[..., 0:6, :n]
+        self._table_motion = table[..., 0:6, :c]
+        self._table_to_target, self._uav_to_target_seen = table[..., 6:9, :n], entities[..., None, 6:9, :n]
+        self._table_walls = table[..., 0:3, walls:c]
+        self._wall_axis = np.ascontiguousarray(_WALL_AXIS_SELECT.T)  # (3, 6): wall w keeps the offset on its axis
+        self._table_relative, self._table_distance = table[..., 0:3, :c], table[..., 9, :c]
+        self._squares_xyz = self._squares[..., 0, :], self._squares[..., 1, :], self._squares[..., 2, :]
+
+    def set_obstacles(self, obstacles: np.ndarray) -> None:
+        """New obstacle centres (as many, same leading shape) for the next builds."""
+        self._obstacles[...] = np.swapaxes(np.asarray(obstacles, dtype=np.float64), -1, -2)
+
+    def build(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        targets: np.ndarray,
+        *,
+        stall: np.ndarray | None = None,
+        present: np.ndarray | None = None,
+    ) -> NeighbourGraph:
+        """The graph of the egos; arguments as in build_neighbour_graph."""
+        p = np.asarray(positions, dtype=np.float64)
+        v = np.asarray(velocities, dtype=np.float64)
+        tgt = np.asarray(targets, dtype=np.float64)
+        if p.shape != self._positions_shape:
+            raise ValueError(f"positions have shape {p.shape}, this graph builder expects {self._positions_shape}")
+        n, kk, k = self.n_uavs, self._kk, self.k
+        pT = p.swapaxes(-1, -2)
+        self._uav_position[...] = pT
+        self._uav_velocity[...] = v.swapaxes(-1, -2)
+        self._target[...] = tgt.swapaxes(-1, -2)
+        np.subtract(self._target, pT, out=self._uav_to_target)
+        ego_motion = self._uav_motion if self._all_egos else self._uav_motion[..., self._ego_index]  # (..., 6, A)
+
+        # Every entity seen from each ego, then the walls' offsets on their axes only.
+        np.subtract(self._motion, ego_motion.swapaxes(-1, -2)[..., None], out=self._table_motion)
+        self._table_to_target[...] = self._uav_to_target_seen
+        np.multiply(self._table_walls, self._wall_axis, out=self._table_walls)
+        # |rel| as squared_norm computes it, into the distance row
+        sq, (x2, y2, z2), d2, dist = self._squares, self._squares_xyz, self._distance_sq, self._table_distance
+        np.square(self._table_relative, out=sq)
+        np.add(x2, y2, out=d2)
+        np.add(d2, z2, out=d2)
+        np.sqrt(d2, out=dist)
+
+        # Nearest first; what the ego does not see sorts last (key inf) and is masked out.
+        seen = dist <= self._range
+        if present is not None:  # a UAV that left the world is no one's neighbour
+            gone = ~np.asarray(present, dtype=bool)
+            if gone.any():
+                seen[..., :n] &= ~gone[..., None, :]
+        order = np.where(seen, dist, np.inf).argsort(axis=-1)[..., :kk]
+        mask = self._slots < seen.sum(axis=-1)[..., None]
+        order = np.where(mask, order, self._empty_column)
+        node = self._flat_table.take(order[..., None] + self._feature_start).astype(np.float32)
+        if kk < k:  # fewer entities than slots: pad with empty slots
+            node = np.concatenate([node, np.zeros(node.shape[:-2] + (k - kk, NODE_DIM), dtype=np.float32)], axis=-2)
+            mask = np.concatenate([mask, np.zeros(mask.shape[:-1] + (k - kk,), dtype=bool)], axis=-1)
+        edge = node.take(_EDGE_COLUMNS, axis=-1)
+        # self features [p_target_i - p_i, v_i]: the egos' own columns of the entity table
+        rows = self._entities.take(_SELF_ROWS, axis=-2)[..., :n]
+        if not self._all_egos:
+            rows = rows.take(self._ego_index, axis=-1)
+        if stall is None:
+            self_feat = rows.swapaxes(-1, -2).astype(np.float32)
+        else:
+            self_feat = np.empty(rows.shape[:-2] + (rows.shape[-1], SELF_DIM + 1), dtype=np.float32)
+            self_feat[..., :SELF_DIM] = rows.swapaxes(-1, -2)
+            s = np.asarray(stall, dtype=np.float64)
+            self_feat[..., SELF_DIM] = s if self._all_egos else s[..., self._ego_index]
+        return NeighbourGraph(self_feat, node, edge, mask)
 
 
 def build_neighbour_graph(
@@ -158,64 +288,19 @@ def build_neighbour_graph(
     present: (..., N) bool, False for a UAV that has left the world (crashed): it is in no other agent's graph.
     """
     p = np.asarray(positions, dtype=np.float64)
-    v = np.asarray(velocities, dtype=np.float64)
-    tgt = np.asarray(targets, dtype=np.float64)
     obs = np.asarray(obstacles, dtype=np.float64)
-    n, m = p.shape[-2], obs.shape[-2]
-    if ego is None:
-        ego_key: tuple[int, ...] = tuple(range(n))
-        p_i, v_i, t_i = p, v, tgt
+    ego_key = None if ego is None else tuple(np.atleast_1d(ego).tolist())
+    size = arena_size_m if type(arena_size_m) is tuple else tuple(np.asarray(arena_size_m, dtype=np.float64).tolist())
+    key = (p.shape, obs.shape, size, k, sensor_range_m, ego_key)
+    try:
+        cache = _BUILDERS.by_layout
+    except AttributeError:
+        cache = _BUILDERS.by_layout = {}
+    builder = cache.get(key)
+    if builder is None:
+        if len(cache) >= _MAX_CACHED_BUILDERS:
+            cache.clear()
+        builder = cache[key] = NeighbourGraphBuilder(p.shape[-2], obs, size, k=k, sensor_range_m=sensor_range_m, ego=ego_key)
     else:
-        ego_key = tuple(int(i) for i in np.atleast_1d(ego))
-        p_i, v_i, t_i = p[..., ego_key, :], v[..., ego_key, :], tgt[..., ego_key, :]
-    a = len(ego_key)
-    lead = p.shape[:-2]
-    e = n + m + 1 + N_WALLS
-    key = (n, m, ego_key)
-    if key not in _TEMPLATES:
-        _TEMPLATES[key] = _template(n, m, a, ego_key)
-    types, self_inf = _TEMPLATES[key]
-
-    # Relative positions of every entity seen from each ego: UAVs and obstacles, the ego's
-    # target, and the nearest point of the wall planes x=0, x=Lx, y=0, y=Ly, z=0, z=Lz.
-    size = np.asarray(arena_size_m, dtype=np.float64)
-    rel = np.concatenate(
-        [
-            np.concatenate([p, obs], axis=-2)[..., None, :, :] - p_i[..., :, None, :],
-            (t_i - p_i)[..., :, None, :],
-            _WALL_AXIS_SELECT * ((_WALL_HIGH * size) - p_i[..., :, None, :]),
-        ],
-        axis=-2,
-    )
-    dist = np.sqrt(squared_norm(rel))
-    feat = np.empty(lead + (a, e, 10), dtype=np.float32)
-    feat[..., 0:3] = rel
-    feat[..., :n, 3:6] = v[..., None, :, :] - v_i[..., :, None, :]
-    feat[..., n:, 3:6] = -v_i[..., :, None, :]
-    feat[..., :n, 6:9] = (tgt - p)[..., None, :, :]
-    feat[..., n:, 6:9] = 0.0
-    feat[..., 9] = dist
-
-    # Nearest first; the ego itself and out-of-range entities sort last and are masked out.
-    sort_key = np.where(dist <= sensor_range_m, dist, np.inf) + self_inf
-    if present is not None:  # a UAV that left the world is no one's neighbour
-        gone = ~np.asarray(present, dtype=bool)
-        if gone.any():
-            sort_key[..., :n] += np.where(gone, np.inf, 0.0)[..., None, :]
-    kk = min(k, e)
-    entity = np.argsort(sort_key, axis=-1)[..., :kk]
-    flat = entity + _row_offsets(entity.shape[:-1], e)
-    mask = np.isfinite(sort_key.reshape(-1)[flat])
-    node = np.concatenate([feat.reshape(-1, 10)[flat], types[entity]], axis=-1)
-    node *= mask[..., None]
-    if kk < k:  # fewer entities than slots: pad with empty slots
-        node = np.concatenate([node, np.zeros(node.shape[:-2] + (k - kk, NODE_DIM), dtype=np.float32)], axis=-2)
-        mask = np.concatenate([mask, np.zeros(mask.shape[:-1] + (k - kk,), dtype=bool)], axis=-1)
-    edge = np.ascontiguousarray(node[..., _EDGE_COLUMNS])  # onnxruntime would copy a strided input anyway
-    self_feat = np.empty(lead + (a, SELF_DIM if stall is None else SELF_DIM + 1), dtype=np.float32)
-    self_feat[..., 0:3] = t_i - p_i
-    self_feat[..., 3:6] = v_i
-    if stall is not None:
-        s = np.asarray(stall, dtype=np.float64)
-        self_feat[..., 6] = s if ego is None else s[..., ego_key]
-    return NeighbourGraph(self_feat, node, edge, mask)
+        builder.set_obstacles(obs)
+    return builder.build(p, velocities, targets, stall=stall, present=present)

@@ -278,6 +278,35 @@ def closest_acceleration(
     return out, feasible
 
 
+class _FilterLayout:
+    """`Shield.filter`'s constants and buffers for one layout (worlds, UAVs, obstacles, egos)."""
+
+    def __init__(self, shield: Shield, b: int, n: int, m: int, ego: tuple[int, ...]) -> None:
+        beta, share = shield.braking_mps2, shield.config.neighbour_share
+        na = len(ego)
+        is_uav = np.arange(n + m) < n
+        self.gap = np.where(is_uav, shield._uav_gap_m, shield._obstacle_gap_m)
+        self.beta_e = np.where(is_uav, beta / share, beta)  # a pair brakes together: each its share of it
+        self.share_e = np.where(is_uav, share, 1.0)
+        self.inv2beta, self.inv_share = 0.5 / self.beta_e, 1.0 / self.share_e
+        self.itself = np.zeros((na, n + m))
+        self.itself[np.arange(na), list(ego)] = _FAR_M2
+        # where each ego's row meets its own column in the flattened dot products (b, 3 A, N + M + N)
+        rows = np.arange(3 * na)
+        self.own = (np.arange(b)[:, None] * (3 * na * (n + m + n)) + rows * (n + m + n) + np.tile(ego, 3)).reshape(-1)
+        self.all_egos = ego == tuple(range(n))
+        # the matmul's operands, as the concatenations they replace: [p, obstacles, v] (b, N + M + N, 3) and
+        # [p_egos, v_egos, a dt] (b, 3 A, 3)
+        self.right = np.empty((b, n + m + n, 3))
+        self.right_t = self.right.transpose(0, 2, 1)
+        self.ents = self.right[:, : n + m]
+        self.uav_position, self.obstacle_position, self.uav_velocity = (
+            self.right[:, :n], self.right[:, n : n + m], self.right[:, n + m :])  # fmt: skip
+        self.left = np.empty((b, 3 * na, 3))
+        self.ego_position, self.ego_velocity, self.a_dt = self.left[:, :na], self.left[:, na : 2 * na], self.left[:, 2 * na :]
+        self.step_ends = np.empty((2, b, na, 3))
+
+
 class Shield:
     """The CBF filter for one vehicle type in one arena: `filter` is batched over worlds and egos.
 
@@ -323,7 +352,8 @@ class Shield:
         self._box_normals = np.concatenate([np.eye(3), -np.eye(3)])
         self._box_bounds = -np.concatenate([self._a_axis, self._a_axis])
         self._inv2beta = 0.5 / self.braking_mps2
-        self._layouts: dict[tuple, tuple[np.ndarray, ...]] = {}
+        self._layouts: dict[tuple, _FilterLayout] = {}
+        self._everyone: dict[int, tuple[int, ...]] = {}
 
     # -- the barrier -------------------------------------------------------------------------------------------
     def _lower_bound(self, s: np.ndarray, w: np.ndarray, beta: float | np.ndarray) -> np.ndarray:
@@ -340,22 +370,18 @@ class Shield:
         return (w_min - w) / dt
 
     # -- the filter --------------------------------------------------------------------------------------------
-    def _entities(self, n: int, m: int, ego: tuple[int, ...]) -> tuple[np.ndarray, ...]:
-        """Per-entity constants (the N UAVs, then the M obstacles) seen from the egos, cached: the centre distance
-        kept, 1 / (2 beta), beta, the ego's share of the constraint and its inverse, an out-of-sight distance at
-        each ego's own column, and where each ego meets itself in `filter`'s dot products."""
-        key = (n, m, ego)
-        if key not in self._layouts:
-            beta, share = self.braking_mps2, self.config.neighbour_share
-            is_uav = np.arange(n + m) < n
-            gap = np.where(is_uav, self._uav_gap_m, self._obstacle_gap_m)
-            beta_e = np.where(is_uav, beta / share, beta)  # a pair brakes together: each its share of it
-            share_e = np.where(is_uav, share, 1.0)
-            itself = np.zeros((len(ego), n + m))
-            itself[np.arange(len(ego)), list(ego)] = _FAR_M2
-            own = (np.arange(3 * len(ego)), np.tile(ego, 3))  # in the dot products: each ego's row against itself
-            self._layouts[key] = (gap, 0.5 / beta_e, beta_e, share_e, 1.0 / share_e, itself, own)
-        return self._layouts[key]
+    def _layout(self, b: int, n: int, m: int, ego: tuple[int, ...]) -> _FilterLayout:
+        """Per-entity constants (the N UAVs, then the M obstacles) seen from the egos and the filter's buffers, made
+        once per layout: the centre distance kept, 1 / (2 beta), beta, the ego's share of the constraint and its
+        inverse, an out-of-sight distance at each ego's own column, and where each ego meets itself in `filter`'s
+        dot products."""
+        key = (b, n, m, ego)
+        layout = self._layouts.get(key)
+        if layout is None:
+            if len(self._layouts) >= 32:
+                self._layouts.clear()
+            layout = self._layouts[key] = _FilterLayout(self, b, n, m, ego)
+        return layout
 
     def filter(
         self,
@@ -372,45 +398,52 @@ class Shield:
         positions, velocities: (..., N, 3) every UAV of each world (the egos and their possible neighbours);
         obstacles: (..., M, 3) or (M, 3) obstacle centres; nominal: (..., A, 3) the egos' accelerations (m/s^2,
         finite); present: (..., N) bool, False for a UAV that has left the world (crashed): no one's neighbour.
-        Neighbours and obstacles count within the sensor range, between centres, as in the policy's graph."""
+        Neighbours and obstacles count within the sensor range, between centres, as in the policy's graph.
+        A Shield keeps its scratch arrays between calls: one caller at a time (the runtime ticks under a lock)."""
         p = np.asarray(positions, dtype=np.float64)
         v = np.asarray(velocities, dtype=np.float64)
         a0 = np.asarray(nominal, dtype=np.float64)
+        a_abs = np.abs(a0)
+        a_largest = float(a_abs.max()) if a_abs.size else 0.0
+        if not math.isfinite(a_largest):  # max is NaN or inf where any element is
+            raise ValueError("nominal accelerations contain NaN or inf")
         lead, n = p.shape[:-2], p.shape[-2]
-        everyone = tuple(range(n))
         if ego is None:
-            ego_key = everyone
+            ego_key = self._everyone.get(n) or self._everyone.setdefault(n, tuple(range(n)))
         else:
             ego_key = tuple(map(int, ego)) if isinstance(ego, (list, tuple)) else tuple(np.atleast_1d(ego).tolist())
         na = len(ego_key)
         if a0.shape != lead + (na, 3):
             raise ValueError(f"nominal has shape {a0.shape}, expected {lead + (na, 3)}")
-        if not math.isfinite(a0.sum()):  # a NaN or an inf anywhere makes the sum one
-            raise ValueError("nominal accelerations contain NaN or inf")
         b = math.prod(lead)
         obs = np.asarray(obstacles, dtype=np.float64)
         m = obs.shape[-2]
         p, v, a0 = p.reshape(b, n, 3), v.reshape(b, n, 3), a0.reshape(b, na, 3)
-        if obs.ndim == 2:
-            obs = obs[None] if b == 1 else np.broadcast_to(obs, (b, m, 3))
-        else:
-            obs = obs.reshape(b, m, 3)
-        gap, inv2beta, beta_e, share_e, inv_share, itself, own = self._entities(n, m, ego_key)
-        if ego_key == everyone:
+        lay = self._layout(b, n, m, ego_key)
+        gap, inv2beta, inv_share, itself, own = lay.gap, lay.inv2beta, lay.inv_share, lay.itself, lay.own
+        # One matmul of dot products (see below), its operands filled into the layout's buffers: the UAVs, the
+        # obstacles and the UAVs' velocities (`ents` is its first N + M rows), the egos' positions, velocities and
+        # a dt.
+        lay.uav_position[...] = p
+        lay.obstacle_position[...] = obs if obs.ndim == 2 else obs.reshape(b, m, 3)
+        lay.uav_velocity[...] = v
+        if lay.all_egos:
             pe, ve = p, v
         else:
             pe, ve = p[:, ego_key], v[:, ego_key]
+        lay.ego_position[...] = pe
+        lay.ego_velocity[...] = ve
         dt = self.dt_s
+        a_dt = np.multiply(a0, dt, out=lay.a_dt)
+        ents = lay.ents
         partial = 1.0 - self.config.gamma
 
         # Every UAV and obstacle seen from every ego, from one matmul of dot products (no (A, E, 3) arrays: this is
         # the common tick's cost): rel = p_i - e_j, d = |rel|, the normal n = rel / d from the entity to the ego.
-        a_dt = a0 * dt
-        ents = np.concatenate([p, obs], axis=1)  # (b, E, 3), E = N + M
         e = n + m
-        dots = np.concatenate([pe, ve, a_dt], axis=1) @ np.concatenate([ents, v], axis=1).transpose(0, 2, 1)
+        dots = lay.left @ lay.right_t
         p_e, v_e, a_e, p_v = dots[:, :na, :e], dots[:, na : 2 * na, :e], dots[:, 2 * na :, :e], dots[:, :na, e:]
-        with_self = dots[:, own[0], own[1]].reshape(b, 3, na, 1)  # p_i . p_i, v_i . p_i, a_i dt . p_i
+        with_self = dots.reshape(-1).take(own).reshape(b, 3, na, 1)  # p_i . p_i, v_i . p_i, a_i dt . p_i
         d2 = with_self[:, 0] + _rowdot(ents, ents)[:, None, :] - 2.0 * p_e + itself
         if present is not None:
             gone = ~np.asarray(present, dtype=bool).reshape(b, n)
@@ -431,26 +464,33 @@ class Shield:
         # inside the fence (for gamma < 1, less (1 - gamma) of today's room). An entity beyond the sensor range
         # passes at any speed up to v_max; a faster one falls through to the exact test below, which leaves it out.
         y = ve + a_dt
-        x1 = pe + y * dt
-        stop = x1 + y * np.abs(y) * self._inv2beta
+        ends = lay.step_ends  # (2, b, A, 3): x1, then the stopping point
+        x1 = np.add(pe, np.multiply(y, dt, out=ends[0]), out=ends[0])
+        stop = np.add(x1, y * np.abs(y) * self._inv2beta, out=ends[1])
+        inside = a_largest <= self._a_axis_min if self._a_uniform else (a_abs <= self._a_axis).all()
+        if self._ball is not None:
+            inside = inside and squared_norm(a0).max() <= self._ball**2
+        ok = g >= 0.0
+        # min(x1, stop) - low >= 0 is min(x1, stop) >= low, exactly (a difference of finite doubles is never a
+        # negative number rounded to zero), so the common tick compares both points with the fence directly.
+        if inside and partial == 0.0 and ok.all() and (ends >= self.fence_low).all() and (ends <= self.fence_high).all():
+            shape = lead + (na,)
+            return ShieldResult(a0.reshape(lead + (na, 3)).copy(), np.zeros(shape, bool), np.zeros(shape, bool), np.zeros(shape))
         low_room, high_room = np.minimum(x1, stop) - self.fence_low, self.fence_high - np.maximum(x1, stop)
         if partial > 0.0:
             stop0 = pe + ve * np.abs(ve) * self._inv2beta
             low_room -= partial * (np.minimum(pe, stop0) - self.fence_low)
             high_room -= partial * (self.fence_high - np.maximum(pe, stop0))
-        inside = np.abs(a0).max() <= self._a_axis_min if self._a_uniform else (np.abs(a0) <= self._a_axis).all()
-        if self._ball is not None:
-            inside = inside and squared_norm(a0).max() <= self._ball**2
-        ok = g >= 0.0
-        if inside and ok.all() and (low_room >= 0.0).all() and (high_room >= 0.0).all():  # the common tick
-            shape = lead + (na,)
-            return ShieldResult(a0.reshape(lead + (na, 3)).copy(), np.zeros(shape, bool), np.zeros(shape, bool), np.zeros(shape))
+            if inside and ok.all() and (low_room >= 0.0).all() and (high_room >= 0.0).all():
+                shape = lead + (na,)
+                return ShieldResult(a0.reshape(lead + (na, 3)).copy(), np.zeros(shape, bool), np.zeros(shape, bool),
+                                    np.zeros(shape))  # fmt: skip
 
         # Some ego's nominal breaks a constraint (or the limits): the halfspaces n . a >= lb of every ego that may
         # cut the box (lb above the least the box reaches along any direction), then exactly those that do.
         beta = self.braking_mps2
         seen = d2 <= self.sensor_range_m**2
-        lb = share_e * self._lower_bound(s, w0d / d, beta_e)
+        lb = lay.share_e * self._lower_bound(s, w0d / d, lay.beta_e)
         wi, ai, ei = np.nonzero(seen & (lb > -self._support))
         apart = d[wi, ai, ei][:, None]
         normals = np.where(apart > 1e-9, (pe[wi, ai] - ents[wi, ei]) / apart, [0.0, 0.0, 1.0])  # centres on top: up
