@@ -51,7 +51,7 @@ class MAPPOConfig:
     # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
     collision_reward: str = "event"
     # The training world's collision model, walls and safety distance (WorldConfig.collision_model, boundary,
-    # d_other; docs/TRAINING.md "The gate"). "crash" ends a UAV's flight at its first collision, as the paper's world.
+    # d_other; docs/GATE.md). "crash" ends a UAV's flight at its first collision, as the paper's world.
     collision_model: str = "crash"
     boundary: str = "collision"
     d_other: str = "surface"

@@ -11,7 +11,7 @@ first time) the critic optimiser's state; the worker answers once, at the end, w
 state, which the trainer keeps so that checkpoints and exact resume stay as they were. The update's buffer is
 copied into shared memory once per update. The rollout stays in the trainer's process.
 
-Splitting each minibatch between processes instead was measured first (docs/TRAINING.md "Speed"): half a
+Splitting each minibatch between processes instead was measured first (docs/TRAINING.md "Decisions"): half a
 minibatch costs well over half of a whole one here, and the processes had to meet at every minibatch.
 
 The worker is spawned (PyTorch's advice for processes that use torch), so a script that trains with
