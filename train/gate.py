@@ -7,7 +7,7 @@ paper's world (crash, walls a collision). First the collision model (`crash` aga
 winner's world, one change at a time: a constant learning rate, walls that only stop a UAV, d_other between centres.
 
 The gate is resumable: a run with a finished actor is skipped, a run with a checkpoint resumes, an evaluation whose
-JSON exists is not repeated. `swarmnav gate --report` writes the table (docs/TRAINING.md) and the curves (one PNG).
+JSON exists is not repeated. `swarmnav gate --report` writes the table (docs/GATE.md) and the curves (one PNG).
 """
 
 from __future__ import annotations
