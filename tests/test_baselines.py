@@ -20,8 +20,16 @@ from swarmnav.train.checkpoint import load_actor
 from swarmnav.train.config import Curriculum, MAPPOConfig, Stage
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.networks import squashed_gaussian_log_prob
-from swarmnav.train.offpolicy import OffPolicyTrainer, SequenceReplay, smoothed_target_actions, td_targets
-from swarmnav.train.recurrent import RecurrentCore, centralised, flat_observation, flat_observation_dim
+from swarmnav.train.offpolicy import (
+    OffPolicyTrainer,
+    SequenceReplay,
+    agent_q_values,
+    normalised_joint,
+    smoothed_target_actions,
+    soft_update,
+    td_targets,
+)
+from swarmnav.train.recurrent import ACTION_DIM, QCritic, RecurrentCore, centralised, flat_observation, flat_observation_dim
 from swarmnav.train.recurrent_policy import RecurrentPolicy
 from swarmnav.train.rmappo import RMAPPOTrainer
 from swarmnav.train.runner import PROGRESS_COLUMNS
@@ -164,11 +172,11 @@ def test_target_policy_smoothing_noise_is_clipped():
     assert edge.max() == 1.0 and edge.min() == pytest.approx(0.4)  # kept in the action space
 
 
-def small_off_policy(out, algo="rmatd3", steps=2 * 2 * 30, seed=0, **kw):
+def small_off_policy(out, algo="rmatd3", steps=2 * 2 * 30, seed=0, n_uavs=2, **kw):
     cls = RMATD3Config if algo == "rmatd3" else RMADDPGConfig
     config = cls(**{"n_worlds": 2, "k": 8, "replay_size": 2 * 200, "random_warmup_env_steps": 40, "steps_per_iteration": 30,
                     "env_steps_per_gradient_step": 4, "minibatch_size": 80, "burn_in": 3, "chunk_length": 4, **kw})  # fmt: skip
-    return OffPolicyTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=2)
+    return OffPolicyTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=n_uavs)
 
 
 @pytest.mark.parametrize("algo, delay", [("rmatd3", 2), ("rmaddpg", 1)])
@@ -187,6 +195,120 @@ def test_actor_and_targets_update_every_policy_delay_critic_updates(tmp_path, al
         assert targets_moved == (n >= delay)
     assert len(t.critics) == (2 if algo == "rmatd3" else 1)
     t.close()
+
+
+def test_per_agent_q_values_equal_the_critic_on_its_centralised_inputs():
+    """The gradient step's critics (agent_q_values) give what QCritic.forward gives on the materialised own-first
+    inputs, for every agent, twin critics at once, and with each agent's own action replaced (the actor loss)."""
+    torch.manual_seed(0)
+    N, D = 3, 11
+    critics = torch.nn.ModuleList(QCritic(D, N, 16) for _ in range(2))
+    for critic in critics:  # a non-trivial affine LayerNorm, so that folding it into the first layer is tested
+        torch.nn.init.normal_(critic.obs_norm.weight, 1.0, 0.3)
+        torch.nn.init.normal_(critic.obs_norm.bias, 0.0, 0.3)
+    obs, actions, own = torch.randn(4, 7, N, D) * 3 + 1, torch.rand(4, 7, N, ACTION_DIM) * 2 - 1, torch.rand(4, 7, N, 3)
+    joint = normalised_joint(obs, critics[0].obs_norm.eps)
+    for critic, q in zip(critics, agent_q_values(critics, joint, actions), strict=True):
+        torch.testing.assert_close(q, critic(centralised(obs), centralised(actions)), rtol=1e-5, atol=1e-5)
+    with_own = centralised(actions).reshape(4, 7, N, N, ACTION_DIM).clone()
+    with_own[:, :, :, 0] = own  # agent i's input: its own action first
+    q = agent_q_values(critics[:1], joint, actions, own_actions=own)[0]
+    torch.testing.assert_close(q, critics[0](centralised(obs), with_own.flatten(-2)), rtol=1e-5, atol=1e-5)
+
+
+def reference_gradient_step(self):
+    """OffPolicyTrainer.gradient_step as it was before the speed work (QCritic.forward on the materialised own-first
+    inputs), kept here only to prove that the faster step computes the same update."""
+    cfg = self.config
+    batch = self._batch()
+    S, window, N, D = batch["obs"].shape
+    burn, L = cfg.burn_in, cfg.chunk_length
+    series_obs = batch["obs"].transpose(1, 2).reshape(S * N, window, D)
+    series_first = batch["first"][:, None, :].expand(S, N, window).reshape(S * N, window)
+    h0 = batch["hidden"].reshape(S * N, -1)
+
+    def per_step(x):
+        return x.reshape(S, N, x.shape[1], ACTION_DIM).transpose(1, 2)
+
+    mask = batch["mask"]
+    count = mask.sum().clamp(min=1.0)
+    central_obs = centralised(batch["obs"][:, burn : burn + L])
+    with torch.no_grad():
+        next_actions, _ = self.actor_target.sequence(series_obs, h0, series_first)
+        next_actions = per_step(next_actions)[:, burn + 1 :]
+        if self.td3:
+            next_actions = smoothed_target_actions(next_actions, cfg.policy_noise, cfg.noise_clip, self.action_rng)
+        next_obs, next_joint = centralised(batch["obs"][:, burn + 1 :]), centralised(next_actions)
+        next_q = [critic(next_obs, next_joint) for critic in self.critics_target]
+        target = td_targets(batch["reward"], batch["done"], next_q[0], next_q[1] if self.td3 else None, cfg.gamma)
+    joint = centralised(batch["action"])
+    q = [critic(central_obs, joint) for critic in self.critics]
+    critic_loss = sum((((qi - target) ** 2) * mask).sum() / count for qi in q)
+    self.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    torch.nn.utils.clip_grad_norm_(self.critics.parameters(), cfg.max_grad_norm)
+    self.critic_opt.step()
+    self.counters["critic_updates"] += 1
+    stats = {"value_loss": float(critic_loss.detach()) / len(q), "q_mean": float((q[0].detach() * mask).sum() / count)}
+    if self.counters["critic_updates"] % self.policy_delay == 0:
+        h = h0
+        if burn > 0:
+            with torch.no_grad():
+                _, h = self.actor.sequence(series_obs[:, :burn], h0, series_first[:, :burn])
+        mu, _ = self.actor.sequence(series_obs[:, burn : burn + L], h, series_first[:, burn : burn + L])
+        own_first = joint.reshape(S, L, N, N, ACTION_DIM)
+        joint_with_policy = torch.cat([per_step(mu)[:, :, :, None, :], own_first[:, :, :, 1:, :]], dim=3).flatten(-2)
+        self.critics[0].requires_grad_(False)
+        actor_loss = -(self.critics[0](central_obs, joint_with_policy) * mask).sum() / count
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.critics[0].requires_grad_(True)
+        torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+        self.actor_opt.step()
+        for target_net, source in ((self.actor_target, self.actor), (self.critics_target, self.critics)):
+            with torch.no_grad():
+                for t, s in zip(target_net.parameters(), source.parameters(), strict=True):
+                    t.lerp_(s, cfg.tau)
+        self.counters["actor_updates"] += 1
+        stats["policy_loss"] = float(actor_loss.detach())
+    return stats
+
+
+@pytest.mark.parametrize("algo", ["rmaddpg", "rmatd3"])
+def test_gradient_steps_equal_the_reference_implementation(tmp_path, short_episodes, algo):
+    """Same seed, same replay: the fast gradient step gives the reference's losses and parameters, step after step,
+    to float32 rounding (the sums run in another order, so bit-equality is not expected)."""
+    short_episodes(max_steps=9)
+    trainers = []
+    for name in ("fast", "reference"):
+        t = small_off_policy(tmp_path / name, algo, n_uavs=3, minibatch_size=3 * 4 * 6, k=6)
+        t._open_stage(0)
+        for _ in range(30):
+            t._collect_step(explore_randomly=True)
+        trainers.append(t)
+    fast, reference = trainers
+    for _ in range(6):
+        got, want = fast.gradient_step(), reference_gradient_step(reference)
+        assert got.keys() == want.keys()
+        for key in want:
+            assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-6), key
+    assert fast.counters == reference.counters and fast.counters["actor_updates"] >= 3
+    for name in ("actor", "actor_target", "critics", "critics_target"):
+        a, b = params(getattr(fast, name)), params(getattr(reference, name))
+        for key in b:
+            torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-5)
+    assert fast.action_rng.get_state().equal(reference.action_rng.get_state())  # the same noise was drawn
+    for t in trainers:
+        t.close()
+
+
+def test_soft_update_moves_each_target_parameter_by_tau():
+    torch.manual_seed(0)
+    target, source = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    expected = {k: v + 0.1 * (source.state_dict()[k] - v) for k, v in params(target).items()}
+    soft_update(target, source, 0.1)
+    for k, v in target.state_dict().items():
+        torch.testing.assert_close(v, expected[k])
 
 
 def fill_synthetic(replay, steps, episode_lengths):

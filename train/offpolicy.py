@@ -45,7 +45,6 @@ from swarmnav.train.recurrent import (
     ACTION_DIM,
     DeterministicRecurrentActor,
     QCritic,
-    centralised,
     flat_observation,
     flat_observation_dim,
 )
@@ -79,9 +78,68 @@ def smoothed_target_actions(
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """p' <- p' + tau (p - p'), every parameter in one fused call (the same lerp per element)."""
     with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters(), strict=True):
-            t.lerp_(s, tau)
+        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+# -- the centralised Q critics, computed without building the centralised inputs ------------------
+# QCritic.forward(centralised(obs), centralised(actions)) materialises every agent's own-first copy of the joint
+# observation, (..., N, N * D), normalises each copy and concatenates the actions: on this CPU most of a gradient
+# step went into those copies, their LayerNorm and the input gradients of the first layer. The functions below give
+# the same Q_i: the LayerNorm's statistics are those of the joint vector whatever its order, so one normalisation
+# (without the affine part) serves every agent; the affine part is folded into the first layer's weights; and agent
+# i's first layer over its own-first order is, over the joint vector in agent order, a block-circulant matrix whose
+# block (i, q) is the first layer's block for position (q - i) mod N. One matrix product gives every agent's (and,
+# with twin critics, every critic's) first layer, and no input gradient is needed where the inputs are data.
+def normalised_joint(obs: torch.Tensor, eps: float) -> torch.Tensor:
+    """The critics' LayerNorm of the joint observation without its affine part: (..., N, D) -> (..., N * D)."""
+    joint = obs.flatten(-2)
+    return nn.functional.layer_norm(joint, joint.shape[-1:], eps=eps)
+
+
+def _stacked(weights: list[torch.Tensor]) -> torch.Tensor:
+    return weights[0] if len(weights) == 1 else torch.cat(weights)
+
+
+def _circulant(blocks: torch.Tensor) -> torch.Tensor:
+    """(H, N, F) position blocks -> (H * N, N * F) with rows in (hidden, agent) order (so that the gather is one
+    contiguous copy): row (h, i), column block q holds blocks[h, (q - i) % N]."""
+    H, N, F = blocks.shape
+    order = (torch.arange(N)[None, :] - torch.arange(N)[:, None]) % N  # [i, q] -> position of q in i's order
+    return blocks[:, order.to(blocks.device), :].reshape(H * N, N * F)
+
+
+def agent_q_values(
+    critics: list[QCritic] | nn.ModuleList, joint_obs: torch.Tensor, actions: torch.Tensor,
+    own_actions: torch.Tensor | None = None,
+) -> list[torch.Tensor]:  # fmt: skip
+    """Every critic's Q_i for every agent i: equal to critic(centralised(obs), centralised(actions)), (..., N) each.
+
+    joint_obs (..., N * D) from normalised_joint; actions (..., N, 3). With own_actions (..., N, 3) agent i's own
+    action in its own input is own_actions[..., i] and the others' are from actions (the actor loss, [mu(o_i), a_-i])."""
+    N = actions.shape[-2]
+    D = joint_obs.shape[-1] // N
+    obs_weights, action_weights, biases = [], [], []
+    for critic in critics:
+        first, norm = critic.net[0], critic.obs_norm
+        H = first.weight.shape[0]
+        w_obs = first.weight[:, : N * D]
+        obs_weights.append(_circulant((w_obs * norm.weight).reshape(H, N, D)))
+        action_blocks = first.weight[:, N * D :].reshape(H, N, ACTION_DIM)
+        if own_actions is not None:  # the own action (position 0, the diagonal blocks) comes from own_actions
+            action_blocks = torch.cat([torch.zeros_like(action_blocks[:, :1]), action_blocks[:, 1:]], dim=1)
+        action_weights.append(_circulant(action_blocks))
+        biases.append((first.bias + w_obs @ norm.bias).repeat_interleave(N))
+    batch_shape = joint_obs.shape[:-1]  # rows as one contiguous matrix: one matrix product, not one per sequence
+    rows = joint_obs.reshape(-1, joint_obs.shape[-1]).contiguous()
+    pre = nn.functional.linear(rows, _stacked(obs_weights), _stacked(biases))
+    pre = pre + nn.functional.linear(actions.reshape(rows.shape[0], -1), _stacked(action_weights))
+    pre = pre.reshape(*batch_shape, len(biases), -1, N).transpose(-1, -2)  # (..., critic, agent, hidden)
+    if own_actions is not None:
+        own = torch.stack([critic.net[0].weight[:, N * D : N * D + ACTION_DIM] for critic in critics])  # (C, H, 3)
+        pre = pre + torch.einsum("...ia,cha->...cih", own_actions, own)
+    return [critic.net[1:](pre[..., c, :, :]).squeeze(-1) for c, critic in enumerate(critics)]
 
 
 class SequenceReplay:
@@ -284,18 +342,17 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
 
         mask = batch["mask"]
         count = mask.sum().clamp(min=1.0)
-        central_obs = centralised(batch["obs"][:, burn : burn + L])  # (S, L, N, N * D)
+        # the critics' normalised joint observation over the chunk and the step after it: (S, L + 1, N * D)
+        joint_obs = normalised_joint(batch["obs"][:, burn:], self.critics[0].obs_norm.eps)
         with torch.no_grad():
             next_actions, _ = self.actor_target.sequence(series_obs, h0, series_first)
             next_actions = per_step(next_actions)[:, burn + 1 :]
             if self.td3:
                 next_actions = smoothed_target_actions(next_actions, cfg.policy_noise, cfg.noise_clip, self.action_rng)
-            next_obs, next_joint = centralised(batch["obs"][:, burn + 1 :]), centralised(next_actions)
-            next_q = [critic(next_obs, next_joint) for critic in self.critics_target]
+            next_q = agent_q_values(self.critics_target, joint_obs[:, 1:], next_actions)
             target = td_targets(batch["reward"], batch["done"], next_q[0], next_q[1] if self.td3 else None,
                                 cfg.gamma)  # fmt: skip
-        joint = centralised(batch["action"])
-        q = [critic(central_obs, joint) for critic in self.critics]
+        q = agent_q_values(self.critics, joint_obs[:, :L], batch["action"])
         critic_loss = sum((((qi - target) ** 2) * mask).sum() / count for qi in q)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -310,10 +367,9 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
                 with torch.no_grad():  # burn-in: refresh the stored hidden state, no gradient
                     _, h = self.actor.sequence(series_obs[:, :burn], h0, series_first[:, :burn])
             mu, _ = self.actor.sequence(series_obs[:, burn : burn + L], h, series_first[:, burn : burn + L])
-            own_first = joint.reshape(S, L, N, N, ACTION_DIM)
-            joint_with_policy = torch.cat([per_step(mu)[:, :, :, None, :], own_first[:, :, :, 1:, :]], dim=3).flatten(-2)
             self.critics[0].requires_grad_(False)
-            actor_loss = -(self.critics[0](central_obs, joint_with_policy) * mask).sum() / count
+            q_policy = agent_q_values(self.critics[:1], joint_obs[:, :L], batch["action"], own_actions=per_step(mu))[0]
+            actor_loss = -(q_policy * mask).sum() / count
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.critics[0].requires_grad_(True)
