@@ -322,11 +322,12 @@ def render_return_scale(evaluations: list[dict]) -> list[str]:
         f"start-to-target distance over these {len(e['per_episode'])} hard worlds, {d0:.2f} m, less d_min) = {fixed:.1f} "
         "for every UAV that arrives.",
         f"- A successful UAV of the shipped teacher (hard, the paper's world) returns {ours:.1f} on average: "
-        f"{ours - fixed:.1f} from orientation and hold. Its episodes last {e.get('mean_episode_steps', float('nan')):.1f} "
-        "steps on average and end when the last UAV has arrived or crashed; at its top speed, "
-        f"{config.v_max_mps:g} m/s with steps of {config.dt_s:g} s (ours: the paper gives neither), a UAV needs at least "
-        f"{math.ceil((d0 - config.d_min_m) / (config.v_max_mps * config.dt_s))} steps to cover that distance, so it "
-        "holds for few.",
+        f"{ours - fixed:.1f} from orientation (at most 0.5 a step) and hold ({HOLD_REWARD:g} a step), so at most about "
+        f"{(ours - fixed) / HOLD_REWARD:.0f} steps of holding at its target. Its episodes last "
+        f"{e.get('mean_episode_steps', float('nan')):.1f} steps on average and end when the last UAV has arrived or "
+        f"crashed; at its top speed, {config.v_max_mps:g} m/s with steps of {config.dt_s:g} s (ours: the paper gives "
+        f"neither), a UAV needs at least {math.ceil((d0 - config.d_min_m) / (config.v_max_mps * config.dt_s))} steps "
+        "to cover that distance.",
         f"- The paper's EC-InforMAPPO-CL returns {paper_return:.2f} on hard with {paper_success:.1f} % success: at "
         f"least {paper_per_success:.1f} per successful UAV, {paper_per_success - fixed:.1f} from orientation and hold, "
         f"about {hold_steps:.0f} more steps of holding at {HOLD_REWARD:g} per step than ours. Its UAVs wait at their "
