@@ -2,13 +2,15 @@
 
 One bridge owns one vehicle's MAVLink link (bridge/mavlink_link.py) and one Zenoh session. Everything
 MAVLink happens on the bridge's own loop (one thread, ``select`` with the next deadline as timeout, so
-an idle bridge sleeps); the Zenoh setpoint callback only queues the payload and wakes the loop. The
+an idle bridge sleeps); the Zenoh setpoint callback (the setpoint intake) only checks and queues the payload and
+wakes the loop. The
 flight (arm, take off, OFFBOARD, HOLD, land) is bridge/flight.py's state machine; every setpoint is put
 inside the operator's limits (runtime/limits.py) before it becomes MAVLink; PX4's contract is bridge/px4.py.
 
 Keys (``swarmnav/<swarm>/<vehicle>/...``, wire.py has the payloads):
     telemetry        out: one Telemetry per LOCAL_POSITION_NED (congestion control DROP, express)
-    setpoint         in:  Setpoint -> SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135)
+    setpoint         in:  Setpoint -> SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135), once its
+                          encoding, its vehicle and the replay filter (runtime/replay.py) let it through
     state            out: LinkState at 2 Hz and on every change (congestion control BLOCK)
     alive            liveliness token, held while the vehicle's heartbeat is fresh
     bridge_counters  out: JSON counters every second
