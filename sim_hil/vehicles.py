@@ -146,6 +146,9 @@ class SimulatedSwarm:
             missing = [i + 1 for i in range(n) if i + 1 not in signing_keys]
             if missing:
                 raise SwarmnavError(f"no MAVLink signing key for vehicle(s) {missing}: make keys for vehicles 1-{n}")
+            short = [vid for vid, key in signing_keys.items() if not isinstance(key, bytes) or len(key) != 32]
+            if short:
+                raise SwarmnavError(f"MAVLink signing key of vehicle(s) {short}: a key is 32 bytes")
         self.signing_keys = signing_keys
         self.config = config
         self.seed = seed

@@ -480,30 +480,38 @@ def test_a_signed_bridge_flies_a_signed_vehicle_and_refuses_unsigned_frames_posi
         runtime.close()
 
 
-def test_the_bridge_locks_onto_its_vehicles_endpoint_and_ignores_every_other_one():
+def test_the_bridge_locks_onto_its_vehicles_endpoint_and_a_spoofer_with_its_ids_gets_no_setpoint():
     """The first HEARTBEAT of system 1's autopilot makes its address the vehicle's endpoint. A spoofer from another
     port with the same ids is dropped unread and counted: its positions are never telemetry, its HEARTBEATs change no
-    state, and the bridge sends it nothing (its own heartbeats and the stream requests go to the vehicle)."""
-    port = free_udp_port()
-    with bridge_on(port) as bridge:
+    state, and the bridge sends it nothing: the runtime's setpoints, the bridge's heartbeats and its stream requests
+    all go to the vehicle."""
+    port, zenoh_port = free_udp_port(), free_port()
+    with bridge_on(port, zenoh_port=zenoh_port) as bridge:
+        runtime = open_session(port=zenoh_port)
+        pub = runtime.declare_publisher(key(SWARM, 1, "setpoint"), encoding=ENCODING_SETPOINT)
         vehicle, spoof = mavlink_sender(port, system=1, component=1), mavlink_sender(port, system=1, component=1)
         try:
             spoof.mav.local_position_ned_send(1, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)  # before any HEARTBEAT: not telemetry
             assert wait_for(lambda: bridge.counters["mavlink_before_heartbeat"] == 1, 5.0)
             vehicle.mav.heartbeat_send(2, 12, 1, 0, 3)
-            assert wait_for(lambda: bridge._link.locked, 5.0)
+            assert wait_for(lambda: bridge._link.locked and pub.matching_status.matching, 5.0)
             for i in range(10):
                 spoof.mav.heartbeat_send(2, 12, 129 | 128, 393216, 4)  # armed, OFFBOARD
                 spoof.mav.local_position_ned_send(100 + i, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)
                 vehicle.mav.local_position_ned_send(200 + i, 1.0, 1.0, -1.0, 0.0, 0.0, 0.0)
-            assert wait_for(lambda: bridge.counters["telemetry_published"] == 10 and
-                            bridge.counters["mavlink_other_endpoint"] == 20, 5.0), bridge.counters  # fmt: skip
+                pub.put(encode_setpoint(Setpoint(1, 1 + i, time.time_ns(), 200 + i, (0.1, 0.0, 0.0))))
+                time.sleep(0.01)
+            assert wait_for(lambda: bridge.counters["telemetry_published"] == 10 and bridge.counters["setpoints_received"]
+                            == 10 and bridge.counters["mavlink_other_endpoint"] == 20, 5.0), bridge.counters  # fmt: skip
             assert not bridge.state().armed and not bridge.state().offboard
-            assert vehicle.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is not None  # the bridge's, to it
+            setpoint_to_vehicle = vehicle.recv_match(type="SET_POSITION_TARGET_LOCAL_NED", blocking=True, timeout=3)
+            assert setpoint_to_vehicle is not None and 200 <= setpoint_to_vehicle.time_boot_ms < 210
             assert spoof.recv_match(blocking=True, timeout=1.5) is None  # and nothing at all to the spoofer
         finally:
             vehicle.close()
             spoof.close()
+            pub.undeclare()
+            runtime.close()
 
 
 def test_mavlink_1_is_refused_unless_asked_for():
@@ -573,6 +581,11 @@ def test_mavlink_options_and_keys_refused_in_one_line(keys, tmp_path, capsys):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    from swarmnav.sim_hil.scenario import scenario_config
+    from swarmnav.sim_hil.vehicles import SimulatedSwarm
+
+    with pytest.raises(SwarmnavError, match="a key is 32 bytes"):
+        SimulatedSwarm(scenario_config("easy", uavs=1, obstacles=0), signing_keys={1: b"short"})
 
 
 def test_px4s_unsigned_whitelist_names_the_messages_pymavlink_knows():
