@@ -21,7 +21,7 @@ import numpy as np
 
 from swarmnav.runtime.actor import OnnxActor, check_model_within_limits
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import build_neighbour_graph, squared_norm, stall_step
+from swarmnav.runtime.graph import NeighbourGraphBuilder, squared_norm, stall_step
 from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration
 from swarmnav.runtime.mission import SENSOR_RANGE_TOLERANCE_M, Mission, check_mission_within_limits, mission_fence
 from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, geofence
@@ -107,6 +107,17 @@ class RuntimeCore:
         self.mission = mission
         self._targets = {vid: mission.targets[i] for i, vid in enumerate(mission.vehicle_ids)}
         self._layout_cache: dict = {}
+        # The latest telemetry as arrays, one row per mission vehicle in id order (accept fills them): what the tick
+        # reads without a loop over the vehicles.
+        ids = sorted(mission.vehicle_ids)
+        self._row_of = {vid: row for row, vid in enumerate(ids)}
+        self._ids = np.array(ids, dtype=np.int64)
+        self._target_rows = np.array([self._targets[vid] for vid in ids], dtype=np.float64).reshape(len(ids), 3)
+        self._position = np.zeros((len(ids), 3))
+        self._velocity = np.zeros((len(ids), 3))
+        self._received_s = np.full(len(ids), -np.inf)  # never: stale at any time
+        self._flying = np.zeros(len(ids), dtype=bool)
+        self._ego_rows = np.array([self._row_of[vid] for vid in self.egos], dtype=np.int64)
         self._stall: dict[int, _Stall] = {}  # a new mission is a new episode: the stall memory starts again
         self._fence_low, self._fence_high = low, high
         # the shield plans with the vehicle's limits, the mission's bodies and fence, and the model's step
@@ -116,6 +127,8 @@ class RuntimeCore:
         )  # fmt: skip
         # telemetry of vehicles that left the mission is forgotten
         self._latest = {vid: item for vid, item in self._latest.items() if vid in self._targets}
+        for item in self._latest.values():
+            self._store(item.telemetry, item.received_s)
 
     @property
     def fence(self) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +142,16 @@ class RuntimeCore:
             self.counters.extra["telemetry_unknown_vehicle"] = self.counters.extra.get("telemetry_unknown_vehicle", 0) + 1
             return
         self.counters.telemetry_received += 1
-        self._latest[telemetry.vehicle] = _Latest(telemetry, time.monotonic() if received_s is None else received_s)
+        received_s = time.monotonic() if received_s is None else received_s
+        self._latest[telemetry.vehicle] = _Latest(telemetry, received_s)
+        self._store(telemetry, received_s)
+
+    def _store(self, telemetry: Telemetry, received_s: float) -> None:
+        row = self._row_of[telemetry.vehicle]
+        self._position[row] = telemetry.position
+        self._velocity[row] = telemetry.velocity
+        self._received_s[row] = received_s
+        self._flying[row] = is_flying(telemetry)
 
     def reject(self) -> None:
         self.counters.telemetry_rejected += 1
@@ -148,60 +170,68 @@ class RuntimeCore:
         cfg, c = self.safety, self.counters
         c.ticks += 1
         a_axis = self._a_axis
-        fresh = self.live_vehicles(now_s)
-        stale = len(self._latest) - len(fresh)
-        c.neighbours_dropped_stale += stale
+        age_s = now_s - self._received_s
+        fresh = age_s <= cfg.stale_neighbour_s
+        everyone = bool(fresh.all())
+        n_fresh = len(fresh) if everyone else int(np.count_nonzero(fresh))
+        c.neighbours_dropped_stale += len(self._latest) - n_fresh
         setpoints: list[Setpoint] = []
-        flying: list[int] = []
         wall_ns = time.time_ns()
-        for vid in self.egos:
-            item = self._latest.get(vid)
-            if item is None:
-                c.hold_no_telemetry += 1
-                continue  # nothing known about ourselves: nothing to command
-            if not is_flying(item.telemetry):
-                c.grounded_no_setpoint += 1
-                continue  # disarmed or on the ground (crashed): not ours to command
-            if now_s - item.received_s > cfg.stale_self_s:
-                c.hold_stale_self += 1
-                hold = enforce_acceleration(self.limits, brake(item.telemetry.velocity, a_axis, cfg.hold_time_constant_s))[0]
-                setpoints.append(self._setpoint(vid, item.telemetry, hold, FLAG_HOLD_STALE_SELF, wall_ns))
-                continue
-            flying.append(vid)
+        ego_rows = self._ego_rows
+        ego_ok = self._flying.take(ego_rows) & (age_s.take(ego_rows) <= cfg.stale_self_s)
+        if ego_ok.all():  # the common tick: every ego flying with fresh telemetry of its own
+            flying = self.egos
+        else:
+            flying = []
+            for vid, ok in zip(self.egos, ego_ok.tolist()):
+                if ok:
+                    flying.append(vid)
+                    continue
+                item = self._latest.get(vid)
+                if item is None:
+                    c.hold_no_telemetry += 1  # nothing known about ourselves: nothing to command
+                elif not is_flying(item.telemetry):
+                    c.grounded_no_setpoint += 1  # disarmed or on the ground (crashed): not ours to command
+                else:
+                    c.hold_stale_self += 1
+                    hold = enforce_acceleration(self.limits, brake(item.telemetry.velocity, a_axis, cfg.hold_time_constant_s))[0]
+                    setpoints.append(self._setpoint(vid, item.telemetry, hold, FLAG_HOLD_STALE_SELF, wall_ns))
         if flying:
-            order = sorted(fresh)
-            tel = [self._latest[v].telemetry for v in order]
-            p = np.array([t.position for t in tel], dtype=np.float64)
-            v = np.array([t.velocity for t in tel], dtype=np.float64)
+            if everyone:  # rows in id order: the graph's order
+                p, v, targets, in_flight = self._position, self._velocity, self._target_rows, self._flying
+            else:
+                rows = np.flatnonzero(fresh)
+                p, v, targets, in_flight = self._position[rows], self._velocity[rows], self._target_rows[rows], self._flying[rows]
             present = None  # the common tick: nobody grounded
-            if not all(is_flying(t) for t in tel):
-                present = np.array([is_flying(t) for t in tel])
-                c.neighbours_absent_grounded += int((~present).sum())
-            targets, ego_idx = self._layout(tuple(order), tuple(flying))
+            if not in_flight.all():
+                present = in_flight
+                c.neighbours_absent_grounded += int(np.count_nonzero(~present))
+            builder, ego_idx, everyone_ego = self._layout(fresh, everyone, flying)
             stall = self._stall_features(flying, ego_idx, p, targets) if self.actor.stall_horizon_s > 0 else None
-            graph = build_neighbour_graph(
-                p, v, targets, self.mission.obstacles, self.mission.arena_size_m,
-                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, stall=stall, present=present,
-            )  # fmt: skip
+            graph = builder.build(p, v, targets, stall=stall, present=present)
             accel = self.actor.accelerations(graph).astype(np.float64)
-            # every array below is in the egos' order (`flying`): p and v are in sorted-id order, hence ego_idx
-            p_ego, v_ego = (p, v) if ego_idx == list(range(len(order))) else (p[ego_idx], v[ego_idx])
+            # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
+            p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
             flags = np.zeros(len(flying), dtype=np.int64)
             # The common tick takes none of these branches: each check is one whole-array test first.
-            if not np.isfinite(accel).all():
+            largest = float(np.abs(accel).max())
+            if not math.isfinite(largest):  # a NaN or an inf anywhere
                 bad = ~np.isfinite(accel).all(axis=-1)
                 c.hold_bad_output += int(bad.sum())
                 accel[bad] = brake(v_ego[bad], a_axis, cfg.hold_time_constant_s)
                 flags[bad] |= FLAG_HOLD_BAD_OUTPUT
+                largest = float(np.abs(accel).max())
             if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
                 policy = flags == 0
                 shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
-                changed = shielded.intervened & policy
-                accel = np.where(changed[:, None], shielded.acceleration, accel)
-                flags[changed] |= FLAG_SHIELD
+                if shielded.intervened.any():
+                    changed = shielded.intervened & policy
+                    accel = np.where(changed[:, None], shielded.acceleration, accel)
+                    flags[changed] |= FLAG_SHIELD
+                    largest = float(np.abs(accel).max())
                 self.shield_counters.add(shielded, counted=policy)
-                c.extra["shield"] = self.shield_counters.as_dict()
-            if not self._within_limits(accel):
+                c.shield = self.shield_counters
+            if not self._within_limits(accel, largest):
                 accel, clamped = enforce_acceleration(self.limits, accel)
                 c.clamped += int(clamped.sum())
                 flags[clamped] |= FLAG_CLAMPED
@@ -214,15 +244,19 @@ class RuntimeCore:
                         accel, clamped = enforce_acceleration(self.limits, accel)
                         c.clamped += int(clamped.sum())
                         flags[clamped] |= FLAG_CLAMPED
+            latest, seq = self._latest, self._seq
             for vid, row, flag in zip(flying, accel.tolist(), flags.tolist()):
-                setpoints.append(self._setpoint(vid, self._latest[vid].telemetry, row, flag or FLAG_POLICY, wall_ns))
+                seq += 1
+                setpoints.append(Setpoint(vid, seq, wall_ns, latest[vid].telemetry.t_boot_ms, tuple(row), flag or FLAG_POLICY))
+            self._seq = seq
         c.setpoints += len(setpoints)
         return setpoints
 
-    def _within_limits(self, accel: np.ndarray) -> bool:
+    def _within_limits(self, accel: np.ndarray, largest: float | None = None) -> bool:
         """Every row already inside the limits. The common case is one whole-array test: the largest component
-        within the smallest axis limit, and three of it within the norm limit (true of the default limits)."""
-        largest = float(np.abs(accel).max())
+        (|accel|'s largest, when the caller knows it) within the smallest axis limit, and three of it within the
+        norm limit (true of the default limits)."""
+        largest = float(np.abs(accel).max()) if largest is None else largest
         if largest <= self._a_min_axis and 3.0 * largest * largest <= self._a_norm_sq:
             return True
         return bool((np.abs(accel) <= self._a_axis).all() and squared_norm(accel).max() <= self._a_norm_sq)
@@ -250,10 +284,18 @@ class RuntimeCore:
         return Setpoint(vehicle=vid, seq=self._seq, t_wall_ns=wall_ns, t_boot_ms=source.t_boot_ms,
                         acceleration=tuple(accel), flags=flags)  # fmt: skip
 
-    def _layout(self, order: tuple[int, ...], flying: tuple[int, ...]) -> tuple[np.ndarray, list[int]]:
-        """Targets in `order` and the egos' rows, cached: the set of live vehicles rarely changes."""
-        key = (order, flying)
-        if self._layout_cache.get("key") != key:
-            self._layout_cache = {"key": key, "targets": np.array([self._targets[vid] for vid in order]),
-                                  "ego_idx": [order.index(vid) for vid in flying]}  # fmt: skip
-        return self._layout_cache["targets"], self._layout_cache["ego_idx"]
+    def _layout(self, fresh: np.ndarray, everyone: bool, flying: list[int]) -> tuple[NeighbourGraphBuilder, list[int], bool]:
+        """The graph builder for this set of live vehicles and egos (the mission's obstacles prepared in it), the
+        egos' rows among the live vehicles, and whether those are all of them in order; cached: the set rarely
+        changes."""
+        key = (fresh.tobytes(), tuple(flying)) if not (everyone and flying is self.egos) else None
+        cached = self._layout_cache.get("key", False)
+        if cached is not False and cached == key:
+            return self._layout_cache["builder"], self._layout_cache["ego_idx"], self._layout_cache["everyone_ego"]
+        order = self._ids[fresh].tolist()
+        ego_idx = [order.index(vid) for vid in flying]
+        builder = NeighbourGraphBuilder(len(order), self.mission.obstacles, self.mission.arena_size_m, k=self.actor.k,
+                                        sensor_range_m=self.actor.sensor_range_m, ego=ego_idx)  # fmt: skip
+        self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx,
+                              "everyone_ego": ego_idx == list(range(len(order)))}  # fmt: skip
+        return builder, ego_idx, self._layout_cache["everyone_ego"]

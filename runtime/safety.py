@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.shield import SHIELD_MODES
+from swarmnav.runtime.shield import SHIELD_MODES, ShieldCounters
 
 
 @dataclass(frozen=True)
@@ -47,10 +47,13 @@ class SafetyCounters:
     telemetry_received: int = 0
     telemetry_rejected: int = 0
     extra: dict = field(default_factory=dict)
+    shield: ShieldCounters | None = None  # what the shield did, once it has filtered a tick: as_dict()["shield"]
 
     def as_dict(self) -> dict:
-        d = {k: v for k, v in vars(self).items() if k != "extra"}
+        d = {k: v for k, v in vars(self).items() if k not in ("extra", "shield")}
         d.update(self.extra)
+        if self.shield is not None:  # read when reported, not copied on every tick
+            d["shield"] = self.shield.as_dict()
         return d
 
 

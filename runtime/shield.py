@@ -98,6 +98,9 @@ class ShieldCounters:
     def add(self, result: ShieldResult, counted: np.ndarray | None = None) -> None:
         """Count a result; ``counted`` (same shape as result.intervened) selects the decisions that were flown."""
         intervened, infeasible, delta = result.intervened, result.infeasible, result.delta_mps2
+        if not (intervened.any() or infeasible.any()):  # the common tick: nothing done, nothing to sum
+            self.decisions += int(intervened.size if counted is None else np.count_nonzero(counted))
+            return
         if counted is not None:
             intervened, infeasible, delta = intervened & counted, infeasible & counted, delta[counted & intervened]
             self.decisions += int(np.count_nonzero(counted))

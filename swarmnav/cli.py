@@ -224,11 +224,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not args.onnx:
             raise SwarmnavError("bench runtime needs --onnx PATH")
         figures = bench_runtime(args.onnx[0], ticks=args.calls)
-        rows = [{"mode": f"{m}{part.replace('_', ' ')}", **figures[f"{m}{part}"]}
-                for m in ("swarm", "one_vehicle") for part in ("", "_shield", "_shield_acting")]  # fmt: skip
-        print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + safety, one thread), and the "
-                    "shield on each tick's state, and acting (every UAV at v_max and full thrust at its nearest obstacle)",
+        parts = ("", "_graph", "_inference", "_shield", "_shield_acting", "_shield_off")
+        key = {("swarm", "_inference"): "inference"}  # the name for the swarm's bare onnxruntime call
+        rows = [{"mode": f"{m}{part.replace('_', ' ')}", **figures[key.get((m, part), f"{m}{part}")]}
+                for m in ("swarm", "one_vehicle") for part in parts]  # fmt: skip
+        print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + shield + safety, one thread), "
+                    "and on each tick's inputs: the graph build, the bare onnxruntime call, the shield, the shield acting "
+                    "(every UAV at v_max and full thrust at its nearest obstacle), the tick without the shield",
                     rows, ["mode", "median_us", "p90_us", "p99_us", "samples", "interventions"])  # fmt: skip
+        for m in ("swarm", "one_vehicle"):
+            print(f"{m}: " + ", ".join(f"{k} {v:.2f}" for k, v in figures[f"{m}_ratios"].items()))
     elif args.target == "e2e":
         from swarmnav.sim_hil.bench_e2e import bench_e2e
 
