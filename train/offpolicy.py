@@ -142,6 +142,25 @@ def agent_q_values(
     return [critic.net[1:](pre[..., c, :, :]).squeeze(-1) for c, critic in enumerate(critics)]
 
 
+def actor_sequence(
+    actor: DeterministicRecurrentActor, normalised_obs: torch.Tensor, h: torch.Tensor, first: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """actor.sequence(obs, h, first) from the input LayerNorm of obs without its affine part, (B, T, D), which the
+    online and the target actor share (the same observations); the affine part is folded into the first layer, so
+    no input gradient is computed for data."""
+    core = actor.core
+    norm, first_layer = core.input_norm, core.mlp[0]
+    B, T, D = normalised_obs.shape
+    rows = normalised_obs.reshape(B * T, D)  # one contiguous matrix product, not one per series
+    first_out = nn.functional.linear(rows, first_layer.weight * norm.weight, first_layer.bias + first_layer.weight @ norm.bias)
+    features = core.mlp[1:](first_out).reshape(B, T, -1)
+    out = []
+    for t in range(T):
+        h = core.gru(features[:, t], h * (1.0 - first[:, t])[:, None])
+        out.append(h)
+    return torch.tanh(actor.head(core.output_norm(torch.stack(out, dim=1)))), h
+
+
 class SequenceReplay:
     """A ring of time steps per world: step a of every world lives in slot a % slots.
 
@@ -263,8 +282,8 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
         )
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critics_target = copy.deepcopy(self.critics).requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, foreach=True)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr, foreach=True)
         self.replay = SequenceReplay(config.replay_size, config.n_worlds, N, self.obs_dim, config.hidden_dim)
         self.replay_rng = np.random.default_rng(seed + 2)
         self.counters = {"critic_updates": 0, "actor_updates": 0, "next_episode": 0, "update_credit": 0}
@@ -342,10 +361,11 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
 
         mask = batch["mask"]
         count = mask.sum().clamp(min=1.0)
+        normalised_obs = nn.functional.layer_norm(series_obs, (D,), eps=self.actor.core.input_norm.eps)  # both actors'
         # the critics' normalised joint observation over the chunk and the step after it: (S, L + 1, N * D)
         joint_obs = normalised_joint(batch["obs"][:, burn:], self.critics[0].obs_norm.eps)
         with torch.no_grad():
-            next_actions, _ = self.actor_target.sequence(series_obs, h0, series_first)
+            next_actions, _ = actor_sequence(self.actor_target, normalised_obs, h0, series_first)
             next_actions = per_step(next_actions)[:, burn + 1 :]
             if self.td3:
                 next_actions = smoothed_target_actions(next_actions, cfg.policy_noise, cfg.noise_clip, self.action_rng)
@@ -365,8 +385,8 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
             h = h0
             if burn > 0:
                 with torch.no_grad():  # burn-in: refresh the stored hidden state, no gradient
-                    _, h = self.actor.sequence(series_obs[:, :burn], h0, series_first[:, :burn])
-            mu, _ = self.actor.sequence(series_obs[:, burn : burn + L], h, series_first[:, burn : burn + L])
+                    _, h = actor_sequence(self.actor, normalised_obs[:, :burn], h0, series_first[:, :burn])
+            mu, _ = actor_sequence(self.actor, normalised_obs[:, burn : burn + L], h, series_first[:, burn : burn + L])
             self.critics[0].requires_grad_(False)
             q_policy = agent_q_values(self.critics[:1], joint_obs[:, :L], batch["action"], own_actions=per_step(mu))[0]
             actor_loss = -(q_policy * mask).sum() / count
