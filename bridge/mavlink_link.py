@@ -12,6 +12,8 @@ signed and only signed ones read (bridge/mavlink_signing.py, pymavlink's signing
 
 from __future__ import annotations
 
+import errno
+import ipaddress
 import os
 import socket
 
@@ -43,11 +45,11 @@ def default_connection(vehicle: int, bind_host: str = DEFAULT_BIND_HOST) -> str:
 
 
 def check_bind_host(bind_host: str) -> str:
-    """An address to listen on: an IPv4 or IPv6 address of this host (0.0.0.0: every interface)."""
+    """An IPv4 address to listen on (0.0.0.0: every interface); pymavlink's UDP links are IPv4."""
     try:
-        socket.getaddrinfo(bind_host, None, type=socket.SOCK_DGRAM, flags=socket.AI_NUMERICHOST)
-    except (socket.gaierror, UnicodeError, TypeError):
-        raise SwarmnavError(f"--mavlink-bind {bind_host!r}: give an IP address to listen on, e.g. 127.0.0.1 (this host) "
+        ipaddress.IPv4Address(bind_host)
+    except (ipaddress.AddressValueError, ValueError, TypeError):
+        raise SwarmnavError(f"--mavlink-bind {bind_host!r}: give an IPv4 address to listen on, e.g. 127.0.0.1 (this host) "
                             "or 0.0.0.0 (every interface)") from None  # fmt: skip
     return bind_host
 
@@ -108,6 +110,9 @@ class VehicleLink:
                 connection, source_system=source_system, source_component=source_component, robust_parsing=True
             )
         except (OSError, ValueError, ImportError) as exc:
+            if getattr(exc, "errno", None) == errno.EADDRNOTAVAIL:
+                raise SwarmnavError(f"cannot open MAVLink connection {connection!r}: no interface of this host has that "
+                                    "address (--mavlink-bind 0.0.0.0 listens on every interface)") from None  # fmt: skip
             raise SwarmnavError(f"cannot open MAVLink connection {connection!r} ({exc}); is another bridge on it?") from None
         self._udp = isinstance(self._link, mavutil.mavudp)
         self._udp_server = self._udp and self._link.udp_server

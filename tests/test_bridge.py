@@ -368,7 +368,7 @@ def test_connection_strings():
         ({"origin_ned": (0.0, math.inf, 0.0)}, "finite"),
         ({"swarm": "a/b"}, "segment"),
         ({"mavlink": "bogus://x:1"}, "scheme"),
-        ({"mavlink": None, "mavlink_bind": "everywhere"}, "IP address to listen on"),
+        ({"mavlink": None, "mavlink_bind": "everywhere"}, "IPv4 address to listen on"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_opens(kwargs, words):

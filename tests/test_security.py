@@ -575,7 +575,7 @@ def test_mavlink_options_and_keys_refused_in_one_line(keys, tmp_path, capsys):
         (["vehicles", "--keys", str(fewer.folder), "--uavs", "2", "--duration", "0.1"], "no MAVLink signing key for vehicle 2"),
         (["bridge", "--vehicle", "1", "--swarm", SWARM, "--keys", str(keys.folder), "--accept-mavlink1",
           "--mavlink", f"udpin://127.0.0.1:{free_udp_port()}", "--zenoh-port", str(free_port())], "cannot be signed"),
-        (["bridge", "--vehicle", "1", "--mavlink-bind", "anywhere", "--zenoh-port", str(free_port())], "IP address"),
+        (["bridge", "--vehicle", "1", "--mavlink-bind", "anywhere", "--zenoh-port", str(free_port())], "IPv4 address"),
     )  # fmt: skip
     for argv, message in cases:
         assert main(argv) == 2, argv
