@@ -393,9 +393,11 @@ def run_sil(
         "placement": harness.config.obstacle_placement, "episodes_requested": episodes,
         "limits": str(limits_path) if limits_path else "defaults",
         "zenoh": "mutual TLS and access control, fresh keys" if secure else "unauthenticated (--insecure)",
+        "mavlink": "signed with each vehicle link's key" if secure else "unsigned (--insecure)",
     }  # fmt: skip
     print(f"sil: {harness.policy.name}, {episodes} episodes of {scenario} from seed {seed}, {clock} clock, "
-          f"{deployment} deployment, Zenoh {'over mutual TLS with fresh keys' if secure else 'unauthenticated'}; "
+          f"{deployment} deployment, Zenoh {'over mutual TLS with fresh keys' if secure else 'unauthenticated'}, "
+          f"MAVLink {'signed' if secure else 'unsigned'}; "
           f"logs in {harness.work_dir}", flush=True)  # fmt: skip
     with stop_on_signals(harness.stop) as stopped:
         try:
