@@ -159,16 +159,16 @@ def cmd_replicate(args: argparse.Namespace) -> int:
 
 # -- gate ----------------------------------------------------------------------------------------
 def cmd_gate(args: argparse.Namespace) -> int:
-    from swarmnav.train.gate import gate_rows, gate_table, plot_gate, run_gate
+    from swarmnav.train.gate import gate_rows, gate_table, plot_gate, run_gate, write_gate_table
 
     if not args.report:
         print(f"gate: the winning collision model is {run_gate(args.out)}")
-    table = gate_table(gate_rows(args.out))
+    rows = gate_rows(args.out)
     if args.table:
-        Path(args.table).write_text(table)
-        print(f"wrote {args.table}")
+        write_gate_table(rows, args.table)
+        print(f"wrote the gate's table into {args.table}")
     else:
-        print(table, end="")
+        print(gate_table(rows))
     if args.plot:
         print(f"wrote {plot_gate(args.out, args.plot)}")
     return 0

@@ -105,18 +105,23 @@ def write_runs_table(manifest: str | Path, out: str | Path | None, root: str | P
     """The runs table; with ``out``, written between the markers of that markdown file (or as the whole file
     where it does not exist yet). Returns the table."""
     table = render_runs(load_manifest(manifest), root)
-    if out is None:
-        return table
-    out = Path(out)
-    text = out.read_text() if out.exists() else f"{BEGIN}\n{END}\n"
-    if BEGIN not in text or END not in text:
-        raise SwarmnavError(f"{out}: no '{BEGIN}' ... '{END}' markers to write the runs table between")
-    head, rest = text.split(BEGIN, 1)
-    tail = rest.split(END, 1)[1]
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(head + table + tail)
-    tmp.replace(out)
+    if out is not None:
+        write_between_markers(out, BEGIN, END, table, "the runs table")
     return table
+
+
+def write_between_markers(out: str | Path, begin: str, end: str, block: str, what: str) -> None:
+    """Replace what stands between ``begin`` and ``end`` in a markdown file (the block holds both markers), or
+    write the block as the whole file where it does not exist yet; the prose around a generated table is kept."""
+    out = Path(out)
+    text = out.read_text() if out.exists() else f"{begin}\n{end}\n"
+    if begin not in text or end not in text:
+        raise SwarmnavError(f"{out}: no '{begin}' ... '{end}' markers to write {what} between")
+    head, rest = text.split(begin, 1)
+    tail = rest.split(end, 1)[1]
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(head + block + tail)
+    tmp.replace(out)
 
 
 # -- two evaluations of the same episodes, paired ---------------------------------------------------------------
