@@ -139,7 +139,7 @@ def agent_q_values(
     if own_actions is not None:
         own = torch.stack([critic.net[0].weight[:, N * D : N * D + ACTION_DIM] for critic in critics])  # (C, H, 3)
         pre = pre + torch.einsum("...ia,cha->...cih", own_actions, own)
-    return [critic.net[1:](pre[..., c, :, :]).squeeze(-1) for c, critic in enumerate(critics)]
+    return [critic.net[1:](pre[..., c, :, :].contiguous()).squeeze(-1) for c, critic in enumerate(critics)]
 
 
 def actor_sequence(
