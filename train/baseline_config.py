@@ -82,7 +82,9 @@ class RMADDPGConfig:
     burn_in: int = 10  # env steps replayed before the chunk, without loss, to refresh the stored hidden state
     # Data collection: env steps per gradient step is the update-to-data knob (docs/BASELINES.md)
     n_worlds: int = 16
-    env_steps_per_gradient_step: int = 16  # one gradient step per step of the 16 worlds
+    # one gradient step per 100 env steps: MADDPG's own code (an update every 100 steps, batch 1024) and
+    # marlbenchmark/off-policy's recurrent runner (one per episode, here 100 steps); 16 before (docs/BASELINES.md "Speed")
+    env_steps_per_gradient_step: int = 100
     steps_per_iteration: int = 100  # steps of all worlds between log rows (1,600 env steps)
     k: int = 24
     torch_threads: int = 1
