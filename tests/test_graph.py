@@ -218,3 +218,84 @@ def test_the_runtimes_one_vehicle_stall_step_is_the_worlds_batched_update():
         seen.append(since.copy())
     seen = np.array(seen)
     assert seen.max() > 1.0 and (seen == 0).mean() > 0.05 and (d <= 0.1).any()  # clocks ran, reset, and arrived
+
+
+# -- today's builder against the first one (tests/reference_v1.py) ---------------------------------------------------
+def graph_case(rng, lead, n, m, *, tied=False):
+    """A random world of n UAVs and m obstacles in a random arena; `tied`: on a 0.5 m grid, where distances tie."""
+    arena = rng.uniform(1.0, 8.0, 3)
+    p, t, o = rng.uniform(0, arena, lead + (n, 3)), rng.uniform(0, arena, lead + (n, 3)), rng.uniform(0, arena, lead + (m, 3))
+    v = rng.normal(0, 1, lead + (n, 3))
+    if tied:
+        p, t, o, arena = np.round(p * 2) / 2, np.round(t * 2) / 2, np.round(o * 2) / 2, np.ceil(arena)
+        v[..., 0] = 0.0  # exact zeros too
+    options = {
+        "k": int(rng.choice([1, 8, 24, 64, 200])),
+        "sensor_range_m": float(rng.choice([0.05, 0.3, 2.0, 5.0, 100.0])),  # 0.05: nothing in range
+        "ego": None if rng.random() < 0.5 else sorted(rng.choice(n, int(rng.integers(1, n + 1)), replace=False).tolist()),
+        "stall": rng.uniform(0, 1, lead + (n,)) if rng.random() < 0.3 else None,
+        # crashed UAVs: some, or all but none
+        "present": None if rng.random() < 0.5 else rng.random(lead + (n,)) < rng.choice([0.0, 0.5, 0.8]),
+    }
+    return (p, v, t, o, tuple(arena)), options
+
+
+def test_the_builder_gives_the_first_builders_graph_value_for_value_on_many_random_worlds():
+    """Random worlds (one and batched, 1-8 UAVs, 0-60 obstacles, K from 1 to 200, nothing to everything in range, ego
+    subsets, the stall memory, crashed UAVs): every feature, mask and shape equals the first builder's (as IEEE
+    values: a zero's sign may differ in a masked slot). Run twice per world: a reused builder gives the same."""
+    from reference_v1 import build_neighbour_graph_v1
+
+    rng = np.random.default_rng(27)
+    for case in range(400):
+        lead = () if case % 2 else (int(rng.integers(1, 4)),)
+        args, options = graph_case(rng, lead, int(rng.integers(1, 9)), int(rng.integers(0, 61)))
+        first = build_neighbour_graph_v1(*args, **options)
+        for _ in range(2):
+            now = build_neighbour_graph(*args, **options)
+            for name in ("self_features", "node_features", "edge_features", "mask"):
+                a, b = getattr(first, name), getattr(now, name)
+                assert a.dtype == b.dtype and a.shape == b.shape, name
+                np.testing.assert_array_equal(b, a, err_msg=f"case {case}: {name}")
+
+
+def test_on_tied_distances_the_slots_hold_the_same_entities_nearest_first():
+    """Positions on a 0.5 m grid tie distances exactly: the order of two entities at the same distance is the sort's
+    to choose (and, at the K-th slot, which of them is kept), so the slots hold the same distances as the first
+    builder's, nearest first, and the same rows, as a set, short of the farthest distance kept."""
+    from reference_v1 import build_neighbour_graph_v1
+
+    rng = np.random.default_rng(26)
+    for _ in range(150):
+        args, options = graph_case(rng, (), int(rng.integers(1, 9)), int(rng.integers(0, 61)), tied=True)
+        first, now = build_neighbour_graph_v1(*args, **options), build_neighbour_graph(*args, **options)
+        np.testing.assert_array_equal(now.mask, first.mask)
+        np.testing.assert_array_equal(now.self_features, first.self_features)
+        for i in range(len(now.mask)):
+            d = now.node_features[i, now.mask[i], 9]
+            np.testing.assert_array_equal(d, first.node_features[i, first.mask[i], 9])
+            assert np.all(np.diff(d) >= 0)
+            if len(d):
+                nearer = [g.node_features[i, g.mask[i] & (g.node_features[i, :, 9] < d[-1])] for g in (now, first)]
+                assert sorted(map(tuple, nearer[0])) == sorted(map(tuple, nearer[1]))
+
+
+def test_a_builder_reused_for_new_states_gives_fresh_graphs_that_it_never_touches_again():
+    """The runtime's builder, made once per mission: each build equals a one-off build of that state, and a graph it
+    returned is not changed by the builds after it (its arrays are the caller's)."""
+    from swarmnav.runtime.graph import NeighbourGraphBuilder
+
+    rng = np.random.default_rng(5)
+    p, v, t, o = random_world(rng)
+    builder = NeighbourGraphBuilder(5, o, ARENA, ego=[1, 3])
+    first = builder.build(p, v, t)
+    kept = first.node_features.copy()
+    for _ in range(5):
+        p2, v2, t2, _ = random_world(rng)
+        got = builder.build(p2, v2, t2, present=np.array([True, False, True, True, True]))
+        want = build_neighbour_graph(p2, v2, t2, o, ARENA, ego=[1, 3], present=np.array([True, False, True, True, True]))
+        np.testing.assert_array_equal(got.node_features, want.node_features)
+        np.testing.assert_array_equal(got.mask, want.mask)
+    np.testing.assert_array_equal(first.node_features, kept)
+    with pytest.raises(ValueError, match="positions have shape"):
+        builder.build(p[:4], v[:4], t[:4])

@@ -589,3 +589,48 @@ def test_the_shield_changes_only_unsafe_setpoints_flags_and_counts_them(linear):
     assert counted["decisions"] == 3 and counted["interventions"] == 2
     with pytest.raises(SwarmnavError, match="unknown shield"):
         SafetyConfig(shield="maybe")
+
+
+@pytest.mark.parametrize("stall", [False, True])
+def test_the_tick_gives_the_first_ticks_setpoints_and_counters(stall, request):
+    """Today's tick (telemetry kept as arrays, a graph builder per mission) against the first one
+    (tests/reference_v1.py) on scripted flights: 3 to 8 vehicles, swarm and one vehicle, shield on and off,
+    telemetry missing, late, stale and from grounded vehicles, speeds that make the shield and the fence act:
+    every setpoint (vehicle, seq, time, acceleration, flags) and every counter the same."""
+    from reference_v1 import RuntimeCoreV1
+
+    from swarmnav.policies import shipped_policy
+
+    actor = OnnxActor(request.getfixturevalue("stall_model")[1] if stall else shipped_policy())
+    flags_seen = 0
+    for case in range(4):
+        rng = np.random.default_rng(case)
+        n = (5, 3, 8, 5)[case]
+        s = generate_scenario(scenario_config("hard"), case)
+        data = make_mission(np.r_[s.starts, s.targets][:n], np.r_[s.targets, s.starts][:n], s.obstacles, swarm="t")
+        for vehicle, vid in zip(data["vehicles"], rng.permutation(n) + 1):  # ids not in the mission's order
+            vehicle["id"] = int(vid)
+        m = parse_mission(data)
+        ids = list(m.vehicle_ids)
+        egos = ids if case % 2 else [ids[int(rng.integers(n))]]
+        safety = SafetyConfig(shield="cbf" if case < 3 else "off")
+        now_core, first_core = RuntimeCore(actor, m, egos, safety), RuntimeCoreV1(actor, m, egos, safety)
+        pos, vel = m.starts.copy(), np.zeros((n, 3))
+        for t in range(30):
+            now = 100.0 + 0.1 * t
+            for j, vid in enumerate(ids):
+                if rng.random() < 0.1 or (t < 2 and rng.random() < 0.3):
+                    continue  # nothing from this vehicle this tick
+                vel[j] = rng.normal(0, 3, 3) if rng.random() < 0.05 else np.clip(vel[j] + rng.normal(0, 0.3, 3), -1.5, 1.5)
+                pos[j] += vel[j] * 0.1
+                late = rng.choice([0.0, 0.05, 0.7, 1.2], p=[0.85, 0.05, 0.05, 0.05])
+                telemetry = Telemetry(vid, t, 0, t * 100, tuple(pos[j]), tuple(vel[j]), armed=rng.random() > 0.05,
+                                      landed_state=IN_AIR)  # fmt: skip
+                for core in (now_core, first_core):
+                    core.accept(telemetry, received_s=now - late)
+            got, want = now_core.tick(now), first_core.tick(now)
+            sent = [[(sp.vehicle, sp.seq, sp.t_boot_ms, sp.acceleration, sp.flags) for sp in sps] for sps in (got, want)]
+            assert sent[0] == sent[1], (case, t)  # all but the wall-clock time of sending
+            flags_seen |= sum(1 << sp.flags for sp in got)
+        assert now_core.counters.as_dict() == first_core.counters.as_dict()
+    assert flags_seen.bit_count() >= 4  # policy, hold, geofence, shield: the branches were taken

@@ -335,3 +335,35 @@ def test_eval_shield_cbf_writes_its_counters_and_does_not_depend_on_the_batch(tm
     assert one == three and one["mode"] == "cbf"
     outcome = [(e["seed"], e["arrived"], e["collisions"], e["steps"]) for e in runs["one"]["per_episode"]]
     assert outcome == [(e["seed"], e["arrived"], e["collisions"], e["steps"]) for e in runs["three"]["per_episode"]]
+
+
+def test_the_filter_gives_the_first_filters_accelerations_bit_for_bit():
+    """Today's filter (prepared layouts and buffers) against the first one (tests/reference_v1.py) on random worlds:
+    one and batched, 1-6 UAVs among 0-50 obstacles (one map or one per world), ego subsets, crashed UAVs, nominal
+    commands from zero to beyond the limits, other limits and settings (gamma < 1, a binding norm): every output
+    array is the same, bit for bit, and again when the same shield filters it a second time."""
+    from reference_v1 import ShieldV1
+
+    rng = np.random.default_rng(26)
+    interventions = 0
+    for case in range(300):
+        limits = VehicleLimits() if case % 3 else VehicleLimits(a_max_mps2=float(rng.uniform(1.5, 3.0)),
+                                                                 a_max_axis_mps2=tuple(rng.uniform(1.0, 2.5, 3)))  # fmt: skip
+        gamma, margin = float(rng.uniform(0.2, 1.0)), float(rng.uniform(0, 0.1))
+        config = ShieldConfig() if case % 4 else ShieldConfig(gamma=gamma, margin_m=margin)
+        first, now = ShieldV1(limits, config=config), Shield(limits, config=config)
+        lead = () if case % 2 else (int(rng.integers(1, 4)),)
+        n, m = int(rng.integers(1, 7)), int(rng.integers(0, 51))
+        p, v = rng.uniform(0.3, [5.7, 5.7, 1.7], lead + (n, 3)), rng.normal(0, 0.8, lead + (n, 3))
+        obstacles = rng.uniform(0, [6, 6, 2], (lead + (m, 3)) if rng.random() < 0.5 else (m, 3))
+        ego = None if rng.random() < 0.5 else sorted(rng.choice(n, int(rng.integers(1, n + 1)), replace=False).tolist())
+        nominal = rng.uniform(-3, 3, lead + (n if ego is None else len(ego), 3)) * (rng.random() < 0.7)
+        present = (rng.random(lead + (n,)) < 0.7) if rng.random() < 0.4 else None
+        want = first.filter(p, v, obstacles, nominal, ego=ego, present=present)
+        for _ in range(2):
+            got = now.filter(p, v, obstacles, nominal, ego=ego, present=present)
+            for name in ("acceleration", "intervened", "infeasible", "delta_mps2"):
+                a, b = getattr(want, name), getattr(got, name)
+                assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes(), (case, name)
+        interventions += int(want.intervened.sum())
+    assert interventions > 100  # the solver's cases, not only the common tick's
