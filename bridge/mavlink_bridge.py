@@ -107,6 +107,10 @@ class MavlinkBridge:
     `swarmnav keys init` folder) makes the bridge the node bridge-<vehicle> on Zenoh and signs its MAVLink with the
     vehicle link's key; ``mavlink_bind`` is where a UDP link listens when ``mavlink`` names no host (loopback);
     ``accept_mavlink1`` reads MAVLink 1 frames too (refused and counted otherwise).
+
+    ``session`` and ``wake`` are for a host serving many vehicles (bridge/host_bridge.py): the bridge declares its
+    keys on that Zenoh session (opened, and closed, by the host, as its node) and its setpoint intake calls ``wake``
+    instead of waking a loop of its own; the host's loop then calls ``service`` and ``next_deadline``.
     """
 
     def __init__(self, vehicle: int, mavlink: str | None = None, swarm: str = "swarm0", zenoh_config=None,
@@ -114,7 +118,7 @@ class MavlinkBridge:
                  arm_and_offboard: bool = True, log: Callable[[str], None] | None = None,
                  limits: VehicleLimits | None = None, resume_after_link_loss: bool = False,
                  telemetry_rate_hz: float = 50.0, on_exit: str = "land", keys=None, mavlink_bind: str = DEFAULT_BIND_HOST,
-                 accept_mavlink1: bool = False) -> None:  # fmt: skip
+                 accept_mavlink1: bool = False, session=None, wake: Callable[[], None] | None = None) -> None:  # fmt: skip
         if isinstance(vehicle, bool) or not isinstance(vehicle, int) or not 1 <= vehicle <= 254:
             raise SwarmnavError(f"vehicle {vehicle!r}: a MAVLink system id is an integer from 1 to 254")
         if not (math.isfinite(setpoint_rate_hz) and setpoint_rate_hz >= MIN_SETPOINT_RATE_HZ):
@@ -140,7 +144,8 @@ class MavlinkBridge:
 
             keys, node = SwarmKeys.load(keys), bridge_node(vehicle)
             keys.check_swarm(swarm)
-            keys.node_dir(node)
+            if session is None:  # on a host's session the host is the node (its own, checked there)
+                keys.node_dir(node)
             signing_key = keys.signing_key(vehicle)
         self.signed = signing_key is not None
         if self.signed and accept_mavlink1:
@@ -203,23 +208,29 @@ class MavlinkBridge:
         self._offboard_since: tuple[float, int | None] | None = None  # entering OFFBOARD restarts the silence clock
         self._warned_at: dict[str, float] = {}
 
-        # The Zenoh callback wakes the loop through this pair, so it exists before the subscriber does.
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
+        # The Zenoh callback wakes the loop through this pair (or the host's ``wake``), so it exists before the
+        # subscriber does.
+        self._host_wake = wake
+        self._wake_r = self._wake_w = None
+        if wake is None:
+            self._wake_r, self._wake_w = socket.socketpair()
+            self._wake_r.setblocking(False)
+            self._wake_w.setblocking(False)
         self._link: VehicleLink | None = None
-        self._session = None
+        self._own_session = session is None
+        self._session = session
         try:
             self._link = VehicleLink(self.connection, vehicle, signing_key=signing_key, accept_mavlink1=accept_mavlink1)
             self._open_zenoh(zenoh_config, zenoh_port, keys, node)
         except BaseException:
-            for opened in (self._session, self._link, self._wake_r, self._wake_w):
+            for opened in (self._session if self._own_session else None, self._link, self._wake_r, self._wake_w):
                 if opened is not None:
                     opened.close()
             raise
 
     def _open_zenoh(self, zenoh_config, zenoh_port, keys=None, node=None) -> None:
-        self._session = open_session(zenoh_config, zenoh_port, keys=keys, node=node)
+        if self._own_session:
+            self._session = open_session(zenoh_config, zenoh_port, keys=keys, node=node)
         k = lambda topic: wire.key(self.swarm, self.vehicle, topic)  # noqa: E731
         self.alive_key = k("alive")
         # Telemetry: DROP, because a fresher record is always on its way and a slow subscriber must not stall
@@ -310,26 +321,65 @@ class MavlinkBridge:
         """Bridge until ``stop()`` (or SIGINT/SIGTERM in run_bridge) or ``duration_s``; returns the counters."""
         if self._closed:
             raise SwarmnavError(f"bridge {self.vehicle} is closed: make a new MavlinkBridge to run again")
+        if self._wake_r is None:
+            raise SwarmnavError(f"bridge {self.vehicle} runs on its host's loop (bridge/host_bridge.py), not its own")
         end = math.inf if duration_s is None else time.monotonic() + duration_s
+        self.begin()
+        try:
+            while not self._stop.is_set() and time.monotonic() < end:
+                self._loop_once(end)
+                self.check_refused()
+            if self.begin_stop():
+                deadline = time.monotonic() + LAND_ON_EXIT_WAIT_S
+                while time.monotonic() < deadline and not self.stopped_flying():
+                    self._loop_once(deadline)
+        finally:
+            self.close()
+        return self.counters
+
+    # -- the loop, in pieces a host serving many vehicles calls too (bridge/host_bridge.py) -----
+    def begin(self) -> None:
+        """Start the timers: the loop's first pass sends the bridge's own HEARTBEAT and state at once."""
         now = time.monotonic()
         self._next_state_at = now
         self._next_counters_at = now + COUNTERS_PERIOD_S
         self._next_own_heartbeat_at = now
         self._next_stream_at = now
-        try:
-            while not self._stop.is_set() and time.monotonic() < end:
-                self._loop_once(end)
-                if self.flight.refused:
-                    raise SwarmnavError(f"vehicle {self.vehicle} is not a PX4 autopilot (HEARTBEAT autopilot "
-                                        f"{self.flight.vehicle.autopilot}); the bridge flies PX4 only and stopped "
-                                        "without commanding it")  # fmt: skip
-            if self.flight.on_stop(self.on_exit == "land", time.monotonic()):
-                deadline = time.monotonic() + LAND_ON_EXIT_WAIT_S
-                while time.monotonic() < deadline and not self.flight.stop_after_landing and self._link_up:
-                    self._loop_once(deadline)
-        finally:
-            self.close()
-        return self.counters
+
+    def check_refused(self) -> None:
+        if self.flight.refused:
+            raise SwarmnavError(f"vehicle {self.vehicle} is not a PX4 autopilot (HEARTBEAT autopilot "
+                                f"{self.flight.vehicle.autopilot}); the bridge flies PX4 only and stopped "
+                                "without commanding it")  # fmt: skip
+
+    def begin_stop(self) -> bool:
+        """The bridge is stopping: True when it commanded a landing and should keep serving until it is down."""
+        return self.flight.on_stop(self.on_exit == "land", time.monotonic())
+
+    def stopped_flying(self) -> bool:
+        """After `begin_stop`: landed (or nothing left to wait for)."""
+        return self.flight.stop_after_landing or not self._link_up
+
+    def link_fileno(self) -> int:
+        return self._link.fileno()
+
+    def has_setpoints(self) -> bool:
+        return bool(self._inbox)
+
+    def next_deadline(self, now: float) -> float:
+        """When the loop must next run this bridge's timers (monotonic seconds)."""
+        return self._next_deadline(now)
+
+    def service(self, link_readable: bool, now: float) -> None:
+        """One pass: the queued setpoints, what the link has (if ``link_readable``), the timers."""
+        self._handle_setpoints(now)
+        if link_readable:
+            for message in self._link.receive():
+                try:
+                    self._handle_message(message, now)
+                except Exception as exc:  # one odd message must not take the bridge down
+                    self._warn_throttled("message", f"{message.get_type()} not handled: {exc!r}", now)
+        self._on_timers(time.monotonic())
 
     def _loop_once(self, end: float) -> None:
         now = time.monotonic()
@@ -338,15 +388,7 @@ class MavlinkBridge:
         readable, _, _ = select.select([link_fd, wake_fd], [], [], timeout)
         if wake_fd in readable:
             self._drain_wake()
-        now = time.monotonic()
-        self._handle_setpoints(now)
-        if link_fd in readable:
-            for message in self._link.receive():
-                try:
-                    self._handle_message(message, now)
-                except Exception as exc:  # one odd message must not take the bridge down
-                    self._warn_throttled("message", f"{message.get_type()} not handled: {exc!r}", now)
-        self._on_timers(time.monotonic())
+        self.service(link_fd in readable, time.monotonic())
 
     def _run_in_thread(self) -> None:
         try:
@@ -367,12 +409,14 @@ class MavlinkBridge:
             self._telemetry_pub.undeclare,
             self._state_pub.undeclare,
             self._counters_pub.undeclare,
-            self._session.close,
+            self._session.close if self._own_session else None,
             self._link.close,
-            self._wake_r.close,
-            self._wake_w.close,
+            self._wake_r.close if self._wake_r is not None else None,
+            self._wake_w.close if self._wake_w is not None else None,
         )
         for step in steps:
+            if step is None:
+                continue
             try:
                 step()
             except Exception as exc:  # keep closing the rest
@@ -388,6 +432,9 @@ class MavlinkBridge:
             self._log(message)
 
     def _wake(self) -> None:
+        if self._host_wake is not None:
+            self._host_wake()
+            return
         try:
             self._wake_w.send(b"\0")
         except OSError:  # full (the loop is already awake) or closed (the bridge is gone)

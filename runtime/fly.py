@@ -129,6 +129,7 @@ class FlyProcess:
         self._reported: set[int] = set()  # vehicles heard from since the last tick
         self._round_started_at: float | None = None  # when the first of them was heard
         self._last_round: set[int] = set(self.mission.vehicle_ids)  # who reported in the last round (see top)
+        self._last_tick_at = -math.inf  # monotonic s of the latest tick, by either thread
         self.session = open_session(zenoh_config, zenoh_port, keys=keys, node=node)
         import zenoh
 
@@ -197,6 +198,14 @@ class FlyProcess:
             if not self._reported:
                 self._round_started_at = time.monotonic()
             self._reported.add(telemetry.vehicle)
+            # Telemetry trigger: the state that completes the round ticks here, on Zenoh's thread, instead of waking
+            # the main thread to do it: one thread hand-over less per round, a scheduler's slot on a loaded host
+            # (docs/BENCHMARKS.md, e2e). Timeouts, partial rounds and the wait for a mission stay on the main thread.
+            due = self.trigger == "telemetry" and self._have_mission.is_set() and self._round_complete()
+            setpoints = self._tick_locked() if due else None
+        if setpoints is not None:
+            self._publish(setpoints)
+            return
         self._wake.set()
 
     def _on_mission(self, sample) -> None:
@@ -245,10 +254,12 @@ class FlyProcess:
 
     def _tick_locked(self) -> list:
         if not self._have_mission.is_set():  # no setpoint before the current mission is known
+            self._last_tick_at = time.monotonic()
             self._count("ticks_awaiting_mission")
             self._reported.clear()
             self._round_started_at = None
             return []
+        self._last_tick_at = time.monotonic()
         setpoints = self.core.tick()
         if self._reported:  # an idle tick (nobody heard) keeps the last round's vehicles
             # (_reported may hold vehicles the mission does not know: the core dropped their telemetry)
@@ -296,8 +307,7 @@ class FlyProcess:
             else:
                 self._wake.wait(timeout=self.period_s)
                 self._wake.clear()
-                if self._tick_round_if_due(idle_deadline=next_tick):
-                    next_tick = time.monotonic() + self.round_timeout_s
+                self._tick_round_if_due(idle_deadline=self._last_tick_at + self.round_timeout_s)
             if time.monotonic() >= next_counters:
                 self._counter_pub.put(json.dumps(self.counters()))
                 next_counters += 1.0

@@ -43,6 +43,10 @@ SWARM_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # one Zenoh key segment, no w
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
                 "declare_liveliness_subscriber", "liveliness_query")  # fmt: skip
 ROUTER, MISSION, SWARM_RUNTIME = "router", "mission", "runtime-swarm"
+# One bridge process for every vehicle of one host's simulated swarm (`swarmnav bridge --vehicles`, bridge/host_bridge.py):
+# the rights of every bridge-i together. Made only when asked for (init_keys(host_bridge=True), as `swarmnav sil` does
+# for a large swarm): onboard, each vehicle's bridge is its own node and speaks for its vehicle alone.
+HOST_BRIDGE = "bridge-host"
 
 
 def bridge_node(vehicle: int) -> str:
@@ -75,7 +79,7 @@ def _rule(rule_id: str, messages: tuple[str, ...], key_exprs: list[str], flows: 
     return {"id": rule_id, "messages": list(messages), "flows": list(flows), "permission": "allow", "key_exprs": key_exprs}
 
 
-def access_control(swarm: str, vehicles: list[int]) -> dict:
+def access_control(swarm: str, vehicles: list[int], host_bridge: bool = False) -> dict:
     """The swarm's policy in zenoh 1.x ``access_control`` form: deny by default; allow each node, matched by its
     certificate's common name, only what its job needs (ingress: what a node may send to the node that enforces).
 
@@ -104,6 +108,14 @@ def access_control(swarm: str, vehicles: list[int]) -> dict:
             _rule(f"{bridge_node(vid)} publishes", ("put",), [f"{v}/telemetry", f"{v}/state", f"{v}/bridge_counters"]),
             _rule(f"{bridge_node(vid)} is alive", ("liveliness_token",), [f"{v}/alive"]),
             _rule(f"{bridge_node(vid)} takes setpoints", ("declare_subscriber",), [f"{v}/setpoint"]),
+        ])  # fmt: skip
+    if host_bridge:
+        vs = [f"{s}/{vid}" for vid in vehicles]
+        node(HOST_BRIDGE, [
+            _rule(f"{HOST_BRIDGE} publishes", ("put",), [f"{v}/{t}" for v in vs for t in ("telemetry", "state",
+                                                                                          "bridge_counters")]),
+            _rule(f"{HOST_BRIDGE} is alive", ("liveliness_token",), [f"{v}/alive" for v in vs]),
+            _rule(f"{HOST_BRIDGE} takes setpoints", ("declare_subscriber",), [f"{v}/setpoint" for v in vs]),
         ])  # fmt: skip
     runtimes = [(runtime_node(vid), [vid]) for vid in vehicles] + [(SWARM_RUNTIME, list(vehicles))]
     for name, commands in runtimes:
@@ -229,8 +241,9 @@ def node_zenoh_config(folder: Path, node: str, acl: dict) -> dict:
 
 
 def init_keys(folder: str | Path, swarm: str = "swarm0", vehicles: list[int] | None = None,
-              valid_days: int = DEFAULT_VALID_DAYS) -> SwarmKeys:  # fmt: skip
-    """Make a new keys folder: a fresh CA, a certificate and Zenoh config per node, a MAVLink key per vehicle."""
+              valid_days: int = DEFAULT_VALID_DAYS, host_bridge: bool = False) -> SwarmKeys:  # fmt: skip
+    """Make a new keys folder: a fresh CA, a certificate and Zenoh config per node, a MAVLink key per vehicle;
+    ``host_bridge`` adds the node of one bridge process for all the vehicles (HOST_BRIDGE, simulation only)."""
     try:
         from cryptography import x509
         from cryptography.hazmat.primitives import hashes, serialization
@@ -281,7 +294,8 @@ def init_keys(folder: str | Path, swarm: str = "swarm0", vehicles: list[int] | N
     (folder / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
 
     nodes = [bridge_node(v) for v in vehicles] + [runtime_node(v) for v in vehicles] + [SWARM_RUNTIME, MISSION, ROUTER]
-    acl = access_control(swarm, vehicles)
+    nodes += [HOST_BRIDGE] if host_bridge else []
+    acl = access_control(swarm, vehicles, host_bridge)
     usage = x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
                           data_encipherment=False, key_agreement=False, key_cert_sign=False, crl_sign=False,
                           encipher_only=False, decipher_only=False)  # fmt: skip

@@ -55,6 +55,13 @@ _SHUTDOWN_S = 5.0
 # vehicles' clock, so waiting costs only wall time; a loaded machine can take more than one 0.1 s tick.
 LOCKSTEP_ROUND_TIMEOUT_S = 0.4
 PROGRESS_WRITE_S = 5.0  # the results JSON is rewritten at most this often while episodes finish
+# From this many UAVs on, `--bridges auto` serves every vehicle from one bridge process (bridge/host_bridge.py)
+# instead of one process each, as onboard: measured in docs/BENCHMARKS.md (e2e), where one process per vehicle
+# on this 2-core machine costs more than the whole loop's latency goal.
+HOST_BRIDGE_FROM_UAVS = 10
+HOST_BRIDGE_VEHICLES = 10  # vehicles per bridge process then
+BRIDGES = ("auto", "per-vehicle", "host")
+RUNTIMES = ("policy", "echo")  # echo: bench_e2e's transport floor, a setpoint for each state at once
 
 
 def _free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -128,6 +135,8 @@ class SilHarness:
         on_episode: Callable[[list[EpisodeResult]], None] | None = None,
         secure: bool = True,
         shield: str = "off",
+        bridges: str = "auto",
+        runtime: str = "policy",
     ) -> None:
         self.policy = Path(policy) if policy else DEFAULT_POLICY
         if not self.policy.is_file():
@@ -138,11 +147,17 @@ class SilHarness:
             raise SwarmnavError(f"unknown deployment {deployment!r}: swarm or per-vehicle")
         if episodes < 1:
             raise SwarmnavError(f"--episodes must be at least 1, got {episodes}")
+        if bridges not in BRIDGES:
+            raise SwarmnavError(f"unknown bridges {bridges!r}: {', '.join(BRIDGES)}")
+        if runtime not in RUNTIMES or (runtime == "echo" and deployment != "swarm"):
+            raise SwarmnavError(f"runtime {runtime!r} ({deployment}): policy, or echo with the swarm deployment")
         from swarmnav.runtime.actor import OnnxActor
 
         self.limits_path = None if limits_path is None else Path(limits_path)
         OnnxActor(self.policy, limits=load_limits(self.limits_path))  # refuse a bad model or limits before starting anything
         self.config = scenario_config(scenario, uavs, obstacles, placement)
+        self.host_bridge = bridges == "host" or (bridges == "auto" and self.config.n_uavs >= HOST_BRIDGE_FROM_UAVS)
+        self.runtime = runtime
         self.episodes, self.seed, self.clock, self.deployment = episodes, seed, clock, deployment
         self.progress = progress
         self.geofence = geofence
@@ -150,6 +165,7 @@ class SilHarness:
         self.trigger = trigger or ("telemetry" if clock == "lockstep" else "timer")
         self.position_rate_hz = position_rate_hz
         self.cpu_s: dict[str, float] = {}
+        self.latency_s: list[float] = []  # every setpoint latency the vehicles measured (s)
         self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="swarmnav-sil-"))
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.swarm = f"sil{os.getpid()}"
@@ -227,7 +243,9 @@ class SilHarness:
             from swarmnav.runtime.keys import init_keys
 
             folder = Path(tempfile.mkdtemp(prefix="keys-", dir=self.work_dir))
-            self.keys_dir = init_keys(folder, swarm=self.swarm, vehicles=list(range(1, n + 1))).folder
+            self.keys_dir = init_keys(
+                folder, swarm=self.swarm, vehicles=list(range(1, n + 1)), host_bridge=self.host_bridge
+            ).folder
         node = {"keys": self.keys_dir, "node": "mission"} if self.keys_dir is not None else {}
         # The harness opens the swarm's Zenoh hub first and holds it for the whole run, with the mission store:
         # a runtime that dies and starts again finds both.
@@ -258,7 +276,11 @@ class SilHarness:
         fly += keys
         if trigger == "telemetry" and self.clock == "lockstep":
             fly += ["--round-timeout", str(LOCKSTEP_ROUND_TIMEOUT_S)]
-        if self.deployment == "swarm":
+        if self.runtime == "echo":
+            runtimes = ["swarm"]
+            self._spawn("runtime", ["-m", "swarmnav.sim_hil.bench_e2e", "--echo", "--swarm", self.swarm,
+                                    "--zenoh-port", str(zenoh_port), *keys])  # fmt: skip
+        elif self.deployment == "swarm":
             runtimes = ["swarm"]
             self._spawn("runtime", fly + ["--swarm"])
         else:
@@ -268,7 +290,15 @@ class SilHarness:
         # The bridges and the vehicles enforce the same envelope as the runtime, with the same stream rate asked for;
         # at the end the harness stops everything, so a bridge leaves its vehicle holding rather than landing it.
         envelope = self._envelope_args()
-        for i in range(n):
+        rate = ["--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold"]
+        per = int(os.environ.get("SWARMNAV_HOST_BRIDGE_VEHICLES", HOST_BRIDGE_VEHICLES))
+        for first in range(1, n + 1, per) if self.host_bridge else ():
+            last = min(n, first + per - 1)
+            self._spawn(f"bridge{first}-{last}", [
+                "-m", "swarmnav.cli", "bridge", "--vehicles", f"{first}-{last}", "--swarm", self.swarm,
+                "--mavlink-port-base", str(gcs_base), "--zenoh-port", str(zenoh_port), *rate, *envelope, *keys,
+            ])  # fmt: skip
+        for i in range(0 if self.host_bridge else n):
             self._spawn(f"bridge{i + 1}", [
                 "-m", "swarmnav.cli", "bridge", "--vehicle", str(i + 1), "--swarm", self.swarm,
                 "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port),
@@ -322,7 +352,9 @@ class SilHarness:
         latency = {}
         if done is not None:
             counters["vehicles"] = {"lockstep_timeouts": done["lockstep_timeouts"], "late_steps": done["late_steps"],
-                                    "per_vehicle": done["vehicles"]}  # fmt: skip
+                                    "per_vehicle": done["vehicles"],
+                                    "latency_median_by_vehicle_s": done.get("latency_median_by_vehicle_s", [])}  # fmt: skip
+            self.latency_s = list(done["latency_s"])
             latency = latency_stats_us(done["latency_s"]) if done["latency_s"] else {}
             self.trajectories_path = Path(done["trajectories"])
         results = sorted(self.results, key=lambda r: r.seed)

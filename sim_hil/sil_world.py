@@ -140,6 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         _emit({
             "event": "done",
             "latency_s": [round(x, 7) for x in latencies],
+            # per vehicle, in the order the vehicles send their states each step: how long a state waits for the
+            # round's last one shows as the first vehicles' latency above the last's (docs/BENCHMARKS.md, e2e)
+            "latency_median_by_vehicle_s": [round(float(np.median(link.latencies_s)), 7) if link.latencies_s else None
+                                            for link in swarm.links],
             "vehicles": [asdict(s) for s in swarm.vehicle_stats()],
             "lockstep_timeouts": swarm.lockstep_timeouts,
             "late_steps": swarm.late_steps,

@@ -239,16 +239,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         rows = []
         figures = {"runs": []}
-        for uavs, rate, obstacles in ((5, 50.0, None), (50, 20.0, 0)):
-            run = bench_e2e(args.onnx[0] if args.onnx else None, uavs=uavs, rate_hz=rate, obstacles=obstacles)
+        # the two conditions unless told: 5 UAVs at 50 Hz among hard's 45 obstacles, 50 at 20 Hz among none
+        # (45 obstacles leave no room for 50 targets)
+        sizes = [(5, 50.0), (50, 20.0)] if args.uavs is None else [(args.uavs, args.rate or (50.0 if args.uavs <= 10 else 20.0))]
+        for uavs, rate in sizes:
+            obstacles = None if uavs <= 20 else 0
+            run = bench_e2e(args.onnx[0] if args.onnx else None, uavs=uavs, rate_hz=rate, obstacles=obstacles,
+                            episodes=args.episodes, bridges=args.bridges)  # fmt: skip
             figures["runs"].append(run)
-            rows.append({"uavs": uavs, "rate_hz": rate, "median_ms": run["latency"]["median_us"] / 1000,
-                         "p99_ms": run["latency"]["p99_us"] / 1000, "samples": run["latency"]["samples"],
+            rows.append({"uavs": uavs, "rate_hz": rate, "bridge_procs": run["bridge_processes"],
+                         "floor_median_ms": run["floor"]["median_us"] / 1000, "median_ms": run["latency"]["median_us"] / 1000,
+                         "floor_p99_ms": run["floor"]["p99_us"] / 1000, "p99_ms": run["latency"]["p99_us"] / 1000,
+                         "samples": run["latency"]["samples"],
                          "runtime_cpu_pct": run["cpu_pct_of_one_core"]["runtime"],
-                         "bridge_cpu_pct": run["cpu_pct_of_one_core"]["bridge_mean"],
+                         "bridges_cpu_pct": run["cpu_pct_of_one_core"]["bridges_total"],
                          "vehicles_cpu_pct": run["cpu_pct_of_one_core"]["vehicles_process"]})  # fmt: skip
+        if len(figures["runs"]) == 1:
+            figures.update(figures["runs"][0])  # one size: its figures at the top (floor.*, latency.*)
         print_table("end to end: vehicle sends LOCAL_POSITION_NED -> bridge -> Zenoh -> runtime -> Zenoh -> bridge -> "
-                    "setpoint at the vehicle", rows, list(rows[0]))  # fmt: skip
+                    "setpoint at the vehicle; the floor: the same hops with an echo for the runtime", rows, list(rows[0]))  # fmt: skip
     elif args.target == "actor":
         from swarmnav.export.bench import bench_actor
 
@@ -508,6 +517,22 @@ def cmd_parity(args: argparse.Namespace) -> int:
 def cmd_bridge(args: argparse.Namespace) -> int:
     from swarmnav.bridge.mavlink_bridge import run_bridge
 
+    if (args.vehicle is None) == (args.vehicles is None):
+        raise SwarmnavError("bridge needs exactly one of --vehicle ID (one vehicle, the onboard default) or --vehicles "
+                            "1-50 (many simulated vehicles from one process)")  # fmt: skip
+    if args.vehicles is not None:
+        from swarmnav.bridge.host_bridge import run_host_bridge
+
+        if args.mavlink is not None:
+            raise SwarmnavError("--mavlink names one vehicle's link: with --vehicles, vehicle i listens on "
+                                "--mavlink-port-base + i - 1 (PX4 SITL's numbering)")  # fmt: skip
+        return run_host_bridge(
+            args.vehicles, swarm=args.swarm, zenoh_config=args.zenoh_config, zenoh_port=args.zenoh_port,
+            mavlink_port_base=args.mavlink_port_base, duration_s=args.duration, limits_path=args.limits, keys=args.keys,
+            mavlink_bind=args.mavlink_bind, setpoint_rate_hz=args.setpoint_rate, origin_ned=tuple(args.origin_ned),
+            arm_and_offboard=not args.no_arm, resume_after_link_loss=args.resume_after_link_loss,
+            telemetry_rate_hz=args.telemetry_rate, on_exit=args.on_exit, accept_mavlink1=args.accept_mavlink1,
+        )  # fmt: skip
     return run_bridge(
         vehicle=args.vehicle, mavlink=args.mavlink, swarm=args.swarm, zenoh_config=args.zenoh_config,
         zenoh_port=args.zenoh_port, setpoint_rate_hz=args.setpoint_rate, origin_ned=tuple(args.origin_ned),
@@ -633,6 +658,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench train: also time the update in N processes (2: critic in a second one), side by side")  # fmt: skip
     p.add_argument("--rollout-procs", type=typed.positive_int, default=None, metavar="N",
                    help="bench train: also time that configuration with the worlds in N processes, side by side")  # fmt: skip
+    p.add_argument("--uavs", type=typed.uav_count, default=None,
+                   help="bench e2e: this many UAVs (default: 5 at 50 Hz, then 50 at 20 Hz)")  # fmt: skip
+    p.add_argument("--rate", type=typed.float_in(1.0, 250.0, unit=" Hz"), default=None,
+                   help="bench e2e: LOCAL_POSITION_NED rate (default 50 Hz up to 10 UAVs, 20 Hz above)")  # fmt: skip
+    p.add_argument("--episodes", type=typed.int_in(1, 1000), default=2, help="bench e2e: episodes of 10 s, floor and loop each")
+    p.add_argument("--bridges", choices=("auto", "per-vehicle", "host"), default="auto",
+                   help="bench e2e: one bridge process per vehicle, one for all (bridge/host_bridge.py), or auto as sil")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
@@ -705,7 +737,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_parity)
 
     p = sub.add_parser("bridge", help="MAVLink <-> Zenoh bridge for one vehicle (PX4 SITL conventions)")
-    p.add_argument("--vehicle", type=typed.system_id, required=True, help="MAVLink system id of the vehicle (1-254)")
+    p.add_argument("--vehicle", type=typed.system_id, default=None, help="MAVLink system id of the vehicle (1-254)")
+    p.add_argument("--vehicles", type=_vehicle_ids, default=None, metavar="IDS",
+                   help="bridge these vehicles (1-50, 1,2,7) from one process: a simulated swarm on one host "
+                        "(docs/BRIDGE.md); each keeps its own link, endpoint lock, signing key and setpoint filter")  # fmt: skip
+    p.add_argument("--mavlink-port-base", type=typed.port, default=14540,
+                   help="--vehicles: vehicle i listens on this port + i - 1 (default 14540, PX4 SITL's)")  # fmt: skip
     p.add_argument("--mavlink", default=None, help="pymavlink connection (default udpin://127.0.0.1:14540+id-1)")
     p.add_argument("--mavlink-bind", metavar="HOST", default="127.0.0.1",
                    help="where a UDP link listens when --mavlink names no host (default 127.0.0.1, this host only; "
