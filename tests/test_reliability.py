@@ -293,6 +293,9 @@ BAD_FLAGS = [
     ["table", "--out", "t.md"], ["table", "--runs", "nowhere", "--out", "t.md"],
     ["keys", "init", "k", "--vehicles", "0-3"], ["keys", "init", "k", "--days", "0"], ["keys", "bogus"],
     ["router", "--duration", "nan"],
+    ["bridge", "--vehicles", "0-3"], ["bridge", "--vehicles", "1-3", "--mavlink-port-base", "70000"],
+    ["bench", "e2e", "--uavs", "0"], ["bench", "e2e", "--episodes", "0"], ["bench", "e2e", "--rate", "nan"],
+    ["compare", "--bogus"], ["runs", "--bogus"],
 ]  # fmt: skip
 
 
