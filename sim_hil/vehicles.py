@@ -155,6 +155,8 @@ class SimulatedSwarm:
         self.clock = clock
         self.position_rate_hz = position_rate_hz
         self.episodes = episodes
+        self._prepared: dict[int, Scenario] = {}  # seed -> the scenario made ahead (_prepare_scenario)
+        self._preparing: dict[int, threading.Thread] = {}
         self.harness = harness
         self.start_position = start
         self.limits = limits or VehicleLimits()
@@ -251,7 +253,9 @@ class SimulatedSwarm:
 
     # -- episodes ----------------------------------------------------------------------------
     def _load_episode(self, index: int) -> None:
-        scenario = generate_scenario(self.config, self.seed + index)
+        scenario = self._prepared_scenario(index)
+        if self.episodes is None or index + 1 < self.episodes:
+            self._prepare_scenario(index + 1)
         self._world.load_scenario(0, scenario)
         self._episode = index
         self._scenario = scenario
@@ -260,6 +264,24 @@ class SimulatedSwarm:
             for i, link in enumerate(self.links):
                 link.restore(scenario.starts[i].copy(), armed=True)
         self._update_link_states()
+
+    # The next episode's scenario is made while this one flies: for 50 UAVs placing the targets takes 0.2-0.7 s of
+    # one core, and a world that stood that long between episodes sent no state for over a second, so that every
+    # bridge rightly took the runtime for silent (wall time alone counts once the vehicle's clock is not seen).
+    def _prepare_scenario(self, index: int) -> None:
+        seed = self.seed + index
+        thread = threading.Thread(target=lambda: self._prepared.update({seed: generate_scenario(self.config, seed)}),
+                                  name="next-scenario", daemon=True)  # fmt: skip
+        self._preparing[seed] = thread
+        thread.start()
+
+    def _prepared_scenario(self, index: int) -> Scenario:
+        seed = self.seed + index
+        thread = self._preparing.pop(seed, None)
+        if thread is not None:
+            thread.join()
+        scenario = self._prepared.pop(seed, None)
+        return scenario if scenario is not None else generate_scenario(self.config, seed)
 
     def _announce_episode(self) -> None:
         if self._announced == self._episode:  # free flight: once, with the scenario's mission
