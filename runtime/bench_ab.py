@@ -81,7 +81,8 @@ def _flatten(prefix: str, value, out: dict) -> dict:
     return out
 
 
-_COMPARED = ("median_us", "p99_us", "steps_per_s", "_over_inference", "_share_of_tick", "rollout_s", "update_s")
+_COMPARED = ("median_us", "p99_us", "steps_per_s", "steps_per_cpu_s", "_over_inference", "_share_of_tick", "rollout_s",
+             "update_s")  # fmt: skip
 
 
 def comparison(before: dict, after: dict) -> list[dict]:
@@ -107,9 +108,9 @@ def run_before_after(bench: str, before: str, rounds: int, kwargs: dict, overlay
                 # an extracted side runs from the temporary folder, so that this tree's package is not on the path
                 env_path = str(pkgs[side]) if side in pkgs else ""
                 cwd = tmp if side in pkgs else str(_REPO)
-                # the benchmark's own code: this tree's, but for world and train the earlier commit's when only
-                # some files are overlaid (the rest of this tree may have moved on meanwhile)
-                code = _REPO if bench == "runtime" or not overlay else tmp_path / "before" / "tree"
+                # the benchmark's own code: this tree's, but for train the earlier commit's when only some files are
+                # overlaid (the rest of this tree may have moved on meanwhile)
+                code = _REPO if bench != "train" or not overlay else tmp_path / "before" / "tree"
                 cmd = [sys.executable, "-c", _RUNNER, bench, str(code / _BENCHES[bench]), json.dumps(kwargs), str(out)]
                 subprocess.run(cmd, check=True, cwd=cwd, env={**_env(), "PYTHONPATH": env_path})
                 runs[side].append(json.loads(out.read_text()))
@@ -146,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         kwargs = {"seconds": args.seconds, "scenario": args.scenario}
     figures = run_before_after(args.bench, args.before, args.rounds, kwargs, tuple(args.overlay))
-    figures = {"benchmark": f"{args.bench}, before and after", **figures, "machine": machine_info()}
+    command = "python -m swarmnav.runtime.bench_ab " + " ".join(argv if argv is not None else sys.argv[1:])
+    figures = {"benchmark": args.bench, "command": command, **figures, "machine": machine_info()}
     if args.note:
         figures["note"] = args.note
     text = json.dumps(figures, indent=2)

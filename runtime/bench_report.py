@@ -36,7 +36,8 @@ def render_benchmarks(folder: str | Path) -> str:
         data = json.loads(path.read_text())
         machine = data.pop("machine", {})
         name = data.pop("benchmark", path.stem)
-        lines += [f"## {path.stem} (`swarmnav bench {name}`)", ""]
+        command = data.pop("command", f"swarmnav bench {name}")  # how to run it again
+        lines += [f"## {path.stem} (`{command}`)", ""]
         lines.append(f"Machine: {machine.get('cpu', '?')}, {machine.get('logical_cores', '?')} logical cores, "
                      f"Python {machine.get('python', '?')}; {data.pop('note', '')}".rstrip("; "))  # fmt: skip
         tables = {k: v for k, v in data.items() if isinstance(v, list) and v and all(isinstance(r, dict) for r in v)}
