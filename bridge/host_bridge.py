@@ -6,7 +6,7 @@ MAVLink endpoint (the port PX4 SITL gives it), the endpoint lock, signing key an
 (bridge/mavlink_link.py), its setpoint intake and replay filter, its flight, its limits. Each is a MavlinkBridge
 (bridge/mavlink_bridge.py) declared on the host's session, so the per-vehicle rules are the same code as a bridge of
 its own. What is shared is the process and the Zenoh node: with keys that is the node ``bridge-host``, whose rights
-are every bridge-i's (runtime/keys.py; docs/SECURITY.md says why it is for one host's simulated swarm only).
+are every bridge-i's (runtime/keys.py; docs/BRIDGE.md says why it is for one host's simulated swarm only).
 
 Why: 50 bridge processes on a 2-core host spend most of their time being scheduled; one process does the same
 work with one wakeup per burst (docs/BENCHMARKS.md, e2e). One bridge per vehicle stays the onboard default.

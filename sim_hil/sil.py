@@ -55,11 +55,13 @@ _SHUTDOWN_S = 5.0
 # vehicles' clock, so waiting costs only wall time; a loaded machine can take more than one 0.1 s tick.
 LOCKSTEP_ROUND_TIMEOUT_S = 0.4
 PROGRESS_WRITE_S = 5.0  # the results JSON is rewritten at most this often while episodes finish
-# From this many UAVs on, `--bridges auto` serves every vehicle from one bridge process (bridge/host_bridge.py)
-# instead of one process each, as onboard: measured in docs/BENCHMARKS.md (e2e), where one process per vehicle
-# on this 2-core machine costs more than the whole loop's latency goal.
+# From this many UAVs on, `bridges="auto"` serves the vehicles from host bridges (bridge/host_bridge.py) of
+# HOST_BRIDGE_VEHICLES each instead of one process per vehicle as onboard. Chosen by `swarmnav bench e2e`
+# (docs/BRIDGE.md, docs/BENCHMARKS.md e2e): 50 bridge processes cost 139 % of a core on this 2-core machine; one
+# process for all 50 got too small a share of the cores beside a training job and fell seconds behind; five of ten
+# kept up. At 5 UAVs both forms are within the noise, so a small swarm flies as onboard.
 HOST_BRIDGE_FROM_UAVS = 10
-HOST_BRIDGE_VEHICLES = 10  # vehicles per bridge process then
+HOST_BRIDGE_VEHICLES = 10
 BRIDGES = ("auto", "per-vehicle", "host")
 RUNTIMES = ("policy", "echo")  # echo: bench_e2e's transport floor, a setpoint for each state at once
 
@@ -291,9 +293,8 @@ class SilHarness:
         # at the end the harness stops everything, so a bridge leaves its vehicle holding rather than landing it.
         envelope = self._envelope_args()
         rate = ["--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold"]
-        per = int(os.environ.get("SWARMNAV_HOST_BRIDGE_VEHICLES", HOST_BRIDGE_VEHICLES))
-        for first in range(1, n + 1, per) if self.host_bridge else ():
-            last = min(n, first + per - 1)
+        for first in range(1, n + 1, HOST_BRIDGE_VEHICLES) if self.host_bridge else ():
+            last = min(n, first + HOST_BRIDGE_VEHICLES - 1)
             self._spawn(f"bridge{first}-{last}", [
                 "-m", "swarmnav.cli", "bridge", "--vehicles", f"{first}-{last}", "--swarm", self.swarm,
                 "--mavlink-port-base", str(gcs_base), "--zenoh-port", str(zenoh_port), *rate, *envelope, *keys,
@@ -410,13 +411,14 @@ def run_sil(
     progress: bool = True, geofence: bool = True, placement: str | None = None, limits_path: str | None = None,
     secure: bool = True,
     shield: str = "off",
+    bridges: str = "auto",
 ) -> int:  # fmt: skip
     """`swarmnav sil`: 0 when every episode finished; a stop by SIGINT or SIGTERM exits 128 + the signal's number,
     a failure raises; in both cases the JSON holds every finished episode and ``"interrupted": true``."""
     writer = _ResultsWriter(json_path)
     harness = SilHarness(policy, scenario, episodes, seed, clock, deployment, uavs, obstacles, progress=progress,
                          geofence=geofence, placement=placement, limits_path=limits_path, secure=secure,
-                         on_episode=writer.progress, shield=shield)  # fmt: skip
+                         on_episode=writer.progress, shield=shield, bridges=bridges)  # fmt: skip
     writer.head = {
         "policy": str(harness.policy), "label": f"SIL {clock}, {deployment} ({harness.policy.parent.name}/{harness.policy.name})",
         "scenario": scenario, "seed": seed, "clock": clock, "deployment": deployment, "geofence": geofence,
@@ -426,6 +428,7 @@ def run_sil(
         "limits": str(limits_path) if limits_path else "defaults",
         "zenoh": "mutual TLS and access control, fresh keys" if secure else "unauthenticated (--insecure)",
         "mavlink": "signed with each vehicle link's key" if secure else "unsigned (--insecure)",
+        "bridges": f"host bridges of {HOST_BRIDGE_VEHICLES} vehicles" if harness.host_bridge else "one per vehicle",
     }  # fmt: skip
     print(f"sil: {harness.policy.name}, {episodes} episodes of {scenario} from seed {seed}, {clock} clock, "
           f"{deployment} deployment, Zenoh {'over mutual TLS with fresh keys' if secure else 'unauthenticated'}, "

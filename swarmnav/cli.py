@@ -257,7 +257,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if len(figures["runs"]) == 1:
             figures.update(figures["runs"][0])  # one size: its figures at the top (floor.*, latency.*)
         print_table("end to end: vehicle sends LOCAL_POSITION_NED -> bridge -> Zenoh -> runtime -> Zenoh -> bridge -> "
-                    "setpoint at the vehicle; the floor: the same hops with an echo for the runtime", rows, list(rows[0]))  # fmt: skip
+                    "setpoint at the vehicle; the floor: the same hops with an echo for the runtime",
+                    rows, list(rows[0]))  # fmt: skip
+    elif args.target == "scale":
+        from swarmnav.sim_hil.bench_scale import bench_scale
+
+        figures = bench_scale(args.onnx[0] if args.onnx else None)
+        print_table("zero-shot at scale: swarmnav eval beside swarmnav sil (lockstep), same seeds", figures["rows"],
+                    list(figures["rows"][0]))  # fmt: skip
     elif args.target == "actor":
         from swarmnav.export.bench import bench_actor
 
@@ -568,7 +575,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
     return run_sil(args.policy, args.scenario, args.episodes, args.seed, args.clock, args.deployment, args.json, args.plot,
                    args.uavs, args.obstacles, progress=not args.quiet, geofence=not args.no_geofence,
-                   placement=args.placement, limits_path=args.limits, secure=not args.insecure, shield=args.shield)  # fmt: skip
+                   placement=args.placement, limits_path=args.limits, secure=not args.insecure, shield=args.shield,
+                   bridges=args.bridges)  # fmt: skip
 
 
 def cmd_keys_init(args: argparse.Namespace) -> int:
@@ -639,7 +647,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")
-    p.add_argument("target", choices=("world", "train", "actor", "runtime", "e2e", "report"))
+    p.add_argument("target", choices=("world", "train", "actor", "runtime", "e2e", "scale", "report"))
     p.add_argument("--folder", default="docs/bench", help="bench report: folder of benchmark JSONs")
     p.add_argument("--out", default="docs/BENCHMARKS.md", help="bench report: markdown to write")
     p.add_argument("--note", default="", help="a note stored with the figures (e.g. what else was running)")
@@ -664,7 +672,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench e2e: LOCAL_POSITION_NED rate (default 50 Hz up to 10 UAVs, 20 Hz above)")  # fmt: skip
     p.add_argument("--episodes", type=typed.int_in(1, 1000), default=2, help="bench e2e: episodes of 10 s, floor and loop each")
     p.add_argument("--bridges", choices=("auto", "per-vehicle", "host"), default="auto",
-                   help="bench e2e: one bridge process per vehicle, one for all (bridge/host_bridge.py), or auto as sil")  # fmt: skip
+                   help="bench e2e: a bridge process per vehicle, host bridges (bridge/host_bridge.py), auto as sil")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
@@ -845,6 +853,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--insecure", action="store_true",
                    help="run every process unauthenticated, as before keys (default: fresh keys in the log folder, "
                         "docs/SECURITY.md)")  # fmt: skip
+    p.add_argument("--bridges", choices=("auto", "per-vehicle", "host"), default="auto",
+                   help="one bridge process per vehicle (as onboard), host bridges of 10 vehicles each "
+                        "(bridge/host_bridge.py), or auto: host bridges from 10 UAVs on (docs/BRIDGE.md)")  # fmt: skip
     p.set_defaults(func=cmd_sil)
 
     p = sub.add_parser("keys", help="the swarm's keys: a CA, a certificate and Zenoh config per node, MAVLink signing keys")
