@@ -24,9 +24,7 @@ WORK_SESSION = re.compile(
     re.IGNORECASE,
 )
 # Files whose owners have still to reword a line (named here so that the exception is visible, not silent).
-PENDING = {
-    "docs/BENCHMARKS.md": "written by `swarmnav bench report` from docs/bench/world.json's note",
-}
+PENDING: dict[str, str] = {}
 
 
 def tracked_text_files() -> list[str]:
