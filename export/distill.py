@@ -4,71 +4,26 @@ Each round the student flies the world (all three scenarios; the teacher flies t
 round), the teacher labels every observation with its deterministic action tanh(mu), the
 labelled observations join the dataset, and the student fits the whole dataset by MSE on
 the action (as rsl_rl's distillation does). Rounds continue until ``steps`` env steps
-have been flown. Options (off by default; measured no better for the shipped student,
-docs/EXPORT.md): ``scenario_mix`` flies more worlds of some scenarios, ``lr_final``
-decays the learning rate by a cosine over every epoch, and ``final_epochs`` more epochs fit
-the whole dataset after the last round.
+have been flown. The options are DistillConfig's (export/distill_config.py).
 """
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from swarmnav.export.distill_config import SCENARIOS, DistillConfig
 from swarmnav.export.onnx_export import sha256_of
 from swarmnav.runtime.actor import INPUT_NAMES
-from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import self_dim
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, LEGACY_PLACEMENT, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import ACTOR_KIND, load_actor, save_atomic, stall_horizon_of
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
-
-SCENARIOS = ("easy", "medium", "hard")
-
-
-@dataclass
-class DistillConfig:
-    hidden_dim: int = 20  # 2 layers at 20 cost 23% of the 64-wide teacher's FLOPs (goal: <= 25%)
-    gnn_layers: int = 2
-    attention_heads: int = 1
-    steps: int = 300_000  # env steps flown over all rounds
-    rounds: int = 10  # better than 6 for the 20M teacher on validation episodes (docs/EXPORT.md)
-    n_worlds: int = 16  # worlds per scenario, times scenario_mix
-    scenario_mix: tuple[int, int, int] = (1, 1, 1)  # easy, medium, hard
-    epochs_per_round: int = 4
-    final_epochs: int = 0  # epochs on the whole dataset after the last round
-    minibatch_size: int = 2048
-    lr: float = 2e-3
-    lr_final: float | None = None  # None: constant lr; a number: cosine decay from lr to it over all epochs
-    seed: int = 0
-    placement: str | None = None  # the worlds' obstacle placement; None: the teacher's (its actor file's world)
-
-    def __post_init__(self) -> None:
-        if self.rounds < 1:
-            raise SwarmnavError(f"distillation needs at least 1 round, got {self.rounds}")
-        if len(self.scenario_mix) != len(SCENARIOS) or min(self.scenario_mix) < 1:
-            raise SwarmnavError(f"scenario_mix needs a positive count for each of {', '.join(SCENARIOS)}")
-        if self.steps < self.rounds * self.worlds_per_step:
-            raise SwarmnavError(f"{self.steps:,} distillation steps cannot fill {self.rounds} rounds of "
-                                f"{self.worlds_per_step} worlds (all scenarios)")  # fmt: skip
-
-    @property
-    def worlds_per_step(self) -> int:
-        return self.n_worlds * sum(self.scenario_mix)
-
-    def lr_at(self, epoch: int) -> float:
-        """The learning rate of epoch ``epoch`` (0-based) of all rounds * epochs_per_round + final_epochs."""
-        if self.lr_final is None:
-            return self.lr
-        total = self.rounds * self.epochs_per_round + self.final_epochs
-        progress = epoch / max(1, total - 1)
-        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * progress))
 
 
 def _obs_tensors(inputs: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
@@ -89,23 +44,19 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
     steps_per_round = max(1, cfg.steps // cfg.rounds)
     placement = cfg.placement or (meta.get("world") or {}).get("obstacle_placement", LEGACY_PLACEMENT)
-    counts = dict(zip(SCENARIOS, (cfg.n_worlds * m for m in cfg.scenario_mix)))
+    counts = dict.fromkeys(SCENARIOS, cfg.n_worlds)
     worlds = {s: BatchedWorld(replace(scenario_config(s, placement=placement), stall_horizon_s=stall_horizon_s), counts[s], k=k,
                               seed_source=lambda _w: int(rng.integers(0, EVALUATION_SEED_START)))
               for s in SCENARIOS}  # fmt: skip
     graphs = {s: w.reset([int(rng.integers(0, EVALUATION_SEED_START)) for _ in range(counts[s])])
               for s, w in worlds.items()}  # fmt: skip
-    epoch = 0
 
     def fit(epochs: int) -> tuple[int, float]:
         """``epochs`` passes over everything labelled so far; the dataset size and the mean minibatch MSE."""
-        nonlocal epoch
         dataset = {n: torch.from_numpy(np.concatenate(v)) for n, v in data.items()}
         size = dataset["target"].shape[0]
         loss_sum, batches = 0.0, 0
         for _ in range(epochs):
-            for group in opt.param_groups:
-                group["lr"] = cfg.lr_at(epoch)
             perm = torch.randperm(size)
             for start in range(0, size, cfg.minibatch_size):
                 idx = perm[start : start + cfg.minibatch_size]
@@ -115,7 +66,6 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
                 loss.backward()
                 opt.step()
                 loss_sum, batches = loss_sum + loss.item(), batches + 1
-            epoch += 1
         return size, loss_sum / max(1, batches)
 
     try:
@@ -137,11 +87,6 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
             size, mse = fit(cfg.epochs_per_round)
             log(f"round {round_ + 1}/{cfg.rounds}: {size:,} labelled observations, action MSE {mse:.5f} "
                 f"(flying {flying:.0f} s, fitting {time.perf_counter() - started - flying:.0f} s)")  # fmt: skip
-        if cfg.final_epochs:
-            started = time.perf_counter()
-            size, mse = fit(cfg.final_epochs)
-            log(f"final fit: {cfg.final_epochs} epochs on {size:,} labelled observations, action MSE {mse:.5f} "
-                f"({time.perf_counter() - started:.0f} s)")  # fmt: skip
     finally:
         for w in worlds.values():
             w.close()
@@ -163,9 +108,8 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
         "flops_per_agent": actor_flops_per_agent(cfg.hidden_dim, cfg.gnn_layers, k, heads=cfg.attention_heads),
         "distill_env_steps": cfg.steps,
         "distill_rounds": cfg.rounds,
-        "distill_scenario_mix": list(cfg.scenario_mix),
-        "distill_epochs": cfg.rounds * cfg.epochs_per_round + cfg.final_epochs,
-        "distill_lr": [cfg.lr, cfg.lr if cfg.lr_final is None else cfg.lr_final],
+        "distill_epochs": cfg.rounds * cfg.epochs_per_round,
+        "distill_lr": [cfg.lr, cfg.lr],  # [first, last]: constant
         "distill_placement": placement,
     }
     if "schema" not in payload:

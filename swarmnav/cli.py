@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -296,93 +295,33 @@ def _trainer_class(algo: str | None):
     return MAPPOTrainer
 
 
-def parse_config_overrides(config_class, pairs: list[str]) -> dict:
-    """`--set KEY=VALUE` pairs as typed overrides of the config dataclass's fields; a bad one is refused in one line."""
-    import typing
+def train_configs() -> dict[str, type]:
+    """Each algorithm's config class (its fields are the options of `swarmnav train --algo ALGO`)."""
+    from swarmnav.train.baseline_config import BASELINE_CONFIGS
+    from swarmnav.train.config import GRAPH_ALGORITHMS, MAPPOConfig
 
-    hints = typing.get_type_hints(config_class)
-    names = {f.name for f in dataclasses.fields(config_class)}
-    reserved = {"algo": "--algo", "init_from": "--init-from", "init_env_steps": "--init-from"}
-    out: dict = {}
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise SwarmnavError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set entropy_coef=0.001")
-        if key in reserved:
-            raise SwarmnavError(f"--set {key}: use {reserved[key]} instead")
-        if key not in names:
-            raise SwarmnavError(f"--set {key}: {config_class.__name__} has no such field (fields: {', '.join(sorted(names))})")
-        hint = hints[key]
-        types = [t for t in typing.get_args(hint) if t is not type(None)] or [hint]
-        if type(None) in typing.get_args(hint) and text.strip().lower() == "none":
-            out[key] = None
-            continue
-        kind = types[0]
-        try:
-            if kind is bool:
-                if text.strip().lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                out[key] = text.strip().lower() in ("true", "1")
-            else:
-                out[key] = kind(text)
-        except ValueError:
-            raise SwarmnavError(f"--set {key}={text!r}: not a valid {kind.__name__}") from None
-        if kind is float and not math.isfinite(out[key]):
-            raise SwarmnavError(f"--set {key}={text!r}: must be finite")
-    return out
+    return {**dict.fromkeys(GRAPH_ALGORITHMS, MAPPOConfig), **BASELINE_CONFIGS}
 
 
-def _check_compile_applies(algo: str, flag: str = "--compile", what: str = "the updates") -> None:
-    from swarmnav.train.config import GRAPH_ALGORITHMS
+def _options_of(algo: str, values: dict) -> None:
+    """Refuse, in one line, an option that ``algo``'s config does not have."""
+    from swarmnav.train.options import leaf_fields
 
-    if algo not in GRAPH_ALGORITHMS:
-        raise SwarmnavError(f"{flag} speeds up {what} of {' and '.join(GRAPH_ALGORITHMS)}, not {algo}")
-
-
-def _processes(n: int) -> str:
-    return "1 process" if n == 1 else f"{n} processes"
-
-
-def _speed_overrides(args: argparse.Namespace, algo: str) -> dict:
-    """The config fields that `--compile`, `--update-procs` and `--rollout-procs` set: how fast a run goes, not what
-    it learns."""
-    overrides: dict = {}
-    if args.compile:
-        _check_compile_applies(algo)
-        overrides["compile"] = True
-    if args.update_procs is not None:
-        _check_compile_applies(algo, "--update-procs")
-        if args.update_procs not in (1, 2):
-            raise SwarmnavError(f"--update-procs {args.update_procs}: 1 or 2 (the actor's and the critic's halves)")
-        overrides["update_procs"] = args.update_procs
-    if args.rollout_procs is not None:
-        _check_compile_applies(algo, "--rollout-procs", "the rollouts")
-        if args.rollout_procs not in (1, 2):
-            raise SwarmnavError(f"--rollout-procs {args.rollout_procs}: 1 or 2 (the worlds in halves)")
-        overrides["rollout_procs"] = args.rollout_procs
-    return overrides
+    configs = train_configs()
+    for name in values:
+        if name not in leaf_fields(configs[algo]):
+            whose = ", ".join(a for a, cls in configs.items() if name in leaf_fields(cls))
+            raise SwarmnavError(f"{typed.flag_of(name)} is an option of {whose}, not {algo}")
 
 
 def train_config(args: argparse.Namespace):
     """The algorithm's config with the defaults of its dataclass, overridden only where the user said so."""
-    from swarmnav.train.baseline_config import BASELINE_CONFIGS
-    from swarmnav.train.config import BASELINE_ALGORITHMS, MAPPOConfig
+    from swarmnav.train.options import build
 
-    config_class = BASELINE_CONFIGS[args.algo] if args.algo in BASELINE_ALGORITHMS else MAPPOConfig
-    overrides = parse_config_overrides(config_class, args.set or [])
-    overrides.update(_speed_overrides(args, args.algo))
-    if args.worlds is not None:
-        overrides["n_worlds"] = args.worlds
-    if args.lr_schedule is not None:
-        if args.algo in ("rmaddpg", "rmatd3"):
-            raise SwarmnavError(f"--lr-schedule is a PPO setting; {args.algo} keeps its learning rates constant")
-        overrides["lr_schedule"] = args.lr_schedule
-    if args.algo in BASELINE_ALGORITHMS:
-        from swarmnav.train.baseline_config import baseline_config
-
-        return baseline_config(args.algo, torch_threads=args.threads, **overrides)
-    return MAPPOConfig(algo=args.algo, attention_heads=args.heads, torch_threads=args.threads, **overrides)
+    values = typed.config_values(args)
+    _options_of(args.algo, values)
+    config = build(train_configs()[args.algo], algo=args.algo, **values)
+    return fine_tune_config(config, config.init_from) if values.get("init_from") else config
 
 
 def fine_tune_config(config, init_from: str):
@@ -400,6 +339,24 @@ def fine_tune_config(config, init_from: str):
     return dataclasses.replace(config, init_from=str(init_from), init_env_steps=steps)
 
 
+def resume_overrides(args: argparse.Namespace, stored) -> dict:
+    """The options a resumed run changes: only how fast it goes (torch threads, device, compile, processes), never what
+    it learns. An option given with the value the run has is fine (the start's command line with --resume); one that
+    would change what it learns is refused in one line rather than ignored."""
+    from swarmnav.train.options import flat_options, leaf_fields
+
+    values = typed.config_values(args)
+    _options_of(stored.algo, values)
+    leaves, have = leaf_fields(type(stored)), flat_options(stored)
+    changed = [f"{typed.flag_of(name)} {value} (the run's: {have[name]})" for name, value in values.items()
+               if not leaves[name].meta("speed") and value != have[name]]  # fmt: skip
+    if changed:
+        speed = ", ".join(typed.flag_of(n) for n, leaf in leaves.items() if leaf.meta("speed"))
+        raise SwarmnavError(f"{'; '.join(changed)} with --resume: a resumed run keeps the options it started with; it "
+                            f"may change only {speed}")  # fmt: skip
+    return {name: value for name, value in values.items() if leaves[name].meta("speed")}
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from swarmnav.train.config import curriculum_preset
 
@@ -407,27 +364,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume:
         if not (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out}: nothing to resume (no checkpoint.pt); drop --resume to start a run")
-        from swarmnav.train.runner import checkpoint_algo
+        from swarmnav.train.runner import checkpoint_algo, checkpoint_config
 
         algo = checkpoint_algo(out / "checkpoint.pt")
-        overrides = _speed_overrides(args, algo)
+        if algo not in train_configs():
+            raise SwarmnavError(f"{out / 'checkpoint.pt'}: not a swarmnav training checkpoint")
+        overrides = resume_overrides(args, train_configs()[algo].from_dict(checkpoint_config(out / "checkpoint.pt")))
         trainer = _trainer_class(algo).resume(out, **overrides)
-        notes = (["torch.compile on"] if args.compile else []) + (
-            [f"update in {_processes(args.update_procs)}"] if args.update_procs else []) + (
-            [f"worlds in {_processes(args.rollout_procs)}"] if args.rollout_procs else [])  # fmt: skip
-        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps" + (f" ({', '.join(notes)})" if notes else ""))
+        notes = ", ".join(f"{typed.flag_of(name)} {value}" for name, value in overrides.items())
+        print(f"resuming {out} at {trainer.progress.env_steps:,} env steps" + (f" ({notes})" if notes else ""))
     else:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
         config = train_config(args)
-        if args.init_from:
-            config = fine_tune_config(config, args.init_from)
         curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
         trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs, placement=args.placement)
-        if args.init_from:
-            trainer.load_networks(args.init_from)
+        init_from = typed.config_values(args).get("init_from")  # only the graph algorithms' (train_config refuses others)
+        if init_from:
+            trainer.load_networks(init_from)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
-        start = f" from {args.init_from} ({config.init_env_steps:,} env steps)" if args.init_from else ""
+        start = f" from {init_from} ({config.init_env_steps:,} env steps)" if init_from else ""
         print(f"training {args.algo} curriculum {args.curriculum} ({stages}) seed {args.seed}{start} -> {out}")
     try:
         actor = trainer.train(progress_bar=not args.quiet)
@@ -473,11 +429,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 # -- export --------------------------------------------------------------------------------------
 def cmd_distill(args: argparse.Namespace) -> int:
-    from swarmnav.export.distill import DistillConfig, distill
+    from swarmnav.export.distill import distill
+    from swarmnav.export.distill_config import DistillConfig
 
-    cfg = DistillConfig(hidden_dim=args.hidden, gnn_layers=args.layers, steps=args.steps, rounds=args.rounds, seed=args.seed,
-                        placement=args.placement)  # fmt: skip
-    print(f"wrote {distill(args.teacher, args.out, cfg)}")
+    print(f"wrote {distill(args.teacher, args.out, DistillConfig(**typed.config_values(args)))}")
     return 0
 
 
@@ -606,6 +561,14 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 # -- the parser ----------------------------------------------------------------------------------
+def _instead_of_set(pair: str | None) -> str:
+    """What `--set KEY=VALUE` is now: the option's own flag."""
+    key, _, value = (pair or "").partition("=")
+    if key:
+        return f"use {typed.flag_of(key.strip())} {value}".rstrip() + " (every option is its own flag, see swarmnav train --help)"
+    return "every option is its own flag, e.g. --entropy-coef 0 (see swarmnav train --help)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = typed.OneLineParser(prog="swarmnav", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -676,9 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the figures (units in the key names) and the machine")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("train", help="train EC-InforMAPPO / InforMAPPO (or a baseline) over a curriculum")
+    p = sub.add_parser("train", help="train EC-InforMAPPO / InforMAPPO (or a baseline) over a curriculum", allow_abbrev=False,
+                       description="Every option of the algorithm's config (train/config.py, train/baseline_config.py) "
+                       "is a flag of its own name, --field-name; docs/TRAINING.md explains each choice.")  # fmt: skip
     p.add_argument("--algo", choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"), default="ec-informappo",
-                   help="the paper's method, or a baseline of docs/BASELINES.md")  # fmt: skip
+                   help="the paper's method, or a baseline of docs/BASELINES.md (its config's options follow)")  # fmt: skip
     p.add_argument("--curriculum", choices=("cl", "cl-3m-2m", "none"), default="cl")
     p.add_argument("--scenario", choices=SCENARIOS, default="hard", help="the scenario of --curriculum none")
     p.add_argument("--steps", type=typed.int_in(1, 10**12), default=5_000_000, help="env steps over the whole curriculum")
@@ -686,43 +651,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uavs", type=typed.uav_count, default=None)
     p.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
                    help="obstacle placement of the training worlds (default: %(default)s, docs/WORLD.md)")  # fmt: skip
-    p.add_argument("--worlds", type=typed.int_in(1, 4096), default=None,
-                   help="worlds stepped in parallel (default: 64; rmaddpg/rmatd3 16)")  # fmt: skip
-    p.add_argument("--heads", type=typed.int_in(1, 64), default=1, help="attention heads per layer (the paper: 1)")
-    p.add_argument("--lr-schedule", choices=("curriculum", "stage", "constant"), default=None,
-                   help="PPO learning-rate decay to 5%%: over the whole run (default), within each stage, or none")  # fmt: skip
-    p.add_argument("--threads", type=typed.int_in(1, 256), default=1,
-                   help="torch threads (1 trains as fast as 2 here, and leaves a core for a second run)")  # fmt: skip
-    p.add_argument("--compile", action="store_true",
-                   help="torch.compile the PPO updates and use the fused Adam (ec-informappo/informappo): faster after a "
-                   "compile of a minute or two at the start; also with --resume")  # fmt: skip
-    p.add_argument("--update-procs", type=typed.positive_int, default=None, metavar="N",
-                   help="processes sharing each PPO update (ec-informappo/informappo, CPU): 2 updates the critic in a "
-                   "second process beside the actor, the same update on two cores; also with --resume")  # fmt: skip
-    p.add_argument("--rollout-procs", type=typed.positive_int, default=None, metavar="N",
-                   help="processes stepping the rollout's worlds (ec-informappo/informappo): 2 steps half of them in a "
-                   "second process, the same numbers on two cores; also with --resume")  # fmt: skip
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a field of the algorithm's config (train/config.py), e.g. --set entropy_coef=0; "
-                   "repeatable")  # fmt: skip
-    p.add_argument("--init-from", metavar="CHECKPOINT",
-                   help="fine-tune: start from the actor, critic and value normaliser of a run's checkpoint.pt")  # fmt: skip
     p.add_argument("--out", required=True, help="run folder: logs, checkpoints, the final actor.pt")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint (it may change only the speed options: "
+                   "--torch-threads, --device, --compile, --update-procs, --rollout-procs)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
+    typed.add_config_options(p.add_argument_group("options of the algorithm's config"), train_configs(), skip=("algo",))
+    for old, new in (("--heads", "--attention-heads"), ("--worlds", "--n-worlds"), ("--threads", "--torch-threads")):
+        typed.refuse_flag(p, old, f"use {new} (every option is spelt as its config field)")
+    typed.refuse_flag(p, "--set", _instead_of_set)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("distill", help="DAgger-distil a trained actor into a smaller student")
+    p = sub.add_parser("distill", help="DAgger-distil a trained actor into a smaller student", allow_abbrev=False)
     p.add_argument("--teacher", required=True, help="teacher checkpoint (.pt)")
     p.add_argument("--out", required=True, help="student checkpoint to write (.pt)")
-    p.add_argument("--hidden", type=typed.int_in(1, 4096), default=20, help="student hidden width (teacher: 64)")
-    p.add_argument("--layers", type=typed.int_in(1, 64), default=2, help="student attention layers")
-    p.add_argument("--steps", type=typed.int_in(1, 10**12), default=300_000, help="env steps flown while distilling")
-    p.add_argument("--rounds", type=typed.int_in(1, 100_000), default=10,
-                   help="DAgger rounds the steps are split over (each flies the latest student)")  # fmt: skip
-    p.add_argument("--seed", type=typed.seed, default=0)
-    p.add_argument("--placement", choices=PLACEMENTS, default=None,
-                   help="obstacle placement of the worlds flown (default: the teacher's)")  # fmt: skip
+    from swarmnav.export.distill_config import DistillConfig
+
+    typed.add_config_options(p.add_argument_group("options of the distillation (export/distill_config.py)"),
+                             {"distill": DistillConfig})  # fmt: skip
+    typed.refuse_flag(p, "--hidden", "use --hidden-dim")
+    typed.refuse_flag(p, "--layers", "use --gnn-layers")
     p.set_defaults(func=cmd_distill)
 
     p = sub.add_parser("export", help="export an actor checkpoint to ONNX with its contract inside")

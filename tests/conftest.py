@@ -10,6 +10,7 @@ from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.train.checkpoint import actor_payload, save_atomic
 from swarmnav.train.config import MAPPOConfig
 from swarmnav.train.networks import GraphActor
+from swarmnav.train.options import build
 
 
 def make_fresh_actor(
@@ -28,7 +29,7 @@ def make_fresh_actor(
     name = "fresh-stall" if memory else "fresh"
     pt = Path(folder) / f"{name}.pt"
     world = WorldConfig(stall_horizon_s=stall_horizon_s)
-    save_atomic(actor_payload(actor, MAPPOConfig(stall_horizon_s=stall_horizon_s), world, trained_env_steps=0), pt)
+    save_atomic(actor_payload(actor, build(MAPPOConfig, stall_horizon_s=stall_horizon_s), world, trained_env_steps=0), pt)
     return pt, export_onnx(pt, Path(folder) / f"{name}.onnx", evaluation)
 
 

@@ -29,6 +29,7 @@ from swarmnav.train.offpolicy import (
     soft_update,
     td_targets,
 )
+from swarmnav.train.options import build
 from swarmnav.train.recurrent import ACTION_DIM, QCritic, RecurrentCore, centralised, flat_observation, flat_observation_dim
 from swarmnav.train.recurrent_policy import RecurrentPolicy
 from swarmnav.train.rmappo import RMAPPOTrainer
@@ -105,7 +106,7 @@ def test_gru_hidden_resets_at_an_episode_start():
 
 # -- RMAPPO ---------------------------------------------------------------------------------------
 def small_rmappo(out, steps=3 * 4 * 30, seed=0):
-    config = RMAPPOConfig(n_worlds=4, buffer_size=4 * 30 * 2, minibatch_size=40, ppo_epochs=2, k=8)
+    config = build(RMAPPOConfig, n_worlds=4, buffer_size=4 * 30 * 2, minibatch_size=40, ppo_epochs=2, k=8)
     return RMAPPOTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=2)
 
 
@@ -424,7 +425,7 @@ def test_recurrent_policy_resets_its_memory_per_world(tmp_path, algo):
 
 
 def test_mappo_and_the_baselines_write_the_same_progress_columns(tmp_path):
-    config = MAPPOConfig(n_worlds=2, buffer_size=2 * 10 * 5, minibatch_size=50, ppo_epochs=1)
+    config = build(MAPPOConfig, n_worlds=2, buffer_size=2 * 10 * 5, minibatch_size=50, ppo_epochs=1)
     trainer = MAPPOTrainer(config, Curriculum("t", (Stage("easy", 20),)), 0, tmp_path)
     trainer.train(progress_bar=False)
     trainer.close()
@@ -434,7 +435,7 @@ def test_mappo_and_the_baselines_write_the_same_progress_columns(tmp_path):
 
 def test_cli_trains_resumes_and_evaluates_a_baseline(tmp_path):
     run = tmp_path / "run"
-    common = ["train", "--algo", "rmatd3", "--curriculum", "none", "--scenario", "easy", "--uavs", "1", "--worlds", "2",
+    common = ["train", "--algo", "rmatd3", "--curriculum", "none", "--scenario", "easy", "--uavs", "1", "--n-worlds", "2",
               "--seed", "0", "--out", str(run), "--quiet"]  # fmt: skip
     assert main(common + ["--steps", "200"]) == 0
     assert main(common + ["--steps", "200"]) == 2  # the folder already holds a run
@@ -459,11 +460,11 @@ def test_cli_trains_resumes_and_evaluates_a_baseline(tmp_path):
 def test_cli_lr_schedule_reaches_the_ppo_configs_and_is_refused_for_off_policy(tmp_path, capsys):
     parse = build_parser().parse_args
     for algo in ("ec-informappo", "rmappo"):
-        assert train_config(parse(["train", "--algo", algo, "--out", "x"])).lr_schedule == "constant"  # the default (the gate)
-        assert train_config(parse(["train", "--algo", algo, "--lr-schedule", "stage", "--out", "x"])).lr_schedule == "stage"
-    assert train_config(parse(["train", "--algo", "rmatd3", "--worlds", "4", "--out", "x"])).n_worlds == 4
+        assert train_config(parse(["train", "--algo", algo, "--out", "x"])).ppo.lr_schedule == "constant"  # the default
+        assert train_config(parse(["train", "--algo", algo, "--lr-schedule", "stage", "--out", "x"])).ppo.lr_schedule == "stage"
+    assert train_config(parse(["train", "--algo", "rmatd3", "--n-worlds", "4", "--out", "x"])).n_worlds == 4
     assert main(["train", "--algo", "rmaddpg", "--lr-schedule", "stage", "--out", str(tmp_path / "off"), "--quiet"]) == 2
-    assert "--lr-schedule is a PPO setting" in capsys.readouterr().err
+    assert "--lr-schedule is an option of ec-informappo, informappo, rmappo, not rmaddpg" in capsys.readouterr().err
     assert not (tmp_path / "off").exists()
 
 
@@ -482,7 +483,7 @@ class RandomPolicy:
 # hits them in every episode, the untrained actor's constant drift in about half).
 LEARN_K = 8
 LEARN_CONFIGS = {
-    "rmappo": (RMAPPOConfig(n_worlds=16, buffer_size=16 * 50, minibatch_size=200, k=LEARN_K), 100_000),
+    "rmappo": (build(RMAPPOConfig, n_worlds=16, buffer_size=16 * 50, minibatch_size=200, k=LEARN_K), 100_000),
     **{
         algo: (cls(n_worlds=8, k=LEARN_K, random_warmup_env_steps=2000, steps_per_iteration=50, replay_size=50_000,
                    env_steps_per_gradient_step=4, burn_in=2, chunk_length=5, minibatch_size=256), 30_000)

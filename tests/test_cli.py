@@ -83,19 +83,35 @@ def test_world_plot_and_mission(tmp_path):
         (["eval", "--policy", "scripted:nope", "--episodes", "1"], "unknown scripted controller"),
         (["eval", "--policy", "missing.pt", "--episodes", "1"], "no such policy file"),
         (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "argument --max-steps: 0 is out of range"),
-        (["train", "--set", "entropy_coeff=0", "--out", "x"], "MAPPOConfig has no such field"),
-        (["train", "--set", "entropy_coef=lots", "--out", "x"], "not a valid float"),
-        (["train", "--set", "entropy_coef", "--out", "x"], "expected KEY=VALUE"),
-        (["train", "--set", "algo=rmappo", "--out", "x"], "use --algo instead"),
+        # every config field is its own flag; the old spellings say which flag replaced them
+        (["train", "--set", "entropy_coef=0", "--out", "x"], "--set is gone: use --entropy-coef 0"),
+        (["train", "--heads", "4", "--out", "x"], "--heads is gone: use --attention-heads"),
+        (["train", "--worlds", "8", "--out", "x"], "--worlds is gone: use --n-worlds"),
+        (["train", "--threads", "2", "--out", "x"], "--threads is gone: use --torch-threads"),
+        (["distill", "--teacher", "t.pt", "--out", "s.pt", "--hidden", "32"], "--hidden is gone: use --hidden-dim"),
+        (["distill", "--teacher", "t.pt", "--out", "s.pt", "--layers", "3"], "--layers is gone: use --gnn-layers"),
+        (["train", "--entropy-coeff", "0", "--out", "x"], "unrecognized arguments: --entropy-coeff"),
+        (["train", "--n-w", "8", "--out", "x"], "unrecognized arguments: --n-w"),  # no abbreviations: one name each
+        # bad values, where they enter
+        (["train", "--entropy-coef", "lots", "--out", "x"], "argument --entropy-coef: 'lots' is not a number"),
+        (["train", "--n-worlds", "0", "--out", "x"], "argument --n-worlds: 0 is out of range"),
+        (["train", "--gamma", "1.5", "--out", "x"], "argument --gamma: 1.5 is out of range: give a number from 0 to 1"),
+        (["train", "--actor-lr", "nan", "--out", "x"], "not a finite number"),
+        (["train", "--collision-model", "bounce", "--out", "x"], "argument --collision-model: invalid choice"),
+        (["train", "--replay-failed", "1", "--out", "x"], "replay_failed must be in [0, 1)"),
+        (["train", "--algo", "rmappo", "--stall-horizon-s", "2", "--out", "x"], "has no stall memory"),
+        (["distill", "--teacher", "t.pt", "--out", "s.pt", "--lr", "-1"], "argument --lr: -1 is out of range"),
+        # an option of another algorithm's config
         (["train", "--init-from", "missing.pt", "--out", "x"], "no such file"),
-        (["train", "--algo", "rmappo", "--init-from", "missing.pt", "--out", "x"], "fine-tunes ec-informappo or informappo"),
-        (["train", "--algo", "rmatd3", "--compile", "--out", "x"], "speeds up the updates of ec-informappo"),
-        (["train", "--algo", "rmappo", "--update-procs", "2", "--out", "x"], "--update-procs speeds up the updates"),
-        (["train", "--update-procs", "3", "--out", "x"], "1 or 2"),
-        (["train", "--set", "update_procs=0", "--out", "x"], "update_procs must be 1 or 2"),
-        (["train", "--algo", "rmaddpg", "--rollout-procs", "2", "--out", "x"], "--rollout-procs speeds up the rollouts"),
-        (["train", "--rollout-procs", "4", "--out", "x"], "1 or 2 (the worlds in halves)"),
-        (["train", "--rollout-procs", "2", "--worlds", "1", "--out", "x"], "needs n_worlds >= 2"),
+        (["train", "--algo", "rmappo", "--init-from", "missing.pt", "--out", "x"], "--init-from is an option of ec-informappo"),
+        (["train", "--algo", "rmatd3", "--compile", "--out", "x"], "--compile is an option of ec-informappo, informappo, not"),
+        (["train", "--algo", "rmappo", "--update-procs", "2", "--out", "x"], "--update-procs is an option of ec-informappo"),
+        (["train", "--algo", "rmaddpg", "--lr-schedule", "stage", "--out", "x"], "--lr-schedule is an option of"),
+        (["train", "--algo", "ec-informappo", "--tau", "0.01", "--out", "x"], "--tau is an option of rmaddpg, rmatd3, not"),
+        (["train", "--update-procs", "3", "--out", "x"], "argument --update-procs: invalid choice: 3"),
+        (["train", "--algo", "rmaddpg", "--rollout-procs", "2", "--out", "x"], "--rollout-procs is an option of"),
+        (["train", "--rollout-procs", "4", "--out", "x"], "argument --rollout-procs: invalid choice: 4"),
+        (["train", "--rollout-procs", "2", "--n-worlds", "1", "--out", "x"], "needs n_worlds >= 2"),
         (["bench", "train", "--algo", "rmappo", "--rollout-procs", "2"], "--rollout-procs applies to ec-informappo"),
     ],
 )
@@ -109,3 +125,150 @@ def test_bad_input_is_one_clear_line_and_exit_2(argv, message):
 def test_console_script_is_installed():
     proc = subprocess.run(["swarmnav", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "eval" in proc.stdout
+
+
+# -- the generated train and distill options -------------------------------------------------------
+def _text_of(value) -> list[str]:
+    """A value as the command line spells it (a bool is a flag of its own)."""
+    return [] if isinstance(value, bool) else [str(value)]
+
+
+def _another_value(leaf):
+    """A valid value of an option other than its default."""
+    import typing
+
+    kind = next(k for k in (*typing.get_args(leaf.type), leaf.type) if k is not type(None))
+    choices = leaf.meta("choices")
+    if choices:
+        return next(c for c in choices if c != leaf.default)
+    if kind is bool:
+        return not leaf.default
+    if kind is str:
+        return "cpu" if leaf.name == "device" else "some/checkpoint.pt"
+    low, high = leaf.meta("low"), leaf.meta("high")
+    value = (leaf.default or 0) + 1 if kind is int else (leaf.default or 0.0) / 2 + 0.01
+    if high is not None and value > high:
+        value = (low + high) / 2 if kind is float else int(low)
+    return value
+
+
+def _flag(leaf, value) -> list[str]:
+    from swarmnav.args import flag_of
+
+    if isinstance(value, bool):
+        return [flag_of(leaf.name) if value else "--no-" + flag_of(leaf.name)[2:]]
+    return [flag_of(leaf.name), *_text_of(value)]
+
+
+# The shared world config's options that an algorithm cannot honour, refused when its config is made: the flat
+# observation has no stall feature, and the off-policy trainer draws every scenario fresh.
+REFUSED_BY_DESIGN = {(algo, "stall_horizon_s") for algo in ("rmappo", "rmaddpg", "rmatd3")}
+REFUSED_BY_DESIGN |= {(algo, "replay_failed") for algo in ("rmaddpg", "rmatd3")}
+
+
+def test_every_train_config_field_is_a_flag_of_its_own_name():
+    """For every algorithm, each option of its config (its own and its parts') is `--field-name VALUE`, and the parsed
+    config holds that value there; nothing else changes."""
+    from swarmnav.args import config_values
+    from swarmnav.cli import _options_of, build_parser, train_configs
+    from swarmnav.runtime.errors import SwarmnavError
+    from swarmnav.train.options import build, flat_options, leaf_fields
+
+    parse = build_parser().parse_args
+    for algo, cls in train_configs().items():
+        default = flat_options(build(cls, algo=algo))
+        for name, leaf in leaf_fields(cls).items():
+            if name == "algo" or leaf.meta("derived"):  # --algo picks the class; derived fields are the run's own
+                continue
+            value = _another_value(leaf)
+            args = parse(["train", "--algo", algo, *_flag(leaf, value), "--out", "x"])
+
+            assert config_values(args) == {name: value}, (algo, name)
+            _options_of(algo, config_values(args))
+            if (algo, name) in REFUSED_BY_DESIGN:
+                with pytest.raises(SwarmnavError, match=name):
+                    build(cls, algo=algo, **config_values(args))
+                continue
+            config = build(cls, algo=algo, **config_values(args))
+            assert flat_options(config) == {**default, name: value}, (algo, name)
+
+
+def test_every_distill_config_field_is_a_flag_of_its_own_name():
+    from swarmnav.args import config_values
+    from swarmnav.cli import build_parser
+    from swarmnav.export.distill_config import DistillConfig
+    from swarmnav.train.options import flat_options, leaf_fields
+
+    parse = build_parser().parse_args
+    for name, leaf in leaf_fields(DistillConfig).items():
+        value = _another_value(leaf)
+        args = parse(["distill", "--teacher", "t.pt", "--out", "s.pt", *_flag(leaf, value)])
+        assert flat_options(DistillConfig(**config_values(args))) == {**flat_options(DistillConfig()), name: value}, name
+
+
+def test_an_option_has_one_meaning_and_one_type_across_the_algorithms():
+    from swarmnav.cli import train_configs
+    from swarmnav.train.options import leaf_fields
+
+    kinds: dict[str, object] = {}
+    for cls in train_configs().values():
+        for name, leaf in leaf_fields(cls).items():
+            assert kinds.setdefault(name, leaf.type) == leaf.type, name
+            assert leaf.meta("help"), f"{name} has no help line"
+
+
+def test_train_help_shows_each_option_with_its_default():
+    proc = subprocess.run([sys.executable, "-m", "swarmnav.cli", "train", "--help"], capture_output=True, text=True)
+    text = " ".join(proc.stdout.split())
+    assert proc.returncode == 0
+    for shown in ("--attention-heads ATTENTION_HEADS", "--n-worlds N_WORLDS", "--torch-threads TORCH_THREADS",
+                  "--collision-model {crash,fly-on}", "--compile, --no-compile", "(default: 64; rmaddpg, rmatd3: 16)",
+                  "(default: 0.0003)", "rmatd3: one actor (and target) update per policy_delay critic updates"):  # fmt: skip
+        assert shown in text, shown
+    assert "--heads" not in text and "--set" not in text
+
+
+def test_a_resumed_run_may_change_only_how_fast_it_goes(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "swarmnav.cli", "train", "--resume", "--out", str(tmp_path)],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and "nothing to resume" in proc.stderr
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    proc = subprocess.run([sys.executable, "-m", "swarmnav.cli", "train", "--resume", "--out", str(tmp_path)],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and "not a swarmnav training checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+    from swarmnav.cli import build_parser, resume_overrides
+    from swarmnav.runtime.errors import SwarmnavError
+    from swarmnav.train.baseline_config import RMAPPOConfig
+    from swarmnav.train.config import MAPPOConfig
+    from swarmnav.train.options import build
+
+    parse = build_parser().parse_args
+    run = build(MAPPOConfig, n_worlds=16, entropy_coef=0.0)
+    args = parse(["train", "--resume", "--compile", "--torch-threads", "2", "--out", "x"])
+    assert resume_overrides(args, run) == {"compile": True, "torch_threads": 2}
+    # the start's own command line with --resume appended: the options it gave are the run's, nothing changes
+    assert resume_overrides(parse(["train", "--resume", "--n-worlds", "16", "--entropy-coef", "0", "--out", "x"]), run) == {}
+    with pytest.raises(SwarmnavError, match=r"--entropy-coef 0.1 \(the run's: 0.0\) with --resume: a resumed run keeps"):
+        resume_overrides(parse(["train", "--resume", "--entropy-coef", "0.1", "--out", "x"]), run)
+    with pytest.raises(SwarmnavError, match="--compile is an option of ec-informappo, informappo, not rmappo"):
+        resume_overrides(parse(["train", "--resume", "--compile", "--out", "x"]), RMAPPOConfig())
+
+
+def test_the_gate_and_replicate_command_lines_are_the_options_they_mean(tmp_path, monkeypatch):
+    """train/gate.py and train/replicate.py build `swarmnav train` commands: each parses, and the config it makes is
+    the arm's world and the system's algorithm, as fast as both cores go."""
+    from swarmnav.cli import build_parser, train_config
+    from swarmnav.train import gate, replicate
+
+    commands = []
+    monkeypatch.setattr(gate, "run_swarmnav", lambda *args: commands.append(list(args)))
+    monkeypatch.setattr(replicate, "run_swarmnav", lambda *args: commands.append(list(args)))
+    walls = gate.variant_arms("crash")[1]
+    gate.train_arm(tmp_path, walls, "easy")
+    replicate.train_system(tmp_path, replicate.SYSTEMS[0])
+    replicate.train_system(tmp_path, next(s for s in replicate.SYSTEMS if s.algo == "rmappo"))
+    arm, shipped, rmappo = (train_config(build_parser().parse_args(argv)) for argv in commands)
+    assert (arm.world.collision_model, arm.world.boundary, arm.world.d_other) == ("crash", "stop", "surface")
+    assert arm.ppo.lr_schedule == walls.lr_schedule and (arm.compile, arm.update_procs, arm.rollout_procs) == (True, 2, 2)
+    assert shipped.algo == "ec-informappo" and shipped.compile and shipped.rollout_procs == 2
+    assert rmappo.algo == "rmappo" and "--compile" not in commands[2]

@@ -176,7 +176,7 @@ def test_runtime_refuses_models_of_another_contract(fresh_actor, tmp_path):
 def test_distillation_fits_the_teacher_and_records_its_rounds(fresh_actor, tmp_path, capsys):
     teacher_pt, _ = fresh_actor
     student_pt = tmp_path / "student.pt"
-    assert main(["distill", "--teacher", str(teacher_pt), "--out", str(student_pt), "--hidden", "16",
+    assert main(["distill", "--teacher", str(teacher_pt), "--out", str(student_pt), "--hidden-dim", "16",
                  "--steps", "4800", "--rounds", "2"]) == 0  # fmt: skip
     log = capsys.readouterr().out
     assert "round 1/2" in log and "round 2/2" in log
@@ -201,17 +201,6 @@ def test_distillation_fits_the_teacher_and_records_its_rounds(fresh_actor, tmp_p
         fitted = torch.nn.functional.mse_loss(torch.tanh(student(*obs)), target).item()
         fresh = torch.nn.functional.mse_loss(torch.tanh(untrained(*obs)), target).item()
     assert fitted < 0.5 * fresh
-
-
-def test_distillation_lr_follows_a_cosine_from_lr_to_lr_final():
-    from swarmnav.export.distill import DistillConfig
-
-    cfg = DistillConfig(rounds=3, epochs_per_round=2, final_epochs=3, lr=2e-3, lr_final=1e-4)
-    lrs = [cfg.lr_at(e) for e in range(3 * 2 + 3)]
-    assert lrs[0] == pytest.approx(2e-3) and lrs[-1] == pytest.approx(1e-4)
-    assert lrs[4] == pytest.approx((2e-3 + 1e-4) / 2)  # the middle epoch of 9
-    assert all(a > b for a, b in zip(lrs, lrs[1:]))
-    assert DistillConfig().lr_at(7) == DistillConfig().lr  # the default is constant
 
 
 @pytest.mark.parametrize(("steps", "rounds", "message"), [("960", "0", "--rounds: 0 is out of range"),

@@ -14,6 +14,7 @@ from swarmnav.train import runner as runner_module
 from swarmnav.train.checkpoint import actor_file_from_checkpoint, load_actor, load_checkpoint
 from swarmnav.train.config import Curriculum, MAPPOConfig, Stage, curriculum_preset
 from swarmnav.train.mappo import MAPPOTrainer
+from swarmnav.train.options import build, flat_options
 from swarmnav.train.policy import TorchPolicy
 from swarmnav.train.runner import TrainingSeeds
 
@@ -23,7 +24,7 @@ PER_UPDATE = 4 * 10  # env steps per update with SMALL
 
 def small_trainer(out, curriculum=None, seed=0, **kw):
     curriculum = curriculum or Curriculum("test", (Stage("easy", 10 * PER_UPDATE),))
-    return MAPPOTrainer(MAPPOConfig(**{**SMALL, **kw}), curriculum, seed, out)
+    return MAPPOTrainer(build(MAPPOConfig, **{**SMALL, **kw}), curriculum, seed, out)
 
 
 def params(module):
@@ -116,7 +117,7 @@ def test_worlds_stepped_by_two_processes_train_what_one_process_trains(tmp_path,
 
 @pytest.mark.parametrize("world", [dict(collision_model="fly-on"), dict(boundary="stop", d_other="centre")])
 def test_the_training_worlds_options_reach_its_worlds_and_survive_a_resume(tmp_path, world):
-    """`--set collision_model=... boundary=... d_other=...` (the gate's arms) are the worlds a run trains in, and
+    """`--collision-model ... --boundary ... --d-other ...` (the gate's arms) are the worlds a run trains in, and
     the worlds it trains in after a resume; the actor file records them."""
     t = small_trainer(tmp_path, **world)
     t.train(max_env_steps=PER_UPDATE, progress_bar=False)
@@ -125,7 +126,7 @@ def test_the_training_worlds_options_reach_its_worlds_and_survive_a_resume(tmp_p
     t.close()
     resumed = MAPPOTrainer.resume(tmp_path)
     for key, value in world.items():
-        assert getattr(resumed.config, key) == value and getattr(resumed.world.config, key) == value
+        assert getattr(resumed.config.world, key) == value and getattr(resumed.world.config, key) == value
     resumed.train(progress_bar=False)
     _, meta = load_actor(tmp_path / "actor.pt")
     assert all(meta["world"][key] == value for key, value in world.items())
@@ -133,9 +134,9 @@ def test_the_training_worlds_options_reach_its_worlds_and_survive_a_resume(tmp_p
 
 
 def test_a_run_written_before_crash_semantics_resumes_in_the_fly_on_world():
-    config = MAPPOConfig(**SMALL).to_dict()
+    config = flat_options(build(MAPPOConfig, **SMALL))  # the flat dict of the builds before the config's parts
     config.pop("collision_model")
-    assert MAPPOConfig.from_dict(config).collision_model == "fly-on"
+    assert MAPPOConfig.from_dict(config).world.collision_model == "fly-on"
     with pytest.raises(SwarmnavError, match="geodesic progress reward"):
         MAPPOConfig.from_dict({**config, "progress_reward": "geodesic"})
 
@@ -197,15 +198,15 @@ def test_fine_tuning_starts_from_another_runs_networks(tmp_path):
     # The command line: the run records where it started, its actor counts both runs' steps, and it resumes.
     from swarmnav.cli import main
 
-    small = [f"--set={k}={v}" for k, v in SMALL.items() if k != "n_worlds"]
+    small = [f"--{k.replace('_', '-')}={v}" for k, v in SMALL.items()]
     out = tmp_path / "cli"
-    argv = ["train", "--curriculum", "none", "--scenario", "easy", "--steps", str(PER_UPDATE), "--worlds", "4", *small,
-            "--set", "entropy_coef=0", "--init-from", str(ckpt), "--out", str(out), "--quiet"]  # fmt: skip
+    argv = ["train", "--curriculum", "none", "--scenario", "easy", "--steps", str(PER_UPDATE), *small,
+            "--entropy-coef", "0", "--init-from", str(ckpt), "--out", str(out), "--quiet"]  # fmt: skip
     assert main(argv) == 0
     _, meta = load_actor(out / "actor.pt")
     assert meta["trained_env_steps"] == 2 * PER_UPDATE
     run = load_checkpoint(out / "checkpoint.pt")["config"]
-    assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["entropy_coef"] == 0.0
+    assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["ppo"]["entropy_coef"] == 0.0
 
 
 def test_a_fine_tune_with_the_stall_memory_starts_with_the_actions_of_the_run_without_it(tmp_path):
@@ -364,7 +365,7 @@ def test_death_masking_a_crashed_agents_steps_move_neither_loss(tmp_path):
 
 def test_the_worlds_placement_is_trained_on_recorded_and_resumed(tmp_path):
     curriculum = Curriculum("test", (Stage("hard", 2 * PER_UPDATE),))
-    t = MAPPOTrainer(MAPPOConfig(**SMALL), curriculum, 0, tmp_path, placement="uniform")
+    t = MAPPOTrainer(build(MAPPOConfig, **SMALL), curriculum, 0, tmp_path, placement="uniform")
     t.train(max_env_steps=PER_UPDATE, progress_bar=False)
     assert t.world.config.obstacle_placement == "uniform"
     t.close()
@@ -391,7 +392,7 @@ class RandomPolicy:
 def test_short_training_clearly_beats_a_random_policy(tmp_path):
     """A real learning check: 96k env steps on a light scenario (about a minute on 2 cores)."""
     curriculum = Curriculum("learn", (Stage("easy", 96_000),))
-    cfg = MAPPOConfig(n_worlds=32, buffer_size=32 * 50 * 5)
+    cfg = build(MAPPOConfig, n_worlds=32, buffer_size=32 * 50 * 5)
     trainer = MAPPOTrainer(cfg, curriculum, 0, tmp_path, n_uavs=3)
     actor_path = trainer.train(progress_bar=False)
     trainer.close()
@@ -426,4 +427,64 @@ def test_training_seeds_replay_failed_scenarios_and_draw_plainly_without_replay(
     seeds.record([_episode(s, [False], [0]) for s in (1, 2, 3, 4)])
     assert seeds.pool == [2, 3, 4]  # the newest failures
     with pytest.raises(SwarmnavError, match="replay_failed must be in"):
-        MAPPOConfig(replay_failed=1.0)
+        build(MAPPOConfig, replay_failed=1.0)
+
+
+# -- checkpoints written before the config's parts -----------------------------------------------
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def committed(pattern: str) -> list:
+    import subprocess
+
+    names = subprocess.run(["git", "ls-files", pattern], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return [ROOT / name for name in names.split() if (ROOT / name).is_file()]
+
+
+def test_every_committed_training_checkpoint_reads_its_flat_config_into_the_parts():
+    paths = committed("policies/**checkpoint.pt")
+    assert len(paths) >= 10
+    for path in paths:
+        stored = torch.load(path, map_location="cpu", weights_only=False, mmap=True)["config"]
+        if stored.get("progress_reward", "euclidean") != "euclidean":  # a reward swarmnav no longer has: refused
+            with pytest.raises(SwarmnavError, match="geodesic progress reward"):
+                MAPPOConfig.from_dict(stored)
+            continue
+        config = MAPPOConfig.from_dict(stored)
+        assert "ppo" not in stored and "world" not in stored  # written flat, before the parts
+        for name, value in stored.items():  # every stored field lands on the option of its name
+            if name not in ("anneal_lr", "value_norm", "progress_reward"):  # what saved_config maps or drops
+                assert flat_options(config)[name] == value, (path, name)
+        assert MAPPOConfig.from_dict(config.to_dict()) == config  # and this build's nested dict reads back the same
+
+
+def test_every_committed_actor_file_still_loads():
+    from swarmnav.cli import load_policy
+
+    paths = committed("policies/**actor.pt")
+    assert len(paths) >= 10
+    world = scenario_config("easy")
+    for path in paths:
+        assert load_policy(str(path), world) is not None, path
+
+
+def test_a_committed_checkpoint_written_flat_resumes_and_saves_its_config_nested(tmp_path):
+    """policies/training/ft9b-replay-event: a fine-tune with replayed failures, written before crash semantics (so
+    its world is fly-on) and before the config's parts; it resumes exactly where it stopped, for one update."""
+    import shutil
+
+    source = ROOT / "policies/training/ft9b-replay-event/checkpoint.pt"
+    shutil.copy2(source, tmp_path / "checkpoint.pt")
+    trainer = MAPPOTrainer.resume(tmp_path, torch_threads=1)
+    try:
+        config, start = trainer.config, trainer.progress.env_steps
+        assert (config.ppo.actor_lr, config.ppo.critic_lr, config.world.replay_failed) == (5e-5, 2e-4, 0.5)
+        assert config.world.collision_model == "fly-on" and trainer.world.config.collision_model == "fly-on"
+        assert start == 640_000 and trainer.world.n_worlds == 64
+        trainer.train(max_env_steps=start + 1, progress_bar=False)  # one update: 100 steps of its 64 worlds
+        assert trainer.progress.env_steps == start + 6400
+    finally:
+        trainer.close()
+    saved = load_checkpoint(tmp_path / "checkpoint.pt")["config"]
+    assert saved["world"]["collision_model"] == "fly-on" and saved["ppo"]["actor_lr"] == 5e-5
+    assert MAPPOConfig.from_dict(saved) == config

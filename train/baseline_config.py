@@ -1,9 +1,9 @@
 """Hyperparameters of the paper's baselines (RMAPPO, RMADDPG, RMATD3), one dataclass per algorithm.
 
-Table 1 gives gamma, the learning rates, the hidden width and the minibatch; RMAPPO keeps every
-other PPO setting of `MAPPOConfig`, so that it differs from EC-InforMAPPO only in its networks
-(flat observation and GRUs instead of graph attention). The off-policy fields take the standard
-values of the MADDPG / TD3 literature. docs/BASELINES.md gives the reasons.
+Table 1 gives gamma, the learning rates, the hidden width and the minibatch. RMAPPO holds the same PPOConfig as
+EC-InforMAPPO, so that the two differ only in their networks (flat observation and GRUs instead of graph attention);
+every algorithm holds the same TrainingWorldConfig. The off-policy fields take the standard values of the MADDPG /
+TD3 literature. docs/BASELINES.md gives the reasons.
 """
 
 from __future__ import annotations
@@ -11,47 +11,36 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.train.config import PPOConfig, TrainingWorldConfig, saved_config
+from swarmnav.train.options import build, check_options, option, part
+
+
+def _flat_observation_world(algo: str, world: TrainingWorldConfig) -> None:
+    if world.stall_horizon_s:
+        raise SwarmnavError(f"{algo} observes the flat observation, which has no stall memory: stall_horizon_s must be "
+                            f"0, got {world.stall_horizon_s}")  # fmt: skip
 
 
 @dataclass
 class RMAPPOConfig:
-    algo: str = "rmappo"
-    # Table 1
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_ratio: float = 0.2
-    actor_lr: float = 3e-4
-    critic_lr: float = 1e-3
-    hidden_dim: int = 64
-    minibatch_size: int = 1024  # agent transitions per minibatch, as whole chunks (102 chunks of 10)
-    buffer_size: int = 32000  # agent transitions per update = n_worlds * rollout_steps * n_agents
-    # As MAPPOConfig (the MAPPO defaults), so that RMAPPO and EC-InforMAPPO differ only in their networks
-    n_worlds: int = 64
-    ppo_epochs: int = 5
-    entropy_coef: float = 0.005
-    value_loss_coef: float = 1.0
-    max_grad_norm: float = 10.0
-    huber_delta: float = 10.0
-    value_clip: float = 0.2
-    advantage_norm: bool = True
-    lr_schedule: str = "constant"  # see MAPPOConfig
+    algo: str = option("rmappo", "recurrent MAPPO on the flat observation", choices=("rmappo",))
+    ppo: PPOConfig = part(PPOConfig)
+    world: TrainingWorldConfig = part(TrainingWorldConfig)
+    hidden_dim: int = option(64, "hidden width of the actor and the critic (Table 1)", low=1, high=4096)
+    n_worlds: int = option(64, "worlds stepped in parallel", low=1, high=4096)
     # Recurrence (marlbenchmark/on-policy's rmappo: data_chunk_length 10, one GRU layer)
-    chunk_length: int = 10  # BPTT chunk, env steps; a rollout is cut into chunks of this length
-    k: int = 24  # graph slots flattened into the observation
-    torch_threads: int = 1
-    device: str = "auto"
+    chunk_length: int = option(10, "BPTT chunk, env steps: a rollout is cut into chunks of this length", low=1)
+    k: int = option(24, "graph slots flattened into the observation", low=1)
+    torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
+    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU", speed=True)
 
     def __post_init__(self) -> None:
-        if self.algo != "rmappo":
-            raise SwarmnavError(f"RMAPPOConfig is for rmappo, got {self.algo!r}")
-        if self.lr_schedule not in ("curriculum", "stage", "constant"):
-            raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
-        if self.chunk_length < 1:
-            raise SwarmnavError(f"chunk_length must be at least 1, got {self.chunk_length}")
+        check_options(self)
+        _flat_observation_world(self.algo, self.world)
 
     def rollout_steps(self, n_agents: int) -> int:
         """Env steps per world per update: buffer_size's share, rounded down to whole chunks (at least one)."""
-        steps = self.buffer_size // (self.n_worlds * n_agents)
+        steps = self.ppo.buffer_size // (self.n_worlds * n_agents)
         return max(self.chunk_length, steps // self.chunk_length * self.chunk_length)
 
     def to_dict(self) -> dict:
@@ -59,44 +48,52 @@ class RMAPPOConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> RMAPPOConfig:
-        return cls(**data)
+        return saved_config(cls, data)
 
 
 @dataclass
 class RMADDPGConfig:
-    algo: str = "rmaddpg"
+    algo: str = option("rmaddpg", "recurrent MADDPG (rmatd3: with TD3's three changes)", choices=("rmaddpg", "rmatd3"))
+    world: TrainingWorldConfig = part(TrainingWorldConfig)
     # Table 1
-    gamma: float = 0.99
-    actor_lr: float = 3e-4
-    critic_lr: float = 1e-3
-    hidden_dim: int = 64
-    minibatch_size: int = 1024  # agent transitions per gradient step, as whole chunks: 1024 // (10 x 5) = 20 chunks
+    gamma: float = option(0.99, "discount factor (Table 1)", low=0.0, high=1.0)
+    actor_lr: float = option(3e-4, "the actor's Adam learning rate (Table 1)", low=0.0)
+    critic_lr: float = option(1e-3, "the critic's Adam learning rate (Table 1)", low=0.0)
+    hidden_dim: int = option(64, "hidden width of the actor and the critic (Table 1)", low=1, high=4096)
+    minibatch_size: int = option(1024, "agent transitions per gradient step, as whole chunks: 1024 // (10 x 5) = 20 "
+                                 "chunks", low=1)  # fmt: skip
     # MADDPG / TD3 literature
-    tau: float = 0.005  # soft target update, p' <- tau p + (1 - tau) p'
-    exploration_noise: float = 0.1  # std of the Gaussian added to the actor's action while collecting
-    max_grad_norm: float = 10.0  # marlbenchmark/off-policy
-    replay_size: int = 100_000  # env steps kept (1,000 full episodes); about 1.2 GB with 5 UAVs and K = 24
-    random_warmup_env_steps: int = 10_000  # uniform random actions first (TD3's start steps); learning starts after
+    tau: float = option(0.005, "soft target update, p' <- tau p + (1 - tau) p'", low=0.0, high=1.0)
+    exploration_noise: float = option(0.1, "std of the Gaussian added to the actor's action while collecting",
+                                      low=0.0)  # fmt: skip
+    max_grad_norm: float = option(10.0, "each network's gradient is clipped to this norm (marlbenchmark/off-policy)",
+                                  low=0.0)  # fmt: skip
+    replay_size: int = option(100_000, "env steps the replay keeps (1,000 full episodes; about 1.2 GB with 5 UAVs "
+                              "and K = 24)", low=1)  # fmt: skip
+    random_warmup_env_steps: int = option(10_000, "uniform random actions first (TD3's start steps); learning "
+                                          "starts after", low=0)  # fmt: skip
     # Sequences (stored hidden states plus a burn-in, R2D2 style)
-    chunk_length: int = 10  # env steps a sampled sequence trains on (as RMAPPO's chunk)
-    burn_in: int = 10  # env steps replayed before the chunk, without loss, to refresh the stored hidden state
+    chunk_length: int = option(10, "env steps a sampled sequence trains on", low=1)
+    burn_in: int = option(10, "env steps replayed before the chunk, without loss, to refresh the stored hidden state",
+                          low=0)  # fmt: skip
     # Data collection: env steps per gradient step is the update-to-data knob (docs/BASELINES.md)
-    n_worlds: int = 16
-    # one gradient step per 100 env steps: MADDPG's own code (an update every 100 steps, batch 1024) and
-    # marlbenchmark/off-policy's recurrent runner (one per episode, here 100 steps); 16 before (docs/BASELINES.md "Speed")
-    env_steps_per_gradient_step: int = 100
-    steps_per_iteration: int = 100  # steps of all worlds between log rows (1,600 env steps)
-    k: int = 24
-    torch_threads: int = 1
-    device: str = "auto"
+    n_worlds: int = option(16, "worlds stepped in parallel", low=1, high=4096)
+    env_steps_per_gradient_step: int = option(100, "env steps collected per gradient step (100: MADDPG's own code, an "
+                                              "update every 100 steps, and marlbenchmark's one per episode; 16 before, "
+                                              "docs/BASELINES.md Speed)", low=1)  # fmt: skip
+    steps_per_iteration: int = option(100, "steps of all worlds between log rows (1,600 env steps)", low=1)
+    k: int = option(24, "graph slots flattened into the observation", low=1)
+    torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
+    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU", speed=True)
 
     def __post_init__(self) -> None:
-        if self.algo not in ("rmaddpg", "rmatd3"):
-            raise SwarmnavError(f"unknown off-policy algorithm {self.algo!r}: rmaddpg or rmatd3")
+        check_options(self)
+        _flat_observation_world(self.algo, self.world)
+        if self.world.replay_failed:
+            raise SwarmnavError(f"{self.algo} draws every training scenario fresh: replay_failed must be 0, got "
+                                f"{self.world.replay_failed}")  # fmt: skip
         if self.replay_size < self.n_worlds * (self.burn_in + self.chunk_length + 1):
             raise SwarmnavError(f"replay_size {self.replay_size} cannot hold one sequence per world; raise it")
-        if self.env_steps_per_gradient_step < 1:
-            raise SwarmnavError("env_steps_per_gradient_step must be at least 1")
 
     @property
     def td3(self) -> bool:
@@ -110,32 +107,24 @@ class RMADDPGConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> RMADDPGConfig:
-        data = dict(data)
-        return (RMATD3Config if data.get("algo") == "rmatd3" else RMADDPGConfig)(**data)
+        return saved_config(RMATD3Config if data.get("algo") == "rmatd3" else RMADDPGConfig, data)
 
 
 @dataclass
 class RMATD3Config(RMADDPGConfig):
     """RMADDPG plus TD3's three changes (Fujimoto et al. 2018 defaults, as MATD3 uses them)."""
 
-    algo: str = "rmatd3"
-    policy_noise: float = 0.2  # std of the smoothing noise on target actions (action units, [-1, 1])
-    noise_clip: float = 0.5  # the smoothing noise is clipped to +-noise_clip
-    policy_delay: int = 2  # one actor (and target) update per policy_delay critic updates
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.algo != "rmatd3":
-            raise SwarmnavError(f"RMATD3Config is for rmatd3, got {self.algo!r}")
-        if self.policy_delay < 1:
-            raise SwarmnavError(f"policy_delay must be at least 1, got {self.policy_delay}")
+    algo: str = option("rmatd3", "recurrent MATD3", choices=("rmatd3",))
+    policy_noise: float = option(0.2, "std of the smoothing noise on target actions (action units, [-1, 1])", low=0.0)
+    noise_clip: float = option(0.5, "the smoothing noise is clipped to +-noise_clip", low=0.0)
+    policy_delay: int = option(2, "one actor (and target) update per policy_delay critic updates", low=1)
 
 
 BASELINE_CONFIGS = {"rmappo": RMAPPOConfig, "rmaddpg": RMADDPGConfig, "rmatd3": RMATD3Config}
 
 
 def baseline_config(algo: str, **overrides) -> RMAPPOConfig | RMADDPGConfig:
-    """The default configuration of a baseline, with overrides."""
+    """The default configuration of a baseline, with overrides (options by name, wherever they sit)."""
     if algo not in BASELINE_CONFIGS:
         raise SwarmnavError(f"unknown baseline {algo!r}: choose rmappo, rmaddpg or rmatd3")
-    return BASELINE_CONFIGS[algo](**overrides)
+    return build(BASELINE_CONFIGS[algo], **overrides)

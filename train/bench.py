@@ -142,7 +142,7 @@ def bench_train(
         **{key: eager[key] for key in EAGER_FIGURES},
         "torch_threads": config.torch_threads,
         "n_worlds": config.n_worlds,
-        "ppo_epochs": config.ppo_epochs,
+        "ppo_epochs": config.ppo.ppo_epochs,
     }
     if compile:
         figures["compiled"] = timings["compiled"]
@@ -203,7 +203,7 @@ def bench_baseline_train(algo: str, seconds: float = 60.0, scenario: str = "hard
                     "gradient_step_ms": (time.perf_counter() - t0) / 20 * 1000,
                 })  # fmt: skip
             else:
-                figures["ppo_epochs"] = config.ppo_epochs
+                figures["ppo_epochs"] = config.ppo.ppo_epochs
         finally:
             trainer.close()
     return figures

@@ -90,7 +90,7 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
             "world": dataclasses.asdict(
                 dataclasses.replace(
                     scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement")),
-                    stall_horizon_s=cfg.stall_horizon_s,
+                    stall_horizon_s=cfg.world.stall_horizon_s,
                 )
             ),
             "trained_env_steps": cfg.init_env_steps + payload["progress"]["env_steps"],

@@ -12,98 +12,110 @@ from dataclasses import asdict, dataclass, field
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import self_dim
 from swarmnav.sim_hil.scenario import BOUNDARIES, COLLISION_MODELS, COLLISION_REWARDS, D_OTHER_MEASURES
+from swarmnav.train.options import build, check_options, derived, flatten_saved, option, part
 
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
 BASELINE_ALGORITHMS = ("rmappo", "rmaddpg", "rmatd3")
 ALGORITHMS = GRAPH_ALGORITHMS + BASELINE_ALGORITHMS
+LR_SCHEDULES = ("constant", "curriculum", "stage")
+
+
+@dataclass
+class TrainingWorldConfig:
+    """The world and reward every algorithm trains in (sim_hil.scenario.WorldConfig's training fields) and how its
+    scenarios are drawn. Evaluation flies the paper's world whatever these say (docs/GATE.md)."""
+
+    collision_model: str = option("crash", "crash: a UAV's flight ends at its first collision (the paper's world); "
+                                  "fly-on: it flies on (docs/WORLD.md)", choices=COLLISION_MODELS)  # fmt: skip
+    boundary: str = option("collision", "the arena walls: a collision, or a stop without penalty", choices=BOUNDARIES)
+    d_other: str = option("surface", "the safety term's distance to the other UAVs: between surfaces, or between "
+                          "centres (the paper's d_ij)", choices=D_OTHER_MEASURES)  # fmt: skip
+    collision_reward: str = option("event", "event: -100 when a contact begins; contact: -100 for every step in "
+                                   "contact (docs/TRAINING.md)", choices=COLLISION_REWARDS)  # fmt: skip
+    replay_failed: float = option(0.0, "probability that a new episode replays a recent training scenario in which "
+                                  "some UAV failed (after Prioritized Level Replay, train/runner.py TrainingSeeds); 0 "
+                                  "draws every scenario fresh", low=0.0)  # fmt: skip
+    stall_horizon_s: float = option(0.0, "the observation's stall memory, s (runtime/graph.py stall_update): 0 is the "
+                                    "paper's memoryless observation; a horizon adds the self feature 'stall' (graph "
+                                    "actors only)", low=0.0)  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_options(self)
+        if not self.replay_failed < 1.0:
+            raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
+
+
+@dataclass
+class PPOConfig:
+    """PPO's hyperparameters, shared by EC-InforMAPPO / InforMAPPO (MAPPOConfig) and RMAPPO (RMAPPOConfig), so that
+    those differ only in their networks: Table 1 where the paper names them, MAPPO's defaults (marlbenchmark/on-policy)
+    elsewhere."""
+
+    gamma: float = option(0.99, "discount factor (Table 1)", low=0.0, high=1.0)
+    gae_lambda: float = option(0.95, "GAE lambda (Table 1)", low=0.0, high=1.0)
+    clip_ratio: float = option(0.2, "PPO's clip of the probability ratio (Table 1)", low=0.0)
+    actor_lr: float = option(3e-4, "the actor's Adam learning rate (Table 1)", low=0.0)
+    critic_lr: float = option(1e-3, "the critic's Adam learning rate (Table 1)", low=0.0)
+    minibatch_size: int = option(1024, "agent transitions per minibatch, rounded to whole env steps (RMAPPO: whole "
+                                 "chunks; rmaddpg/rmatd3: per gradient step)", low=1)  # fmt: skip
+    buffer_size: int = option(32000, "agent transitions per update = n_worlds x rollout steps x UAVs (Table 1: "
+                              "32768)", low=1)  # fmt: skip
+    ppo_epochs: int = option(5, "passes over each rollout", low=1)
+    entropy_coef: float = option(0.005, "weight of the entropy bonus", low=0.0)
+    value_loss_coef: float = option(1.0, "weight of the value loss", low=0.0)
+    max_grad_norm: float = option(10.0, "each network's gradient is clipped to this norm", low=0.0)
+    huber_delta: float = option(10.0, "the value loss's Huber delta (normalised returns)", low=0.0)
+    value_clip: float = option(0.2, "clip of the value's change per update (normalised returns)", low=0.0)
+    advantage_norm: bool = option(True, "normalise the advantages of each rollout")
+    lr_schedule: str = option("constant", "constant (MAPPO's default, and ours: +3.8 points of validation success on "
+                              "easy, +2.1 on hard against the decay, docs/TRAINING.md); curriculum: a linear decay to "
+                              "5 % over the whole run; stage: the decay restarts in every stage (it starved the short "
+                              "easy stage)", choices=LR_SCHEDULES)  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_options(self)
 
 
 @dataclass
 class MAPPOConfig:
-    algo: str = "ec-informappo"
-    # Table 1
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_ratio: float = 0.2
-    actor_lr: float = 3e-4
-    critic_lr: float = 1e-3
-    gnn_layers: int = 2
-    hidden_dim: int = 64
-    attention_heads: int = 1  # the paper's single head; more heads attend to several neighbours at once
-    minibatch_size: int = 1024  # agent transitions per minibatch (rounded to whole env steps)
-    buffer_size: int = 32000  # agent transitions per update = n_worlds * rollout_steps * n_agents (Table 1: 32768)
-    # Left open by the paper (MAPPO defaults unless noted)
-    n_worlds: int = 64  # worlds stepped in parallel; 64 x 100 steps x 5 agents = buffer_size
-    ppo_epochs: int = 5
-    entropy_coef: float = 0.005
-    value_loss_coef: float = 1.0
-    max_grad_norm: float = 10.0
-    huber_delta: float = 10.0
-    value_norm: bool = True
-    value_clip: float = 0.2
-    advantage_norm: bool = True
-    # Learning-rate schedule: "constant" (MAPPO's default, and ours since the gate: +3.8 points of validation success
-    # on easy and +2.1 on hard against the decay, docs/TRAINING.md); "curriculum" decays linearly to 5 % over the
-    # whole curriculum; "stage" restarts the decay in every stage (it starved the short easy stage).
-    lr_schedule: str = "constant"
-    # The training worlds' collision reward (WorldConfig.collision_reward): "event" pays -100 when a contact begins,
-    # "contact" for every step in contact. Evaluation is the same either way. docs/TRAINING.md.
-    collision_reward: str = "event"
-    # The training world's collision model, walls and safety distance (WorldConfig.collision_model, boundary,
-    # d_other; docs/GATE.md). "crash" ends a UAV's flight at its first collision, as the paper's world.
-    collision_model: str = "crash"
-    boundary: str = "collision"
-    d_other: str = "surface"
-    # Probability that a new training episode replays a recent training scenario in which some UAV failed
-    # (train/runner.py TrainingSeeds, after Prioritized Level Replay); 0 draws every scenario fresh. docs/TRAINING.md.
-    replay_failed: float = 0.0
-    # The observation's stall memory (WorldConfig.stall_horizon_s, runtime/graph.py stall_update): 0 is the paper's
-    # memoryless observation; a horizon in seconds adds the self feature "stall". A fine-tune from a run without it
-    # starts with that input's weights at zero (the same actions). docs/TRAINING.md, "Decisions".
-    stall_horizon_s: float = 0.0
-    k: int = 24  # graph slots (docs/WORLD.md: neighbourhood statistics of the hard scenario)
-    torch_threads: int = 1  # measured as fast as 2 on this 2-core machine (docs/TRAINING.md)
-    device: str = "auto"  # "auto" uses CUDA when a GPU is present, else CPU
-    # torch.compile the PPO minibatch (forward, losses and backward) and use the fused Adam: faster updates after a
-    # one-time compile at the start of a process (docs/TRAINING.md "Speed"); needs a C++ compiler on CPU.
-    compile: bool = False
-    # Processes sharing each PPO update: 1 runs it in the trainer's process; 2 runs the critic's half in a worker
-    # process at the same time as the actor's (train/parallel_update.py), the same update on both cores of a 2-core
-    # machine (docs/TRAINING.md "Speed"). CPU only.
-    update_procs: int = 1
-    # Processes stepping the rollout's worlds: 1 steps them in the trainer's process; 2 steps half of them in a worker
-    # process at the same time (sim_hil/parallel_world.py), the same numbers on both cores (docs/TRAINING.md "Speed").
-    rollout_procs: int = 1
-    # The actor's log_std at the start of the run: None is -0.5 for a fresh run and the loaded value for a
-    # fine-tune (init_from); a number sets it in either case.
-    init_log_std: float | None = None
-    # Fine-tuning (`swarmnav train --init-from`): the training checkpoint whose actor, critic and value
-    # normaliser this run starts from (optimisers and progress start fresh), and the env steps it had trained.
-    init_from: str = ""
-    init_env_steps: int = 0
+    algo: str = option("ec-informappo", "the paper's method (edge-conditioned attention) or InforMAPPO (tied edges)",
+                       choices=GRAPH_ALGORITHMS)  # fmt: skip
+    ppo: PPOConfig = part(PPOConfig)
+    world: TrainingWorldConfig = part(TrainingWorldConfig)
+    # The graph actor and critic (Table 1)
+    gnn_layers: int = option(2, "graph attention layers (Table 1)", low=1, high=64)
+    hidden_dim: int = option(64, "hidden width of the actor and the critic (Table 1)", low=1, high=4096)
+    attention_heads: int = option(1, "attention heads per layer: the paper's single head; more attend to several "
+                                  "neighbours at once", low=1, high=64)  # fmt: skip
+    k: int = option(24, "graph slots per agent (docs/WORLD.md: neighbourhood statistics of the hard scenario)", low=1)
+    n_worlds: int = option(64, "worlds stepped in parallel (64 worlds x 100 steps x 5 UAVs = buffer_size)", low=1,
+                           high=4096)  # fmt: skip
+    init_log_std: float | None = option(None, "the actor's log std at the start: by default -0.5 for a fresh run and "
+                                        "the loaded value for a fine-tune; a number sets it in either case")  # fmt: skip
+    # How fast a run goes, not what it learns (a resumed run may change these): docs/TRAINING.md "Speed"
+    torch_threads: int = option(1, "torch threads (1 trains as fast as 2 on a 2-core machine and leaves a core for a "
+                                "second run)", low=1, high=256, speed=True)  # fmt: skip
+    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU", speed=True)
+    compile: bool = option(False, "torch.compile the PPO minibatch (forward, losses, backward) and use the fused Adam: "
+                           "faster after a compile of a minute or two at the start of a process; needs a C++ compiler "
+                           "on CPU", speed=True)  # fmt: skip
+    update_procs: int = option(1, "processes sharing each PPO update: 2 runs the critic's half in a second process "
+                               "beside the actor's, the same update on two cores (CPU; train/parallel_update.py)",
+                               choices=(1, 2), speed=True)  # fmt: skip
+    rollout_procs: int = option(1, "processes stepping the rollout's worlds: 2 steps half of them in a second "
+                                "process, the same numbers on two cores (sim_hil/parallel_world.py)", choices=(1, 2),
+                                speed=True)  # fmt: skip
+    # Fine-tuning: the training checkpoint whose actor, critic and value normaliser this run starts from (optimisers
+    # and progress start fresh), and the env steps it had trained
+    init_from: str = option("", "fine-tune: start from the actor, critic and value normaliser of a run's "
+                            "checkpoint.pt", metavar="CHECKPOINT")  # fmt: skip
+    init_env_steps: int = derived(0, "the env steps the init_from checkpoint had trained (set by --init-from)")
 
     def __post_init__(self) -> None:
-        if self.lr_schedule not in ("curriculum", "stage", "constant"):
-            raise SwarmnavError(f"unknown lr_schedule {self.lr_schedule!r}: curriculum, stage or constant")
-        if self.collision_reward not in COLLISION_REWARDS:
-            raise SwarmnavError(f"unknown collision_reward {self.collision_reward!r}: {' or '.join(COLLISION_REWARDS)}")
-        for name, allowed in (("collision_model", COLLISION_MODELS), ("boundary", BOUNDARIES),
-                              ("d_other", D_OTHER_MEASURES)):  # fmt: skip
-            if getattr(self, name) not in allowed:
-                raise SwarmnavError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
-        if not 0.0 <= self.replay_failed < 1.0:
-            raise SwarmnavError(f"replay_failed must be in [0, 1), got {self.replay_failed}")
-        if self.update_procs not in (1, 2):
-            raise SwarmnavError(f"update_procs must be 1 or 2 (the actor's and the critic's halves), got {self.update_procs}")
-        if self.rollout_procs not in (1, 2):
-            raise SwarmnavError(f"rollout_procs must be 1 or 2 (the worlds in halves), got {self.rollout_procs}")
+        check_options(self)
         if self.rollout_procs == 2 and self.n_worlds < 2:
             raise SwarmnavError(f"rollout_procs 2 splits the worlds in halves: needs n_worlds >= 2, got {self.n_worlds}")
-        if not self.stall_horizon_s >= 0.0:
-            raise SwarmnavError(f"stall_horizon_s must be 0 (off) or a positive horizon in seconds, got {self.stall_horizon_s}")
-        if self.algo not in GRAPH_ALGORITHMS:
-            raise SwarmnavError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(GRAPH_ALGORITHMS)}")
 
     @property
     def tied_edge(self) -> bool:
@@ -111,28 +123,38 @@ class MAPPOConfig:
 
     @property
     def self_dim(self) -> int:
-        return self_dim(self.stall_horizon_s)
+        return self_dim(self.world.stall_horizon_s)
 
     def rollout_steps(self, n_agents: int) -> int:
-        return max(1, self.buffer_size // (self.n_worlds * n_agents))
+        return max(1, self.ppo.buffer_size // (self.n_worlds * n_agents))
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> MAPPOConfig:
-        """Read a saved config, including those written before lr_schedule existed."""
-        data = dict(data)
-        if "anneal_lr" in data:
-            data["lr_schedule"] = "stage" if data.pop("anneal_lr") else "constant"
-        if "collision_model" not in data:  # written before crash semantics: trained in the fly-on world
-            data["collision_model"] = "fly-on"
-        if data.pop("progress_reward", "euclidean") != "euclidean":  # the geodesic progress reward is gone
-            raise SwarmnavError(
-                "this run trained with the geodesic progress reward, which swarmnav no longer has "
-                "(measured no better than the paper's, docs/TRAINING.md)"
-            )
-        return cls(**data)
+        return saved_config(cls, data)
+
+
+def saved_config(cls: type, data: dict):
+    """The config a checkpoint stored, whichever build wrote it: the one place that maps older vocabularies.
+
+    This build stores the parts nested (``{"ppo": {...}, "world": {...}}``); builds before them stored every field
+    flat, under the same names; both open up to option names. Older still: ``anneal_lr`` before ``lr_schedule``,
+    no ``collision_model`` before crash semantics (a graph run then trained in the fly-on world), the geodesic
+    progress reward (gone), ``value_norm`` (never read: the value normaliser is always on)."""
+    flat = flatten_saved(data)
+    if "anneal_lr" in flat:
+        flat["lr_schedule"] = "stage" if flat.pop("anneal_lr") else "constant"
+    if cls is MAPPOConfig and "collision_model" not in flat:
+        flat["collision_model"] = "fly-on"
+    if flat.pop("progress_reward", "euclidean") != "euclidean":
+        raise SwarmnavError(
+            "this run trained with the geodesic progress reward, which swarmnav no longer has "
+            "(measured no better than the paper's, docs/TRAINING.md)"
+        )
+    flat.pop("value_norm", None)
+    return build(cls, **flat)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarmnav.args import flag_of
 from swarmnav.runtime.errors import SwarmnavError
 
 VALIDATION_SEED = 1_500_000
@@ -32,7 +33,7 @@ STEPS = {"easy": 1_000_000, "hard": 2_000_000}
 class Arm:
     name: str
     what: str  # the one thing this arm changes, in words
-    overrides: tuple[str, ...]  # `--set KEY=VALUE` of MAPPOConfig, on top of BASE_WORLD
+    overrides: tuple[str, ...]  # MAPPOConfig options as KEY=VALUE (given as `--key value`), on top of BASE_WORLD
     lr_schedule: str = "curriculum"  # explicit, so that a later change of a default does not change an arm
     baseline: str | None = None  # the arm it is compared with (same seeds, one change)
     # A second reading of the world that the arm changes: the arm and its baseline are also judged in it, because an
@@ -91,7 +92,7 @@ def train_arm(out: Path, arm: Arm, scenario: str, fast: bool = True) -> Path:
     else:
         overrides = dict(pair.split("=", 1) for pair in BASE_WORLD + arm.overrides)  # the arm's own settings win
         for key, value in overrides.items():
-            args += ["--set", f"{key}={value}"]
+            args += [flag_of(key), value]
         args += ["--lr-schedule", arm.lr_schedule]
     run_swarmnav(*args)
     return actor

@@ -132,15 +132,15 @@ def ppo_step(trainer, policy_loss, entropy, value_loss, ratio, log_ratio, stats:
     """One gradient step of a PPO trainer (its actor, critic and their optimisers) on the joint loss,
     each network's gradient clipped to max_grad_norm, and the minibatch's statistics added to ``stats``."""
     cfg = trainer.config
-    loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_loss_coef * value_loss
+    loss = policy_loss - cfg.ppo.entropy_coef * entropy + cfg.ppo.value_loss_coef * value_loss
     trainer.actor_opt.zero_grad(set_to_none=True)
     trainer.critic_opt.zero_grad(set_to_none=True)
     loss.backward()
-    nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.max_grad_norm)
-    nn.utils.clip_grad_norm_(trainer.critic.parameters(), cfg.max_grad_norm)
+    nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.ppo.max_grad_norm)
+    nn.utils.clip_grad_norm_(trainer.critic.parameters(), cfg.ppo.max_grad_norm)
     trainer.actor_opt.step()
     trainer.critic_opt.step()
-    add_policy_statistics(stats, policy_loss, entropy, ratio, log_ratio, cfg.clip_ratio)
+    add_policy_statistics(stats, policy_loss, entropy, ratio, log_ratio, cfg.ppo.clip_ratio)
     stats["value_loss"] += float(value_loss.detach())
 
 
@@ -149,10 +149,10 @@ def actor_step(trainer, policy_loss, entropy, ratio, log_ratio, stats: dict[str,
     the value loss does not depend on the actor's parameters."""
     cfg = trainer.config
     trainer.actor_opt.zero_grad(set_to_none=True)
-    (policy_loss - cfg.entropy_coef * entropy).backward()
-    nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.max_grad_norm)
+    (policy_loss - cfg.ppo.entropy_coef * entropy).backward()
+    nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.ppo.max_grad_norm)
     trainer.actor_opt.step()
-    add_policy_statistics(stats, policy_loss, entropy, ratio, log_ratio, cfg.clip_ratio)
+    add_policy_statistics(stats, policy_loss, entropy, ratio, log_ratio, cfg.ppo.clip_ratio)
 
 
 def add_policy_statistics(stats: dict[str, float], policy_loss, entropy, ratio, log_ratio, clip_ratio: float) -> None:
@@ -174,7 +174,7 @@ def actor_losses(actor: GraphActor, cfg: MAPPOConfig, self_features, node_featur
     mu = actor(self_features, node_features, edge_features, mask)
     std = actor.std()
     log_prob = squashed_gaussian_log_prob(u, mu, std)
-    policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.clip_ratio, alive)
+    policy_loss, ratio, log_ratio = ppo_policy_loss(log_prob, old_log_prob, advantages, cfg.ppo.clip_ratio, alive)
     return policy_loss, gaussian_entropy(std), ratio, log_ratio
 
 
@@ -182,7 +182,7 @@ def critic_loss(critic: GraphCritic, cfg: MAPPOConfig, self_features, node_featu
                returns, alive, n_agents: int) -> torch.Tensor:  # fmt: skip
     """The critic's part: the clipped value loss on a minibatch of whole env steps (values, returns normalised)."""
     values = critic(self_features, node_features, edge_features, mask, n_agents=n_agents)
-    return clipped_value_loss(values, old_values, returns, cfg.value_clip, cfg.huber_delta, alive)
+    return clipped_value_loss(values, old_values, returns, cfg.ppo.value_clip, cfg.ppo.huber_delta, alive)
 
 
 def minibatch_losses(actor: GraphActor, critic: GraphCritic, cfg: MAPPOConfig, self_features, node_features,
@@ -238,7 +238,7 @@ def policy_and_value_function(
 
 
 def scheduled_lr_fraction(schedule: str, progress: Progress, curriculum: Curriculum) -> float:
-    """The learning-rate multiplier of MAPPOConfig.lr_schedule at this point of the run."""
+    """The learning-rate multiplier of PPOConfig.lr_schedule at this point of the run."""
     if schedule == "stage":
         return max(0.05, 1.0 - progress.stage_env_steps / curriculum.stages[progress.stage].env_steps)
     if schedule == "curriculum":
@@ -273,8 +273,8 @@ class MAPPOTrainer(CurriculumTrainerBase):
         self.critic.to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         fused = True if config.compile else None  # the fused Adam kernel, one op per step instead of one per tensor
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=fused)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5, fused=fused)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.ppo.actor_lr, eps=1e-5, fused=fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.ppo.critic_lr, eps=1e-5, fused=fused)
         # The minibatch's forward pass and losses, compiled into a few fused kernels (and their backward) when asked.
         self._losses = losses_function(self.actor, self.critic, config)
         self._policy_and_value = policy_and_value_function(self.actor, self.critic, config)
@@ -285,6 +285,10 @@ class MAPPOTrainer(CurriculumTrainerBase):
                 raise SwarmnavError(f"update_procs={config.update_procs} runs the critic's update in a second CPU "
                                     f"process; on {self.device.type} use 1")  # fmt: skip
             self._actor_losses = actor_losses_function(self.actor, config)
+
+    @property
+    def rollout_procs(self) -> int:
+        return self.config.rollout_procs
 
     def _tensors(self, graph: NeighbourGraph) -> tuple[torch.Tensor, ...]:
         x = graph.as_inputs()
@@ -334,7 +338,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
             value = self._policy_and_value(*self._tensors(graph), n_agents=N)[2]
             buf["values"][T] = self.value_norm.denormalize(value).cpu().numpy()
         self.graph = graph
-        adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], cfg.gamma, cfg.gae_lambda)
+        adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], cfg.ppo.gamma, cfg.ppo.gae_lambda)
         buf["advantages"], buf["returns"] = adv, ret
         return buf
 
@@ -357,16 +361,16 @@ class MAPPOTrainer(CurriculumTrainerBase):
         data["norm_returns"] = self.value_norm.normalize(returns)
         data["norm_old_values"] = self.value_norm.normalize(data["old_values"])
         adv = data["advantages"]
-        if cfg.advantage_norm:
+        if cfg.ppo.advantage_norm:
             live = adv[flying] if flying.sum() > 1 else adv
             data["advantages"] = (adv - live.mean()) / (live.std() + 1e-8)
-        for opt, lr in ((self.actor_opt, cfg.actor_lr), (self.critic_opt, cfg.critic_lr)):
+        for opt, lr in ((self.actor_opt, cfg.ppo.actor_lr), (self.critic_opt, cfg.ppo.critic_lr)):
             for group in opt.param_groups:
                 group["lr"] = lr * lr_fraction
 
-        mb_steps = max(1, cfg.minibatch_size // N)
+        mb_steps = max(1, cfg.ppo.minibatch_size // N)
         # every epoch's minibatch order, drawn up front (the same draws, in the same order, as one per epoch)
-        perms = [torch.randperm(n_steps, generator=self.action_rng).to(dev) for _ in range(cfg.ppo_epochs)]
+        perms = [torch.randperm(n_steps, generator=self.action_rng).to(dev) for _ in range(cfg.ppo.ppo_epochs)]
         minibatches = [perm[s : s + mb_steps] for perm in perms for s in range(0, n_steps - mb_steps + 1, mb_steps)]
 
         def flat(name: str, idx: torch.Tensor) -> torch.Tensor:
@@ -384,7 +388,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
             if self._critic_proc is None:
                 self._critic_proc = CriticProcess(cfg, self.critic, critic_loss_function)
             critic_data = {name: data[name] for name in CRITIC_INPUTS}
-            self._critic_proc.start(critic_data, minibatches, N, cfg.critic_lr * lr_fraction, self.critic_opt.state_dict())
+            self._critic_proc.start(critic_data, minibatches, N, cfg.ppo.critic_lr * lr_fraction, self.critic_opt.state_dict())
             for idx in minibatches:
                 policy_loss, entropy, ratio, log_ratio = self._actor_losses(*(flat(n, idx) for n in ACTOR_INPUTS))
                 actor_step(self, policy_loss, entropy, ratio, log_ratio, stats)
@@ -403,7 +407,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
         if self.world is None:
             self._open_stage(self.progress.stage)
         buf = self._rollout()
-        stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
+        stats = self._update(buf, scheduled_lr_fraction(self.config.ppo.lr_schedule, self.progress, self.curriculum))
         stats["action_std"] = float(self.actor.std().mean().detach())
         return buf["rewards"].shape[0] * self.world.n_worlds, stats
 
@@ -428,10 +432,10 @@ class MAPPOTrainer(CurriculumTrainerBase):
                     f"{path}: cannot fine-tune from it: its {name} is {getattr(theirs, name)!r}, this run's is "
                     f"{getattr(self.config, name)!r}"
                 )
-        if theirs.stall_horizon_s > 0 and self.config.stall_horizon_s == 0:
+        if theirs.world.stall_horizon_s > 0 and self.config.world.stall_horizon_s == 0:
             raise SwarmnavError(f"{path}: cannot fine-tune from it: it observes the stall memory (stall_horizon_s "
-                                f"{theirs.stall_horizon_s}), this run does not")  # fmt: skip
-        widen = theirs.stall_horizon_s == 0 and self.config.stall_horizon_s > 0
+                                f"{theirs.world.stall_horizon_s}), this run does not")  # fmt: skip
+        widen = theirs.world.stall_horizon_s == 0 and self.config.world.stall_horizon_s > 0
         for name in ("actor", "critic", "value_norm"):
             state = ckpt[name]
             if widen and name != "value_norm":

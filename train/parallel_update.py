@@ -41,7 +41,7 @@ def _critic_worker(conn, config, critic: nn.Module, value_loss_of: Callable) -> 
 
         inductor_config.compile_threads = 1  # a daemonic process may not start a compile pool
     value_loss = value_loss_of(critic, config)
-    opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, eps=1e-5, fused=True if config.compile else None)
+    opt = torch.optim.Adam(critic.parameters(), lr=config.ppo.critic_lr, eps=1e-5, fused=True if config.compile else None)
     data: dict[str, torch.Tensor] = {}
     try:
         while True:
@@ -64,8 +64,8 @@ def _critic_worker(conn, config, critic: nn.Module, value_loss_of: Callable) -> 
                 inputs = [data[name][idx].reshape((-1,) + data[name].shape[2:]) for name in CRITIC_INPUTS]
                 loss = value_loss(*inputs, n_agents=n_agents)
                 opt.zero_grad(set_to_none=True)
-                (config.value_loss_coef * loss).backward()
-                nn.utils.clip_grad_norm_(critic.parameters(), config.max_grad_norm)
+                (config.ppo.value_loss_coef * loss).backward()
+                nn.utils.clip_grad_norm_(critic.parameters(), config.ppo.max_grad_norm)
                 opt.step()
                 total += float(loss.detach())
             conn.send(("ok", total / max(len(minibatches), 1), opt.state_dict()))

@@ -79,8 +79,8 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim).to(self.device)
         self.critic = RecurrentValueCritic(self.n_agents * self.obs_dim, config.hidden_dim).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.ppo.actor_lr, eps=1e-5)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.ppo.critic_lr, eps=1e-5)
         self._reset_memory()
 
     # -- worlds ---------------------------------------------------------------------------------
@@ -140,6 +140,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
                 buf["dones"][t] = step.done[:, None] | (buf["alive"][t] > 0) & ~alive  # no bootstrap past a crash
                 self.first = step.done.astype(np.float32)
                 self.recent.extend(r for _, r in step.finished)
+                self.seeds.record(r for _, r in step.finished)
                 graph = step.graph
             # Bootstrap value of the step after the rollout; its hidden-state update belongs to the next rollout.
             _, central = self._observe(graph)
@@ -147,7 +148,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
             value, _ = self.critic.step(central, self.critic_h, first)
             buf["values"][T] = self.value_norm.denormalize(value).cpu().numpy().reshape(B, N)
         self.graph = graph
-        adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], cfg.gamma, cfg.gae_lambda)
+        adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], cfg.ppo.gamma, cfg.ppo.gae_lambda)
         buf["advantages"], buf["returns"] = adv, ret
         return buf
 
@@ -160,7 +161,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         self.value_norm.update(data["returns"][flying] if flying.any() else data["returns"])
         data["norm_returns"] = self.value_norm.normalize(data["returns"])
         data["norm_old_values"] = self.value_norm.normalize(data["old_values"])
-        if cfg.advantage_norm:
+        if cfg.ppo.advantage_norm:
             adv = data["advantages"]
             live = adv[flying] if flying.sum() > 1 else adv
             data["advantages"] = (adv - live.mean()) / (live.std() + 1e-8)
@@ -192,27 +193,28 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
     def _update(self, buf: dict[str, np.ndarray], lr_fraction: float) -> dict[str, float]:
         cfg = self.config
         data = self._chunk_tensors(buf)
-        for opt, lr in ((self.actor_opt, cfg.actor_lr), (self.critic_opt, cfg.critic_lr)):
+        for opt, lr in ((self.actor_opt, cfg.ppo.actor_lr), (self.critic_opt, cfg.ppo.critic_lr)):
             for group in opt.param_groups:
                 group["lr"] = lr * lr_fraction
         T = buf["rewards"].shape[0]
         n_chunks = (T // cfg.chunk_length) * cfg.n_worlds * self.n_agents
-        mb_chunks = min(n_chunks, max(1, cfg.minibatch_size // cfg.chunk_length))
+        mb_chunks = min(n_chunks, max(1, cfg.ppo.minibatch_size // cfg.chunk_length))
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
         count = 0
-        for _ in range(cfg.ppo_epochs):
+        for _ in range(cfg.ppo.ppo_epochs):
             perm = torch.randperm(n_chunks, generator=self.action_rng).to(self.device)
             for begin in range(0, n_chunks - mb_chunks + 1, mb_chunks):
                 out = self._chunk_forward(data, perm[begin : begin + mb_chunks])
                 std = self.actor.std()
                 log_prob = squashed_gaussian_log_prob(out["u"], out["mu"], std)
                 policy_loss, ratio, log_ratio = ppo_policy_loss(
-                    log_prob, out["log_prob"], out["advantages"], cfg.clip_ratio, out["alive"]
+                    log_prob, out["log_prob"], out["advantages"], cfg.ppo.clip_ratio, out["alive"]
                 )
                 entropy = gaussian_entropy(std)
                 value_loss = clipped_value_loss(
-                    out["values"], out["norm_old_values"], out["norm_returns"], cfg.value_clip, cfg.huber_delta, out["alive"]
-                )
+                    out["values"], out["norm_old_values"], out["norm_returns"], cfg.ppo.value_clip, cfg.ppo.huber_delta,
+                    out["alive"],
+                )  # fmt: skip
                 ppo_step(self, policy_loss, entropy, value_loss, ratio, log_ratio, stats)
                 count += 1
         stats = {k: v / max(count, 1) for k, v in stats.items()}
@@ -224,7 +226,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         if self.world is None:
             self._open_stage(self.progress.stage)
         buf = self._rollout()
-        stats = self._update(buf, scheduled_lr_fraction(self.config.lr_schedule, self.progress, self.curriculum))
+        stats = self._update(buf, scheduled_lr_fraction(self.config.ppo.lr_schedule, self.progress, self.curriculum))
         return buf["rewards"].shape[0] * self.config.n_worlds, stats
 
     # -- checkpoints ---------------------------------------------------------------------------

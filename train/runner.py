@@ -182,8 +182,8 @@ class CurriculumTrainerBase:
         self.device = torch_device(config.device)
         self.progress = Progress()
         self.seed_rng = np.random.default_rng(seed)
-        # the training scenarios' seeds; MAPPOConfig.replay_failed replays failed ones (the baselines' configs have none)
-        self.seeds = TrainingSeeds(self.seed_rng, getattr(config, "replay_failed", 0.0))
+        # the training scenarios' seeds (replay_failed replays failed ones)
+        self.seeds = TrainingSeeds(self.seed_rng, config.world.replay_failed)
         self.action_rng = torch.Generator().manual_seed(seed + 1)
         self.world: BatchedWorld | ParallelWorld | None = None
         self.graph: NeighbourGraph | None = None
@@ -191,19 +191,16 @@ class CurriculumTrainerBase:
 
     @property
     def rollout_procs(self) -> int:
-        """Processes that step the training worlds (MAPPOConfig.rollout_procs; the baselines' configs have none)."""
-        return getattr(self.config, "rollout_procs", 1)
+        """Processes that step the training worlds: one here; a trainer whose config has rollout_procs overrides it."""
+        return 1
 
     def world_config(self, stage: int) -> WorldConfig:
+        """The stage's scenario in the world and reward of the config's TrainingWorldConfig (every algorithm has one)."""
         config = scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
-        # the training reward's collision term (MAPPOConfig.collision_reward; the baselines' configs have none),
-        # the observation's stall memory (MAPPOConfig.stall_horizon_s; the baselines observe none) and the world's
-        # collision model, walls and d_other (MAPPOConfig; the baselines train in the default world)
+        world = self.config.world
         return dataclasses.replace(
-            config, collision_reward=getattr(self.config, "collision_reward", "event"),
-            stall_horizon_s=getattr(self.config, "stall_horizon_s", 0.0),
-            collision_model=getattr(self.config, "collision_model", "crash"),
-            boundary=getattr(self.config, "boundary", "collision"), d_other=getattr(self.config, "d_other", "surface"),
+            config, collision_reward=world.collision_reward, stall_horizon_s=world.stall_horizon_s,
+            collision_model=world.collision_model, boundary=world.boundary, d_other=world.d_other,
         )  # fmt: skip
 
     def _open_stage(self, stage: int) -> None:
@@ -349,6 +346,11 @@ def checkpoint_algo(path: str | Path) -> str | None:
     if "algo" in payload:
         return payload["algo"]
     return (payload.get("config") or {}).get("algo")
+
+
+def checkpoint_config(path: str | Path) -> dict:
+    """The config dict a training checkpoint stored (memory-mapped, as checkpoint_algo)."""
+    return torch.load(path, map_location="cpu", weights_only=False, mmap=True)["config"]
 
 
 def common_checkpoint(trainer: CurriculumTrainerBase, kind: str = RECURRENT_TRAINING_KIND) -> dict:
