@@ -93,12 +93,6 @@ def build(cls: type, **values: Any) -> Any:
     return cls(**own, **{name: build(hints[name], **sub) for name, sub in parts.items()})
 
 
-def with_options(config: Any, **values: Any) -> Any:
-    """``config`` with these options changed (dataclasses.replace by option name)."""
-    own, parts = _split(type(config), values)
-    return dataclasses.replace(config, **own, **{n: with_options(getattr(config, n), **sub) for n, sub in parts.items()})
-
-
 def flat_options(config: Any) -> dict[str, Any]:
     """Every option's value, by name (the parts opened up)."""
     out: dict[str, Any] = {}
