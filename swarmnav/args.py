@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import typing
 from collections.abc import Callable
 from typing import Any
@@ -103,6 +104,18 @@ def number_in(kind: type, low: float | None = None, high: float | None = None) -
     return parse
 
 
+def text_matching(pattern: str) -> Callable[[str], str]:
+    """A text that the regular expression ``pattern`` matches whole."""
+
+    def parse(text: str) -> str:
+        if not re.fullmatch(pattern, text):
+            raise argparse.ArgumentTypeError(f"{text!r} does not match {pattern}")
+        return text
+
+    parse.__name__ = "text"
+    return parse
+
+
 CONFIG_DEST = "config:"  # the namespace attributes of config options, so that they never meet other flags'
 
 
@@ -144,6 +157,8 @@ def add_config_options(parser: argparse.ArgumentParser, configs: dict[str, type]
             continue
         if kind in (int, float):
             kwargs["type"] = number_in(kind, leaf.meta("low"), leaf.meta("high"))
+        if leaf.meta("pattern"):
+            kwargs["type"] = text_matching(leaf.meta("pattern"))
         if leaf.meta("choices"):
             kwargs["choices"] = leaf.meta("choices")
         if not leaf.meta("choices"):

@@ -98,6 +98,7 @@ def test_world_plot_and_mission(tmp_path):
         (["train", "--gamma", "1.5", "--out", "x"], "argument --gamma: 1.5 is out of range: give a number from 0 to 1"),
         (["train", "--actor-lr", "nan", "--out", "x"], "not a finite number"),
         (["train", "--collision-model", "bounce", "--out", "x"], "argument --collision-model: invalid choice"),
+        (["train", "--device", "gpu", "--out", "x"], "argument --device: 'gpu' does not match auto|cpu|cuda"),
         (["train", "--replay-failed", "1", "--out", "x"], "replay_failed must be in [0, 1)"),
         (["train", "--algo", "rmappo", "--stall-horizon-s", "2", "--out", "x"], "has no stall memory"),
         (["distill", "--teacher", "t.pt", "--out", "s.pt", "--lr", "-1"], "argument --lr: -1 is out of range"),

@@ -32,7 +32,8 @@ class RMAPPOConfig:
     chunk_length: int = option(10, "BPTT chunk, env steps: a rollout is cut into chunks of this length", low=1)
     k: int = option(24, "graph slots flattened into the observation", low=1)
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
-    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU", speed=True)
+    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
+                         "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip
 
     def __post_init__(self) -> None:
         check_options(self)
@@ -84,7 +85,8 @@ class RMADDPGConfig:
     steps_per_iteration: int = option(100, "steps of all worlds between log rows (1,600 env steps)", low=1)
     k: int = option(24, "graph slots flattened into the observation", low=1)
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
-    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU", speed=True)
+    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
+                         "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip
 
     def __post_init__(self) -> None:
         check_options(self)

@@ -96,7 +96,8 @@ class MAPPOConfig:
     # How fast a run goes, not what it learns (a resumed run may change these): docs/TRAINING.md "Speed"
     torch_threads: int = option(1, "torch threads (1 trains as fast as 2 on a 2-core machine and leaves a core for a "
                                 "second run)", low=1, high=256, speed=True)  # fmt: skip
-    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU", speed=True)
+    device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
+                         "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip
     compile: bool = option(False, "torch.compile the PPO minibatch (forward, losses, backward) and use the fused Adam: "
                            "faster after a compile of a minute or two at the start of a process; needs a C++ compiler "
                            "on CPU", speed=True)  # fmt: skip

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 import typing
 from dataclasses import dataclass
 from typing import Any
@@ -20,10 +21,11 @@ from swarmnav.runtime.errors import SwarmnavError
 
 
 def option(default: Any, help: str, *, choices: tuple = (), low: float | None = None, high: float | None = None,
-           speed: bool = False, metavar: str | None = None) -> Any:  # fmt: skip
+           pattern: str | None = None, speed: bool = False, metavar: str | None = None) -> Any:  # fmt: skip
     """A config field that is an option. ``speed``: how fast a run goes, not what it learns (a resumed run may
-    change it); ``low``/``high``: the closed range of a number."""
-    meta = {"help": help, "choices": tuple(choices), "low": low, "high": high, "speed": speed, "metavar": metavar}
+    change it); ``low``/``high``: the closed range of a number; ``pattern``: the regular expression a text matches."""
+    meta = {"help": help, "choices": tuple(choices), "low": low, "high": high, "pattern": pattern, "speed": speed,
+            "metavar": metavar}  # fmt: skip
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -118,6 +120,8 @@ def check_options(config: Any) -> None:
         choices, low, high = f.metadata.get("choices"), f.metadata.get("low"), f.metadata.get("high")
         if choices and value is not None and value not in choices:
             raise SwarmnavError(f"unknown {f.name} {value!r}: choose one of {', '.join(map(str, choices))}")
+        if f.metadata.get("pattern") and not re.fullmatch(f.metadata["pattern"], value):
+            raise SwarmnavError(f"{f.name} {value!r} does not match {f.metadata['pattern']}")
         if value is None or isinstance(value, (bool, str)) or (low is None and high is None):
             continue
         if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
