@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -147,7 +148,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         kwargs = {"seconds": args.seconds, "scenario": args.scenario}
     figures = run_before_after(args.bench, args.before, args.rounds, kwargs, tuple(args.overlay))
-    command = "python -m swarmnav.runtime.bench_ab " + " ".join(argv if argv is not None else sys.argv[1:])
+    given = list(argv if argv is not None else sys.argv[1:])
+    if "--note" in given:  # the note is printed beside the figures, not part of how to run them again
+        del given[given.index("--note") : given.index("--note") + 2]
+    command = "python -m swarmnav.runtime.bench_ab " + shlex.join(given)
     figures = {"benchmark": args.bench, "command": command, **figures, "machine": machine_info()}
     if args.note:
         figures["note"] = args.note

@@ -243,6 +243,8 @@ class NeighbourGraphBuilder:
             gone = ~np.asarray(present, dtype=bool)
             if gone.any():
                 seen[..., :n] &= ~gone[..., None, :]
+        # One full sort per ego: at some 60 keys np.argpartition alone costs as much, before ordering the K it keeps
+        # (5 x 57 keys: argsort 8.7 us, argpartition 9.3 us, and 13 us more to sort and gather the K on a busy core).
         order = np.where(seen, dist, np.inf).argsort(axis=-1)[..., :kk]
         mask = self._slots < seen.sum(axis=-1)[..., None]
         order = np.where(mask, order, self._empty_column)
