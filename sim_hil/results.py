@@ -212,7 +212,8 @@ def render_table(evaluations: list[dict]) -> str:
 
 
 # -- the shipped policy ------------------------------------------------------------------------------------------
-SHIPPED_ROLES = (("actor.pt", "teacher (torch)"), ("student.pt", "student (torch)"), ("student.onnx", "student (ONNX)"))
+SHIPPED_ROLES = (("actor.pt", "teacher (torch)"), ("teacher.onnx", "teacher (ONNX)"), ("student.pt", "student (torch)"),
+                 ("student.onnx", "student (ONNX)"))  # fmt: skip
 
 
 def shipped_evaluations(evaluations: list[dict], folder: str) -> list[tuple[str, dict]]:
@@ -239,14 +240,17 @@ def render_shipped(evaluations: list[dict]) -> list[str]:
     if not found:
         return []
     paper = PAPER_TABLE_2["EC-InforMAPPO-CL"]
+    from swarmnav.policies import FLOWN_POLICY_FILE
+
     lines = [
         "## The shipped policy",
         "",
-        f"policies/{FLOWN_POLICY_FOLDER}/: its teacher (actor.pt), the student distilled from it (student.pt) and the "
-        "student's ONNX export (student.onnx), which `swarmnav sil` flies through the runtime, Zenoh, the bridges "
-        "and the simulated MAVLink vehicles (docs/FLIGHT.md). It was trained longer than the paper's 5M env steps "
-        "(docs/TRAINING.md); the paper's column is EC-InforMAPPO-CL. Rows in the paper's world first; the others "
-        "flew the fly-on world, where the policy was fine-tuned.",
+        f"policies/{FLOWN_POLICY_FOLDER}/: its teacher (actor.pt) and the ONNX file `swarmnav sil` flies "
+        f"({FLOWN_POLICY_FILE}) through the runtime, Zenoh, the bridges and the simulated MAVLink vehicles "
+        "(docs/FLIGHT.md), each evaluated in process on the same episodes, and SIL runs of that file. It was trained "
+        "longer than the paper's 5M env steps (docs/TRAINING.md); the paper's column is EC-InforMAPPO-CL, the policy "
+        "alone: rows behind the shield (docs/FLIGHT.md) are the runtime's safety filter on top. Rows in the paper's "
+        "world first.",
         "",
         "| flown | world | scenario | episodes | success % | collision % | coll. freq | timeout % | return | paper "
         "(success / collision %) |",
@@ -256,20 +260,23 @@ def render_shipped(evaluations: list[dict]) -> list[str]:
         world = split_mark(row_label({**e, "label": "-"}))[1].replace("] [", ", ").strip(" []") or "the paper's"
         p = paper.get(e["scenario"])
         timeout = f"{e['timeout_rate']:.1f}" if "timeout_rate" in e else "-"
+        shield = (e.get("shield") or {}).get("mode", "off")
+        flown = role if shield == "off" else f"{role} behind the {shield} shield"
         lines.append(
-            f"| {role} | {world} | {e['scenario']} | {e['episodes']} | {e['success_rate']:.1f} | "
+            f"| {flown} | {world} | {e['scenario']} | {e['episodes']} | {e['success_rate']:.1f} | "
             f"{e['collision_rate']:.1f} | {e['collision_frequency']:.3f} | {timeout} | {e['average_return']:.1f} | "
             f"{f'{p[1]:.1f} / {p[2]:.1f}' if p else '-'} |"
         )
     lines.append("")
-    parity = Path(found[0][1]["_path"]).parent / "parity_student.json" if "_path" in found[0][1] else None
-    if parity is not None and parity.exists():
+    folder = Path(found[0][1]["_path"]).parent if "_path" in found[0][1] else None
+    for parity in sorted(folder.glob("parity_*.json")) if folder is not None else []:
         report = json.loads(parity.read_text())
         loops = report.get("closed_loop") or {}
         differ = sum(v.get("differing_episodes", 0) for v in loops.values())
         episodes = sum(v.get("episodes", 0) for v in loops.values())
         lines.append(
-            f"Parity of student.pt and student.onnx ({parity.name}, `swarmnav parity`): largest action difference "
+            f"Parity of {Path(report['policy']).name} and {Path(report['onnx']).name} ({parity.name}, "
+            f"`swarmnav parity`): largest action difference "
             f"{report['max_abs_diff']:.2g} {report.get('units', '')} over {report['observations']:,} observations; "
             f"closed loop, {differ} of {episodes} episodes end differently (docs/EXPORT.md)."
         )

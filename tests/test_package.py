@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from swarmnav.policies import FLOWN_POLICY_FILE, FLOWN_POLICY_FOLDER
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -23,7 +25,7 @@ def wheel(tmp_path_factory) -> Path:
 
 def test_the_wheel_carries_the_flown_policy_and_no_training_runs(wheel):
     names = zipfile.ZipFile(wheel).namelist()
-    assert "swarmnav/policies/ec-informappo-cl20m-ft/student.onnx" in names
+    assert f"swarmnav/policies/{FLOWN_POLICY_FOLDER}/{FLOWN_POLICY_FILE}" in names
     assert not any(n.endswith("checkpoint.pt") for n in names)  # training checkpoints stay in the repository
 
 
@@ -41,7 +43,7 @@ def test_sil_flies_the_installed_policy_from_another_directory(wheel, tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     located = subprocess.run([str(python), "-c", "import swarmnav.sim_hil.sil as s; print(s.DEFAULT_POLICY)"], cwd=where,
                              env=env, capture_output=True, text=True, check=True)  # fmt: skip
-    assert str(env_dir) in located.stdout and located.stdout.strip().endswith("student.onnx")
+    assert str(env_dir) in located.stdout and located.stdout.strip().endswith(FLOWN_POLICY_FILE)
     run = subprocess.run([str(env_dir / "bin" / "swarmnav"), "sil", "--episodes", "1", "--json", "sil.json"], cwd=where,
                          env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]

@@ -84,9 +84,17 @@ def test_fully_masked_actor_input_gives_finite_actions():
     assert torch.isfinite(mu).all()
 
 
+def import_torch_geometric_nn():
+    """torch_geometric 2.8 decorates a few helpers with torch.jit.script, which torch 2.16 removed; TorchScript only
+    compiles them, so where it is gone they run as the Python they are (the layer's maths is untouched)."""
+    if not hasattr(torch.jit, "script"):
+        torch.jit.script = lambda fn=None, *args, **kwargs: fn
+    return pytest.importorskip("torch_geometric.nn")
+
+
 @pytest.mark.parametrize("heads", [1, 4])
 def test_informappo_layer_agrees_with_torch_geometric_transformerconv(heads):
-    tg = pytest.importorskip("torch_geometric.nn")
+    tg = import_torch_geometric_nn()
     torch.manual_seed(2)
     hidden, node_dim, edge_dim = 16, 14, 7
     layer = StarAttention(hidden, node_dim, edge_dim, tied_edge=True, heads=heads)
