@@ -99,7 +99,7 @@ def paper_row(label: str) -> dict:
     return PAPER_TABLE_2.get(label) or PAPER_TABLE_2.get(label.split(" (", 1)[0], {})
 
 
-WORLD_MARK = re.compile(r"\s*\[(?:\w+ placement|fly-on world|walls stop)\]")
+WORLD_MARK = re.compile(r"\s*\[(?:\w+ placement|fly-on world|walls stop|\w+ shield)\]")
 TRAINED_ON = re.compile(r" \(trained on \w+ worlds\)$")  # rows of runs trained on other worlds than the first runs
 
 
@@ -138,7 +138,15 @@ def row_label(e: dict) -> str:
         label = f"{label} [fly-on world]"
     if e.get("boundary", "collision") == "stop" and "[walls stop]" not in label:
         label = f"{label} [walls stop]"
+    shield = shield_of(e)
+    if shield != "off" and "shield]" not in label:
+        label = f"{label} [{shield} shield]"
     return label
+
+
+def shield_of(e: dict) -> str:
+    """The runtime's safety shield the evaluation flew behind ("off": the policy alone)."""
+    return (e.get("shield") or {}).get("mode", "off")
 
 
 def is_result(e: dict) -> bool:
@@ -166,6 +174,7 @@ def render_table(evaluations: list[dict]) -> str:
     ]
     lines.extend(render_table2(table2_cells(evaluations)))
     lines.extend(render_shipped(evaluations))
+    lines.extend(render_shield(evaluations))
     lines.extend(render_claims(rows))
     lines.append("")
     lines.extend(render_return_scale(evaluations))
@@ -282,6 +291,47 @@ def render_shipped(evaluations: list[dict]) -> list[str]:
         )
         lines.append("")
     return lines
+
+
+# -- the safety shield -------------------------------------------------------------------------------------------
+def render_shield(evaluations: list[dict]) -> list[str]:
+    """Each policy with and without the runtime's shield on the same episodes, the paper's world only."""
+    pairs: dict[tuple, dict[str, dict]] = {}
+    for e in evaluations:
+        if is_papers_world(e):
+            key = (e.get("policy", "?"), e["scenario"], e.get("seed"), e["episodes"])
+            pairs.setdefault(key, {})[shield_of(e)] = e
+    pairs = {k: v for k, v in pairs.items() if "off" in v and len(v) > 1}
+    if not pairs:
+        return []
+    lines = [
+        "## The safety shield",
+        "",
+        "The runtime's control-barrier-function shield (`--shield cbf`, docs/FLIGHT.md) behind each policy, against "
+        "the policy alone on the same episodes. Success / collision / timeout % of UAVs; the shield's counters: "
+        "the share of ego accelerations it changed, the mean change, and the steps where no safe acceleration "
+        "existed (it then brakes at the limit).",
+        "",
+        "| policy | scenario | episodes | alone | behind the shield | changed | mean abs(delta a) m/s^2 | infeasible steps |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    order = {s: i for i, s in enumerate(SCENARIOS)}
+    for (policy, scenario, _, episodes), by_mode in sorted(pairs.items(), key=lambda kv: (kv[0][0], order[kv[0][1]])):
+        alone = by_mode["off"]
+        for mode, e in sorted(by_mode.items()):
+            if mode == "off":
+                continue
+            c = e.get("shield") or {}
+            lines.append(
+                f"| {policy_key(e) if '/' in policy else policy} | {scenario} | {episodes} | {_outcome(alone)} | "
+                f"{_outcome(e)} | {100 * c.get('intervention_rate', float('nan')):.1f} % | "
+                f"{c.get('mean_delta_a_mps2', float('nan')):.2f} | {c.get('infeasible_steps', '-')} |"
+            )
+    return lines + [""]
+
+
+def _outcome(e: dict) -> str:
+    return f"{e['success_rate']:.1f} / {e['collision_rate']:.1f} / {e.get('timeout_rate', float('nan')):.1f}"
 
 
 # -- the return scale --------------------------------------------------------------------------------------------

@@ -23,9 +23,10 @@ TABLE2_FIELDS = ("success_rate", "collision_rate", "collision_frequency", "avera
 
 
 def is_table2_cell(e: dict) -> bool:
-    """An evaluation of one of the seven systems in the paper's world from the evaluation seed."""
+    """An evaluation of one of the seven systems in the paper's world from the evaluation seed, the policy alone."""
     return (
         e.get("label") in TABLE2_SYSTEMS
+        and (e.get("shield") or {}).get("mode", "off") == "off"
         and e.get("collision_model") == "crash"
         and e.get("boundary", "collision") == "collision"
         and int(e.get("seed", -1)) == EVALUATION_SEED_START

@@ -278,3 +278,18 @@ def test_the_shipped_policy_comes_second_with_the_return_scale_worked_out_on_its
     scale = table.split("## Why our returns are on another scale")[1].split("## ")[0]
     assert "returns 0.0 on average" in scale  # the records' returns, not a figure typed in
     assert "196.66" in scale
+
+
+def test_the_shield_section_pairs_each_policy_with_itself_alone_and_table_2_stays_the_policy_alone():
+    alone = {**evaluation("EC-InforMAPPO-CL", "hard", 96.0), "policy": "policies/run-a/teacher.onnx",
+             "timeout_rate": 1.0, "shield": {"mode": "off"}}  # fmt: skip
+    shielded = {**alone, "success_rate": 98.8, "collision_rate": 0.1,
+                "shield": {"mode": "cbf", "intervention_rate": 0.066, "mean_delta_a_mps2": 1.28, "infeasible_steps": 14}}  # fmt: skip
+    unpaired = {**shielded, "policy": "policies/run-b/teacher.onnx"}  # no shield-off twin: no row
+    table = render_table([alone, shielded, unpaired])
+    section = table.split("## The safety shield", 1)[1].split("\n## ", 1)[0]
+    (line,) = [r for r in section.splitlines() if r.startswith("| run-")]
+    assert line.startswith("| run-a/teacher.onnx | hard | 1000 | 96.0 / 2.0 / 1.0 | 98.8 / 0.1 / 1.0 | 6.6 % | 1.28 | 14 |")
+    replica = table.split("## The safety shield", 1)[0]
+    assert "98.8" not in replica  # Table 2 is the policy alone
+    assert "[cbf shield]" in row(table, "EC-InforMAPPO-CL [cbf shield]")[0]
