@@ -85,20 +85,21 @@ def test_a_model_with_the_stall_memory_exports_with_how_to_keep_it_and_agrees_wi
     assert all(r["differing_episodes"] == 0 for r in closed.values())
 
 
-SHIPPED_ONNX = DEFAULT_POLICY  # the student that `swarmnav sil` and the runtime fly by default
-SHIPPED_PT = DEFAULT_POLICY.with_suffix(".pt")
+SHIPPED_ONNX = DEFAULT_POLICY  # the file that `swarmnav sil` and the runtime fly by default
 
 
 @pytest.mark.skipif(not SHIPPED_ONNX.exists(), reason="no shipped policy yet")
-def test_the_shipped_onnx_is_the_export_of_the_shipped_student_and_agrees_with_it():
+def test_the_shipped_onnx_is_the_export_of_the_checkpoint_beside_it_and_agrees_with_it():
     metadata = OnnxActor(SHIPPED_ONNX).metadata
-    assert metadata["source_sha256"] == hashlib.sha256(SHIPPED_PT.read_bytes()).hexdigest()
-    teacher = SHIPPED_PT.parent / "actor.pt"
-    assert metadata["distilled_from_sha256"] == hashlib.sha256(teacher.read_bytes()).hexdigest()
-    report = open_loop_parity(SHIPPED_PT, SHIPPED_ONNX, observations=1500)
+    source = SHIPPED_ONNX.parent / metadata["source_checkpoint"]  # the teacher itself, or a student distilled from it
+    assert metadata["source_sha256"] == hashlib.sha256(source.read_bytes()).hexdigest()
+    if metadata["distilled_from_sha256"]:
+        teacher = SHIPPED_ONNX.parent / "actor.pt"
+        assert metadata["distilled_from_sha256"] == hashlib.sha256(teacher.read_bytes()).hexdigest()
+    report = open_loop_parity(source, SHIPPED_ONNX, observations=1500)
     # float32 floor: torch and onnxruntime each differ from the float64 result by about 1e-5 m/s^2 (docs/EXPORT.md)
     assert report["max_abs_diff"] <= 3e-5 and report["mean_abs_diff"] <= 3e-6
-    for r in closed_loop_parity(SHIPPED_PT, SHIPPED_ONNX, episodes=4).values():
+    for r in closed_loop_parity(source, SHIPPED_ONNX, episodes=4).values():
         assert r["differing_episodes"] == 0
 
 
