@@ -31,8 +31,9 @@ COLLISION_MODELS = ("crash", "fly-on")
 # (the UAV is stopped at the wall, position clamped and the velocity into it zeroed, no penalty, not counted: the
 # paper never mentions walls).
 BOUNDARIES = ("collision", "stop")
-# What the safety term's d_other measures: "surface" the gap between the UAV's sphere and the nearest obstacle or
-# UAV sphere, "centre" the paper's d_ij between centres. Reward only.
+# What the safety term's d_other measures: "centre" the paper's d_ij between centres (the default: the gate's
+# +1.3 points on hard, p = 0.03, docs/GATE.md), "surface" the gap between the UAV's sphere and the nearest obstacle
+# or UAV sphere. Reward only.
 D_OTHER_MEASURES = ("surface", "centre")
 EVALUATION_SEED_START = 1_000_000  # scenario seeds at or above this are held out for evaluation
 _POOL_SIZE = 256
@@ -79,7 +80,7 @@ class WorldConfig:
     collision_reward: str = "event"  # COLLISION_REWARDS; only the reward depends on it, never the metrics
     collision_model: str = "crash"  # COLLISION_MODELS: what a collision does to the UAV (and so the metrics)
     boundary: str = "collision"  # BOUNDARIES: what touching the arena's walls is
-    d_other: str = "surface"  # D_OTHER_MEASURES: the safety term's distance (reward only)
+    d_other: str = "centre"  # D_OTHER_MEASURES: the safety term's distance (reward only; docs/GATE.md)
     # The observation's stall memory (runtime/graph.py stall_update): 0 is the paper's memoryless observation; a
     # horizon in seconds adds the self feature "stall" (time without getting closer to the target / horizon, capped
     # at 1). Set from the policy being flown (a model trained with it); never changes a scenario or the reward.

@@ -200,7 +200,7 @@ def test_random_flight_collision_frequency_over_rate_is_one_only_under_crash(mod
 
 
 def test_d_other_from_pybullet_matches_the_geometry():
-    cfg = scenario_config("easy", uavs=2, obstacles=1)
+    cfg = replace(scenario_config("easy", uavs=2, obstacles=1), d_other="surface")
     # UAV 0 0.25 from the obstacle surface; UAV 1 far from all
     w = world_with([[2.0 + 0.4 + 0.2 + 0.25, 3, 1], [5, 5, 1]], [[5, 1, 1], [1, 5, 1]], [[2.0, 3.0, 1.0]], cfg)
     contact, d_other = w._query_contacts()
@@ -212,7 +212,7 @@ def test_d_other_from_pybullet_matches_the_geometry():
 @pytest.mark.parametrize("gap, expected", [(0.3, 0.3), (0.05, 0.05), (0.55, np.inf), (-0.1, -0.1)])
 def test_d_other_between_two_uavs_is_their_surface_distance(gap, expected):
     """Both UAVs' spheres are grown by d_safe in PyBullet: their contact reaches 2 d_safe, d_other only d_safe."""
-    cfg = scenario_config("easy", uavs=2, obstacles=1)
+    cfg = replace(scenario_config("easy", uavs=2, obstacles=1), d_other="surface")
     x1 = 2.0 + 2 * cfg.uav_radius_m + gap
     w = world_with([[2.0, 3, 1], [x1, 3, 1]], [[5, 1, 1], [1, 5, 1]], FAR_OBSTACLE, cfg)
     contact, d_other = w._query_contacts()

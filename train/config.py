@@ -29,8 +29,8 @@ class TrainingWorldConfig:
     collision_model: str = option("crash", "crash: a UAV's flight ends at its first collision (the paper's world); "
                                   "fly-on: it flies on (docs/WORLD.md)", choices=COLLISION_MODELS)  # fmt: skip
     boundary: str = option("collision", "the arena walls: a collision, or a stop without penalty", choices=BOUNDARIES)
-    d_other: str = option("surface", "the safety term's distance to the other UAVs: between surfaces, or between "
-                          "centres (the paper's d_ij)", choices=D_OTHER_MEASURES)  # fmt: skip
+    d_other: str = option("centre", "the safety term's distance to the other UAVs: between centres (the paper's "
+                          "d_ij; docs/GATE.md), or between surfaces", choices=D_OTHER_MEASURES)  # fmt: skip
     collision_reward: str = option("event", "event: -100 when a contact begins; contact: -100 for every step in "
                                    "contact (docs/TRAINING.md)", choices=COLLISION_REWARDS)  # fmt: skip
     replay_failed: float = option(0.0, "probability that a new episode replays a recent training scenario in which "
@@ -142,13 +142,15 @@ def saved_config(cls: type, data: dict):
 
     This build stores the parts nested (``{"ppo": {...}, "world": {...}}``); builds before them stored every field
     flat, under the same names; both open up to option names. Older still: ``anneal_lr`` before ``lr_schedule``,
-    no ``collision_model`` before crash semantics (a graph run then trained in the fly-on world), the geodesic
+    no ``collision_model`` before crash semantics (a graph run then trained in the fly-on world), no ``d_other``
+    before it was an option (surface distances), the geodesic
     progress reward (gone), ``value_norm`` (never read: the value normaliser is always on)."""
     flat = flatten_saved(data)
     if "anneal_lr" in flat:
         flat["lr_schedule"] = "stage" if flat.pop("anneal_lr") else "constant"
     if cls is MAPPOConfig and "collision_model" not in flat:
         flat["collision_model"] = "fly-on"
+    flat.setdefault("d_other", "surface")  # every run before the option measured between surfaces
     if flat.pop("progress_reward", "euclidean") != "euclidean":
         raise SwarmnavError(
             "this run trained with the geodesic progress reward, which swarmnav no longer has "
