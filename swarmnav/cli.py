@@ -202,7 +202,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for flag, value in (("--update-procs", args.update_procs), ("--rollout-procs", args.rollout_procs)):
             if value is not None and args.algo not in ("ec-informappo", "informappo"):
                 raise SwarmnavError(f"bench train {flag} applies to ec-informappo and informappo, not {args.algo}")
-        figures = bench_train(args.algo, args.seconds, args.scenario, compile=args.compile, threads=args.threads,
+        figures = bench_train(args.algo, args.seconds, args.scenario, compile=args.compile, threads=args.torch_threads,
                               update_procs=args.update_procs, rollout_procs=args.rollout_procs)  # fmt: skip
         cost = figures.get("actor_cost")  # the graph actor's; the baselines have none
         if cost:
@@ -623,8 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rough time budget of the measurement")  # fmt: skip
     p.add_argument("--compile", action="store_true",
                    help="bench train: also time torch.compile with the fused Adam, side by side with eager")  # fmt: skip
-    p.add_argument("--threads", type=typed.int_in(1, 256), default=None,
-                   help="bench train: torch threads (default: the config's, 1)")  # fmt: skip
+    p.add_argument("--torch-threads", type=typed.int_in(1, 256), default=None,
+                   help="bench train: torch threads, as train's --torch-threads (default: the config's, 1)")  # fmt: skip
     p.add_argument("--update-procs", type=typed.positive_int, default=None, metavar="N",
                    help="bench train: also time the update in N processes (2: critic in a second one), side by side")  # fmt: skip
     p.add_argument("--rollout-procs", type=typed.positive_int, default=None, metavar="N",
@@ -782,7 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_vehicles)
 
     p = sub.add_parser("sil", help="software-in-the-loop: the shipped actor flies simulated MAVLink vehicles")
-    p.add_argument("--policy", default=None, help="exported actor (default: the shipped student in policies/)")
+    p.add_argument("--policy", default=None, help="exported actor (default: the shipped policy that flies)")
     _add_world_args(p)
     p.add_argument("--episodes", type=typed.int_in(1, 10_000_000), default=10)
     p.add_argument("--seed", type=typed.seed, default=1_000_000, help="episode i flies scenario seed + i")

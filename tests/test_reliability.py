@@ -270,7 +270,7 @@ BAD_FLAGS = [
     ["world", "--reachability", "nan"], ["world", "--margin", "nan"], ["world", "--placement", "bogus"],
     _EVAL + ["--episodes", "0"], _EVAL + ["--worlds", "0"], _EVAL + ["--max-steps", "-5"], _EVAL + ["--seed", "1.5"],
     _EVAL + ["--uavs", "300"],
-    ["bench", "actor", "--calls", "0"], ["bench", "world", "--seconds", "nan"], ["bench", "train", "--threads", "0"],
+    ["bench", "actor", "--calls", "0"], ["bench", "world", "--seconds", "nan"], ["bench", "train", "--torch-threads", "0"],
     ["bench", "bogus"], ["bench", "train", "--update-procs", "0"],
     _TRAIN + ["--steps", "0"], _TRAIN + ["--worlds", "0"], _TRAIN + ["--heads", "0"], _TRAIN + ["--threads", "-1"],
     _TRAIN + ["--seed", "x"], _TRAIN + ["--uavs", "1e9"],
