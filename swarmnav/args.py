@@ -45,16 +45,21 @@ def int_in(low: int, high: int | None = None, what: str = "") -> Callable[[str],
     return parse
 
 
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return value
+
+
 def float_in(low: float, high: float, *, low_open: bool = False, unit: str = "", what: str = "") -> Callable[[str], float]:
     """A finite number in [low, high], or (low, high] with ``low_open``; nan and inf are refused."""
 
     def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+        value = _finite_float(text)
         if value < low or value > high or (low_open and value == low):
             above = "more than" if low_open else "at least"
             raise argparse.ArgumentTypeError(f"{value:g} is out of range: give {above} {_show(low)}{unit} and at most "
@@ -90,12 +95,7 @@ def number_in(kind: type, low: float | None = None, high: float | None = None) -
         if kind is int:
             value: int | float = _int(text)
         else:
-            try:
-                value = float(text)
-            except ValueError:
-                raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-            if not math.isfinite(value):
-                raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+            value = _finite_float(text)
         if (low is not None and value < low) or (high is not None and value > high):
             raise argparse.ArgumentTypeError(f"{text} is out of range: give {what} {span(low, high)}")
         return value
