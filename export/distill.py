@@ -10,7 +10,6 @@ have been flown. The options are DistillConfig's (export/distill_config.py).
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,10 +18,9 @@ import torch
 from swarmnav.export.distill_config import SCENARIOS, DistillConfig
 from swarmnav.export.onnx_export import sha256_of
 from swarmnav.runtime.actor import INPUT_NAMES
-from swarmnav.runtime.graph import self_dim
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, LEGACY_PLACEMENT, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
-from swarmnav.train.checkpoint import ACTOR_KIND, load_actor, save_atomic, stall_horizon_of
+from swarmnav.train.checkpoint import ACTOR_KIND, load_actor, save_atomic
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
 
 
@@ -36,16 +34,14 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     teacher, meta = load_actor(teacher_path)
     k = int(meta["k"])
     tied = meta["algo"] == "informappo"
-    stall_horizon_s = stall_horizon_of(meta)  # the student observes what the teacher does
-    student = GraphActor(cfg.hidden_dim, cfg.gnn_layers, tied_edge=tied, heads=cfg.attention_heads,
-                         self_dim=self_dim(stall_horizon_s))  # fmt: skip
+    student = GraphActor(cfg.hidden_dim, cfg.gnn_layers, tied_edge=tied, heads=cfg.attention_heads)
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
     steps_per_round = max(1, cfg.steps // cfg.rounds)
     placement = cfg.placement or (meta.get("world") or {}).get("obstacle_placement", LEGACY_PLACEMENT)
     counts = dict.fromkeys(SCENARIOS, cfg.n_worlds)
-    worlds = {s: BatchedWorld(replace(scenario_config(s, placement=placement), stall_horizon_s=stall_horizon_s), counts[s], k=k,
+    worlds = {s: BatchedWorld(scenario_config(s, placement=placement), counts[s], k=k,
                               seed_source=lambda _w: int(rng.integers(0, EVALUATION_SEED_START)))
               for s in SCENARIOS}  # fmt: skip
     graphs = {s: w.reset([int(rng.integers(0, EVALUATION_SEED_START)) for _ in range(counts[s])])

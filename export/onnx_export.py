@@ -28,9 +28,8 @@ from swarmnav.runtime.graph import (
     GRAPH_SCHEMA_VERSION,
     NODE_DIM,
     NODE_FEATURES,
-    STALL_PROGRESS_M,
-    self_dim,
-    self_feature_names,
+    SELF_DIM,
+    SELF_FEATURES,
 )
 from swarmnav.train.checkpoint import load_actor
 from swarmnav.train.networks import GraphActor, actor_flops_per_agent, count_parameters
@@ -62,9 +61,8 @@ def export_onnx(policy_path: str | Path, out_path: str | Path, evaluation: dict 
     world = meta["world"]
     k = int(meta["k"])
     model = DeterministicAcceleration(actor, world["a_max_mps2"]).eval()
-    stall_horizon_s = float(world.get("stall_horizon_s", 0.0))
     example = (
-        torch.zeros(2, self_dim(stall_horizon_s)),
+        torch.zeros(2, SELF_DIM),
         torch.zeros(2, k, NODE_DIM),
         torch.zeros(2, k, EDGE_DIM),
         torch.ones(2, k, dtype=torch.bool),
@@ -93,7 +91,7 @@ def export_onnx(policy_path: str | Path, out_path: str | Path, evaluation: dict 
         "arena_size_m": json.dumps(list(world["arena_size_m"])),
         "uav_radius_m": str(world["uav_radius_m"]),
         "obstacle_radius_m": str(world["obstacle_radius_m"]),
-        "self_features": json.dumps(list(self_feature_names(stall_horizon_s))),
+        "self_features": json.dumps(list(SELF_FEATURES)),
         "node_features": json.dumps(list(NODE_FEATURES)),
         "edge_features": json.dumps(list(EDGE_FEATURES)),
         "entity_types": json.dumps(list(ENTITY_TYPES)),
@@ -111,9 +109,6 @@ def export_onnx(policy_path: str | Path, out_path: str | Path, evaluation: dict 
         "source_sha256": sha256_of(policy_path),
         "evaluation": json.dumps(evaluation or meta.get("evaluation") or {}),
     }
-    if stall_horizon_s > 0:  # the runtime keeps the stall memory as training did (runtime/graph.py stall_update)
-        props.update({"stall_horizon_s": str(stall_horizon_s), "stall_progress_m": str(STALL_PROGRESS_M),
-                      "stall_arrived_m": str(world["d_min_m"])})  # fmt: skip
     missing = set(REQUIRED_METADATA) - props.keys()
     assert not missing, missing
     for node in proto.graph.node:  # the exporter's per-node source traces: half the file, no use onboard

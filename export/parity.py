@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,7 @@ def recorded_observations(policy: TorchPolicy, per_scenario: int = 3400, seed: i
     graphs = []
     rng = np.random.default_rng(seed)
     for i, scenario in enumerate(SCENARIOS):
-        config = dataclasses.replace(scenario_config(scenario), stall_horizon_s=policy.stall_horizon_s)
+        config = scenario_config(scenario)
         n_worlds = 16
         seeds = iter(range(seed + 10_000 * i, seed + 10_000 * (i + 1)))
         world = BatchedWorld(config, n_worlds, k=policy.k, seed_source=lambda _w, s=seeds: next(s))
@@ -53,9 +52,8 @@ def recorded_observations(policy: TorchPolicy, per_scenario: int = 3400, seed: i
     return _concat(graphs)
 
 
-def edge_case_observations(k: int, stall: bool = False) -> dict[str, np.ndarray]:
-    """No neighbours; all K slots full; entities exactly at sensor range; an arrived UAV; the walls. With
-    ``stall`` (a model with the stall memory) the cases come with stall features 0, 1 and between."""
+def edge_case_observations(k: int) -> dict[str, np.ndarray]:
+    """No neighbours; all K slots full; entities exactly at sensor range; an arrived UAV; the walls."""
     cfg = scenario_config("hard")
     arena = cfg.arena_size_m
     cases = []
@@ -78,13 +76,6 @@ def edge_case_observations(k: int, stall: bool = False) -> dict[str, np.ndarray]
     # at the arena walls and corners
     p = np.array([[0.2, 0.2, 0.2], [5.8, 5.8, 1.8], [0.2, 3.0, 1.0], [3.0, 5.8, 0.2], [3.0, 3.0, 1.8]])
     cases.append(build_neighbour_graph(p, rng.normal(0, 1, (5, 3)), s.targets, s.obstacles, arena, k=k))
-    if stall:
-        cases = [
-            build_neighbour_graph(p, np.zeros_like(p), p + 1.0, s.obstacles, arena, k=k, stall=np.linspace(0.0, 1.0, len(p))),
-            *(dataclasses.replace(g, self_features=np.concatenate(
-                [g.self_features, np.full(g.self_features.shape[:-1] + (1,), fill, np.float32)], axis=-1))
-              for g in cases for fill in (0.0, 1.0)),
-        ]  # fmt: skip
     return _concat(cases)
 
 
@@ -92,7 +83,7 @@ def open_loop_parity(policy_path: str | Path, onnx_path: str | Path, observation
     torch_policy = TorchPolicy(policy_path)
     onnx_actor = OnnxActor(onnx_path, k=torch_policy.k)
     recorded = recorded_observations(torch_policy, per_scenario=observations // 3)
-    edges = edge_case_observations(torch_policy.k, stall=torch_policy.stall_horizon_s > 0)
+    edges = edge_case_observations(torch_policy.k)
     actor, meta = load_actor(policy_path)
     a_max = float(meta["world"]["a_max_mps2"])
 

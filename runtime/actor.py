@@ -25,8 +25,6 @@ from swarmnav.runtime.graph import (
     GRAPH_SCHEMA_VERSION,
     NODE_DIM,
     SELF_FEATURES,
-    STALL_FEATURE,
-    STALL_PROGRESS_M,
     NeighbourGraph,
 )  # fmt: skip
 from swarmnav.runtime.limits import VehicleLimits
@@ -124,18 +122,10 @@ class OnnxActor:
         self.arena_size_m = tuple(float(x) for x in arena)
         self.self_features = tuple(_json_metadata(self.metadata, "self_features", str(path), list))
         self.evaluation = _json_metadata(self.metadata, "evaluation", str(path), dict)
-        # The stall memory (runtime/graph.py stall_update): a model trained with it says how to keep it.
-        self.stall_horizon_s, self.stall_arrived_m = 0.0, 0.0
-        if self.self_features == SELF_FEATURES + (STALL_FEATURE,):
-            if not {"stall_horizon_s", "stall_arrived_m", "stall_progress_m"} <= self.metadata.keys():
-                raise SwarmnavError(f"{path}: model observes the stall memory but its metadata lacks how to keep it")
-            self.stall_horizon_s = _positive_number(self.metadata, "stall_horizon_s", str(path))
-            self.stall_arrived_m = _positive_number(self.metadata, "stall_arrived_m", str(path))
-            progress_m = _positive_number(self.metadata, "stall_progress_m", str(path))
-            if progress_m != STALL_PROGRESS_M:
-                raise SwarmnavError(f"{path}: model's stall memory (progress {progress_m} m) is not one this runtime "
-                                    f"keeps ({STALL_PROGRESS_M} m)")  # fmt: skip
-        elif self.self_features != SELF_FEATURES:
+        if "stall" in self.self_features or "stall_horizon_s" in self.metadata:
+            raise SwarmnavError(f"{path}: model observes the stall memory (a 7th self feature), which swarmnav no longer "
+                                f"builds (docs/EXPORT.md): fly a model trained without it")  # fmt: skip
+        if self.self_features != SELF_FEATURES:
             raise SwarmnavError(f"{path}: model's self features {list(self.self_features)} are not built by this runtime"[:200])
         self._check_contract()
         if limits is not None:
@@ -197,7 +187,6 @@ class OnnxPolicy:
         self.actor = OnnxActor(path)
         self.name = str(path)
         self.k = self.actor.k
-        self.stall_horizon_s = self.actor.stall_horizon_s  # evaluation builds the graph the model needs
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
         return self.actor.accelerations(graph).astype(np.float64) / self.actor.a_max_mps2

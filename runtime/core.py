@@ -21,7 +21,7 @@ import numpy as np
 
 from swarmnav.runtime.actor import OnnxActor, check_model_within_limits
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import NeighbourGraphBuilder, squared_norm, stall_step
+from swarmnav.runtime.graph import NeighbourGraphBuilder, squared_norm
 from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration
 from swarmnav.runtime.mission import SENSOR_RANGE_TOLERANCE_M, Mission, check_mission_within_limits, mission_fence
 from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, geofence
@@ -49,16 +49,6 @@ def is_flying(telemetry: Telemetry) -> bool:
 class _Latest:
     telemetry: Telemetry
     received_s: float  # local monotonic receive time
-
-
-@dataclass
-class _Stall:
-    """An ego vehicle's stall memory (for a model that observes it): as the training world keeps it, on the
-    vehicle's own clock (telemetry time_boot_ms), from its first tick of a mission."""
-
-    closest_m: float
-    since_s: float
-    t_boot_ms: int
 
 
 class RuntimeCore:
@@ -118,7 +108,6 @@ class RuntimeCore:
         self._received_s = np.full(len(ids), -np.inf)  # never: stale at any time
         self._flying = np.zeros(len(ids), dtype=bool)
         self._ego_rows = np.array([self._row_of[vid] for vid in self.egos], dtype=np.int64)
-        self._stall: dict[int, _Stall] = {}  # a new mission is a new episode: the stall memory starts again
         self._fence_low, self._fence_high = low, high
         # the shield plans with the vehicle's limits, the mission's bodies and fence, and the model's step
         self._shield = None if self.safety.shield == "off" else Shield(
@@ -207,8 +196,7 @@ class RuntimeCore:
                 present = in_flight
                 c.neighbours_absent_grounded += int(np.count_nonzero(~present))
             builder, ego_idx, everyone_ego = self._layout(fresh, everyone, flying)
-            stall = self._stall_features(flying, ego_idx, p, targets) if self.actor.stall_horizon_s > 0 else None
-            graph = builder.build(p, v, targets, stall=stall, present=present)
+            graph = builder.build(p, v, targets, present=present)
             accel = self.actor.accelerations(graph).astype(np.float64)
             # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
             p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
@@ -260,24 +248,6 @@ class RuntimeCore:
         if largest <= self._a_min_axis and 3.0 * largest * largest <= self._a_norm_sq:
             return True
         return bool((np.abs(accel) <= self._a_axis).all() and squared_norm(accel).max() <= self._a_norm_sq)
-
-    def _stall_features(self, flying: list[int], ego_idx: list[int], p: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        """The stall feature of every row of the graph (zero but at the egos'), each ego's memory advanced to its
-        latest telemetry: by the vehicle time since the telemetry of its previous tick (none if the same)."""
-        out = np.zeros(len(p))
-        horizon, arrived = self.actor.stall_horizon_s, self.actor.stall_arrived_m
-        positions, goals = p.tolist(), targets.tolist()
-        for vid, row in zip(flying, ego_idx, strict=True):
-            t_ms = self._latest[vid].telemetry.t_boot_ms
-            d = math.dist(goals[row], positions[row])
-            mem = self._stall.get(vid)
-            if mem is None or t_ms < mem.t_boot_ms:  # the mission's first tick for this vehicle, or it rebooted
-                mem = self._stall[vid] = _Stall(d, 0.0, t_ms)
-            elif t_ms > mem.t_boot_ms:
-                mem.closest_m, mem.since_s = stall_step(mem.closest_m, mem.since_s, d, (t_ms - mem.t_boot_ms) / 1000.0, arrived)
-                mem.t_boot_ms = t_ms
-            out[row] = min(mem.since_s / horizon, 1.0)  # stall_feature of one vehicle
-        return out
 
     def _setpoint(self, vid: int, source: Telemetry, accel, flags: int, wall_ns: int) -> Setpoint:
         self._seq += 1

@@ -7,8 +7,7 @@ so the graph that flies is the graph that was trained on.
 
 Layout (schema ``GRAPH_SCHEMA_VERSION``), all float32:
 
-- ``self_features`` (..., A, 6): ``[p_target_i - p_i, v_i]``; (..., A, 7) with the stall memory on
-  (a model trained with it, ``stall_horizon_s`` > 0): ``[p_target_i - p_i, v_i, stall_i]``, see `stall_update`.
+- ``self_features`` (..., A, 6): ``[p_target_i - p_i, v_i]``.
 - ``node_features`` (..., A, K, 14): the paper's s_other
   ``[p_j - p_i, v_j - v_i, p_target_j - p_j, d_ij]`` then a one-hot entity type
   ``[uav, obstacle, target, wall]``. Obstacles, targets and walls do not move
@@ -38,8 +37,6 @@ NODE_FEATURES = (
 EDGE_FEATURES = ("dx", "dy", "dz", "dvx", "dvy", "dvz", "distance")
 ENTITY_TYPES = ("uav", "obstacle", "target", "wall")
 SELF_DIM = len(SELF_FEATURES)
-STALL_FEATURE = "stall"
-STALL_PROGRESS_M = 0.05  # what counts as getting closer to the target (stall_update)
 NODE_DIM = len(NODE_FEATURES)
 EDGE_DIM = len(EDGE_FEATURES)
 DEFAULT_K = 24
@@ -70,44 +67,6 @@ class NeighbourGraph:
             "edge_features": self.edge_features.reshape(-1, k, EDGE_DIM),
             "mask": self.mask.reshape(-1, k),
         }
-
-
-def self_dim(stall_horizon_s: float) -> int:
-    """Width of the self features: SELF_DIM, plus one for the stall memory when its horizon is set."""
-    return SELF_DIM + (1 if stall_horizon_s > 0 else 0)
-
-
-def self_feature_names(stall_horizon_s: float) -> tuple[str, ...]:
-    return SELF_FEATURES + ((STALL_FEATURE,) if stall_horizon_s > 0 else ())
-
-
-def stall_update(
-    best_m: np.ndarray, since_s: np.ndarray, distance_m: np.ndarray, dt_s: float | np.ndarray, arrived_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """One step of each UAV's stall memory: (closest distance to the target so far, seconds since it got closer).
-
-    A UAV "gets closer" when its distance to the target falls STALL_PROGRESS_M below the closest it has been
-    this episode (start both from the starting distance and 0). Within ``arrived_m`` of the target the clock
-    stays at 0: there is nothing left to gain. The observation's memory (`stall_feature`): a UAV stopped in
-    front of an obstacle cluster sees the same graph every step and, without it, the same action.
-    """
-    closer = distance_m < best_m - STALL_PROGRESS_M
-    best = np.where(closer, distance_m, best_m)
-    since = np.where(closer | (distance_m <= arrived_m), 0.0, since_s + dt_s)
-    return best, since
-
-
-def stall_step(best_m: float, since_s: float, distance_m: float, dt_s: float, arrived_m: float) -> tuple[float, float]:
-    """`stall_update` for one UAV in Python floats: the onboard runtime's per-vehicle step, where numpy's per-call
-    cost on arrays of a few elements would be most of the tick (tests/test_graph.py checks that the two agree)."""
-    if distance_m < best_m - STALL_PROGRESS_M:
-        return distance_m, 0.0
-    return best_m, 0.0 if distance_m <= arrived_m else since_s + dt_s
-
-
-def stall_feature(since_s: np.ndarray, horizon_s: float) -> np.ndarray:
-    """The self feature ``stall``: seconds without getting closer as a fraction of the horizon, capped at 1."""
-    return np.minimum(np.asarray(since_s, dtype=np.float64) / horizon_s, 1.0)
 
 
 _EDGE_COLUMNS = np.array([0, 1, 2, 3, 4, 5, 9])
@@ -209,7 +168,6 @@ class NeighbourGraphBuilder:
         velocities: np.ndarray,
         targets: np.ndarray,
         *,
-        stall: np.ndarray | None = None,
         present: np.ndarray | None = None,
     ) -> NeighbourGraph:
         """The graph of the egos; arguments as in build_neighbour_graph."""
@@ -257,13 +215,7 @@ class NeighbourGraphBuilder:
         rows = self._entities.take(_SELF_ROWS, axis=-2)[..., :n]
         if not self._all_egos:
             rows = rows.take(self._ego_index, axis=-1)
-        if stall is None:
-            self_feat = rows.swapaxes(-1, -2).astype(np.float32)
-        else:
-            self_feat = np.empty(rows.shape[:-2] + (rows.shape[-1], SELF_DIM + 1), dtype=np.float32)
-            self_feat[..., :SELF_DIM] = rows.swapaxes(-1, -2)
-            s = np.asarray(stall, dtype=np.float64)
-            self_feat[..., SELF_DIM] = s if self._all_egos else s[..., self._ego_index]
+        self_feat = rows.swapaxes(-1, -2).astype(np.float32)
         return NeighbourGraph(self_feat, node, edge, mask)
 
 
@@ -277,7 +229,6 @@ def build_neighbour_graph(
     k: int = DEFAULT_K,
     sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
     ego: np.ndarray | list[int] | None = None,
-    stall: np.ndarray | None = None,
     present: np.ndarray | None = None,
 ) -> NeighbourGraph:
     """Build the neighbour graph of every agent (or of the ``ego`` agents only).
@@ -286,7 +237,6 @@ def build_neighbour_graph(
     obstacles: (..., M, 3) obstacle centres (M may be 0).
     arena_size_m: the arena spans [0, size] on each axis.
     ego: indices of the agents whose graphs to build (default: all N).
-    stall: (..., N) the UAVs' `stall_feature`, for a model with the stall memory: a 7th self feature.
     present: (..., N) bool, False for a UAV that has left the world (crashed): it is in no other agent's graph.
     """
     p = np.asarray(positions, dtype=np.float64)
@@ -305,4 +255,4 @@ def build_neighbour_graph(
         builder = cache[key] = NeighbourGraphBuilder(p.shape[-2], obs, size, k=k, sensor_range_m=sensor_range_m, ego=ego_key)
     else:
         builder.set_obstacles(obs)
-    return builder.build(p, velocities, targets, stall=stall, present=present)
+    return builder.build(p, velocities, targets, present=present)

@@ -7,7 +7,7 @@ result does not depend on how many worlds run at once.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -18,12 +18,6 @@ from swarmnav.runtime.shield import Shield, ShieldConfig, ShieldCounters
 from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.scenario import WorldConfig
 from swarmnav.sim_hil.world import BatchedWorld
-
-
-def observed_by(policy, config: WorldConfig) -> WorldConfig:
-    """The world config with the observation the policy needs: a policy trained with the stall memory says so
-    (its ``stall_horizon_s``); the others fly the paper's memoryless observation."""
-    return replace(config, stall_horizon_s=float(getattr(policy, "stall_horizon_s", 0.0)))
 
 
 def world_limits(config: WorldConfig) -> VehicleLimits:
@@ -99,7 +93,6 @@ def evaluate(
         next_episode += 1
         return seed + next_episode - 1
 
-    config = observed_by(policy, config)
     world = BatchedWorld(config, n_worlds, k=k, seed_source=seed_source)
     bar = None
     if progress:

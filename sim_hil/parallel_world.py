@@ -28,18 +28,18 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import DEFAULT_K, EDGE_DIM, NODE_DIM, NeighbourGraph, self_dim
+from swarmnav.runtime.graph import DEFAULT_K, EDGE_DIM, NODE_DIM, SELF_DIM, NeighbourGraph
 from swarmnav.sim_hil.scenario import WorldConfig, generate_scenario
 from swarmnav.sim_hil.world import BatchedWorld, StepResult
 
 _GRAPH_FIELDS = ("self_features", "node_features", "edge_features", "mask")
 
 
-def _layout(n_worlds: int, n_uavs: int, k: int, self_width: int) -> dict[str, tuple[tuple[int, ...], str, int]]:
+def _layout(n_worlds: int, n_uavs: int, k: int) -> dict[str, tuple[tuple[int, ...], str, int]]:
     """name -> (shape, dtype, byte offset) of the arrays the two processes share: the worker's actions and graph."""
     shapes = {
         "actions": ((n_worlds, n_uavs, 3), "float64"),
-        "self_features": ((n_worlds, n_uavs, self_width), "float32"),
+        "self_features": ((n_worlds, n_uavs, SELF_DIM), "float32"),
         "node_features": ((n_worlds, n_uavs, k, NODE_DIM), "float32"),
         "edge_features": ((n_worlds, n_uavs, k, EDGE_DIM), "float32"),
         "mask": ((n_worlds, n_uavs, k), "bool"),
@@ -143,7 +143,7 @@ class ParallelWorld:
             raise ValueError(f"a ParallelWorld splits its worlds between two processes: needs at least 2, got {n_worlds}")
         self.config, self.n_worlds, self.k, self.seed_source = config, n_worlds, k, seed_source
         self.split = n_worlds // 2  # worlds [0, split) in the worker, [split, n_worlds) here
-        layout = _layout(self.split, config.n_uavs, k, self_dim(config.stall_horizon_s))
+        layout = _layout(self.split, config.n_uavs, k)
         self._shm = SharedMemory(create=True, size=_layout_size(layout))
         self._shared = _views(self._shm, layout)
         self._local = BatchedWorld(config, n_worlds - self.split, k=k, first_world=self.split)

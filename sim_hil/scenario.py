@@ -81,10 +81,6 @@ class WorldConfig:
     collision_model: str = "crash"  # COLLISION_MODELS: what a collision does to the UAV (and so the metrics)
     boundary: str = "collision"  # BOUNDARIES: what touching the arena's walls is
     d_other: str = "centre"  # D_OTHER_MEASURES: the safety term's distance (reward only; docs/GATE.md)
-    # The observation's stall memory (runtime/graph.py stall_update): 0 is the paper's memoryless observation; a
-    # horizon in seconds adds the self feature "stall" (time without getting closer to the target / horizon, capped
-    # at 1). Set from the policy being flown (a model trained with it); never changes a scenario or the reward.
-    stall_horizon_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.n_uavs < 1:
@@ -105,8 +101,6 @@ class WorldConfig:
                               ("d_other", D_OTHER_MEASURES)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ScenarioError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
-        if not self.stall_horizon_s >= 0.0:
-            raise ScenarioError(f"stall_horizon_s must be 0 (off) or a positive horizon in seconds, got {self.stall_horizon_s}")
         if len(self.reward_weights) != 7:
             raise ScenarioError("reward_weights needs the paper's 7 weights")
 

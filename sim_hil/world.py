@@ -28,8 +28,6 @@ from swarmnav.runtime.graph import (
     NeighbourGraph,
     build_neighbour_graph,
     squared_norm,
-    stall_feature,
-    stall_update,
 )  # fmt: skip
 from swarmnav.sim_hil.metrics import COLLISION_KINDS, EpisodeResult
 from swarmnav.sim_hil.scenario import Scenario, WorldConfig, generate_scenario
@@ -131,8 +129,6 @@ class BatchedWorld:
         self.steps = np.zeros(b, dtype=np.int64)
         self.active = np.zeros(b, dtype=bool)
         self._distance = np.zeros((b, n))
-        self._closest = np.zeros((b, n))  # the stall memory (config.stall_horizon_s): closest distance so far
-        self._stall_s = np.zeros((b, n))  # and the seconds since the UAV last got closer
         self._arrived = np.zeros((b, n), dtype=bool)
         self._crashed = np.zeros((b, n), dtype=bool)  # collision_model "crash": out for the rest of the episode
         self._contacts = np.zeros((b, n, n + m + 1), dtype=bool)  # entities: UAVs, obstacles, wall
@@ -250,8 +246,6 @@ class BatchedWorld:
         self.steps[w] = 0
         self.active[w] = True
         self._distance[w] = np.linalg.norm(scenario.targets - scenario.starts, axis=-1)
-        self._closest[w] = self._distance[w]
-        self._stall_s[w] = 0.0
         self._arrived[w] = False
         self._crashed[w] = False
         self._contacts[w] = False
@@ -265,7 +259,6 @@ class BatchedWorld:
         return build_neighbour_graph(
             self.positions, self.velocities, self.targets, self.obstacles, c.arena_size_m,
             k=self.k, sensor_range_m=c.sensor_range_m,
-            stall=stall_feature(self._stall_s, c.stall_horizon_s) if c.stall_horizon_s > 0 else None,
             present=self.alive,
         )  # fmt: skip
 
@@ -325,10 +318,6 @@ class BatchedWorld:
         rewards = terms @ np.asarray(c.reward_weights)
         rewards[still] = 0.0  # nothing after the one collision penalty, nothing in a parked world
         self._collision_kinds += kinds
-        if c.stall_horizon_s > 0:  # the stall memory, only for a policy that observes it
-            closest, stall_s = stall_update(self._closest, self._stall_s, d, c.dt_s, c.d_min_m)
-            self._closest = np.where(still, self._closest, closest)
-            self._stall_s = np.where(still, self._stall_s, stall_s)
         self._distance = d
         if crashing.any():  # it stops where it crashed and leaves the physics
             self.velocities[crashing] = 0.0
@@ -373,7 +362,7 @@ class BatchedWorld:
 
     _STATE = ("positions", "velocities", "targets", "obstacles", "seeds", "steps", "active",
               "_distance", "_arrived", "_contacts", "_returns", "_collisions", "_collision_kinds",
-              "_closest", "_stall_s", "_crashed")  # fmt: skip
+              "_crashed")  # fmt: skip
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to continue every episode exactly (for resumable training)."""
@@ -385,8 +374,8 @@ class BatchedWorld:
             state["_collision_kinds"] = np.zeros_like(self._collision_kinds)
         if "_crashed" not in state:  # written before crash semantics: nothing had crashed
             state["_crashed"] = np.zeros_like(self._crashed)
-        if "_stall_s" not in state:  # written before the stall memory: its clocks start now
-            state["_closest"], state["_stall_s"] = np.array(state["_distance"]), np.zeros_like(self._stall_s)
+        state.pop("_closest", None)  # the stall memory's clocks (gone; checkpoints written with it hold them)
+        state.pop("_stall_s", None)
         for name in self._STATE:
             current = getattr(self, name)
             if state[name].shape != current.shape:

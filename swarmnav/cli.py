@@ -660,6 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     for old, new in (("--heads", "--attention-heads"), ("--worlds", "--n-worlds"), ("--threads", "--torch-threads")):
         typed.refuse_flag(p, old, f"use {new} (every option is spelt as its config field)")
     typed.refuse_flag(p, "--set", _instead_of_set)
+    typed.refuse_flag(p, "--stall-horizon-s", "the stall memory left swarmnav (measured unused, docs/TRAINING.md)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("distill", help="DAgger-distil a trained actor into a smaller student", allow_abbrev=False)

@@ -70,7 +70,6 @@ def build_neighbour_graph_v1(
     k: int = DEFAULT_K,
     sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
     ego: np.ndarray | list[int] | None = None,
-    stall: np.ndarray | None = None,
     present: np.ndarray | None = None,
 ) -> NeighbourGraph:
     """Build the neighbour graph of every agent (or of the ``ego`` agents only).
@@ -79,7 +78,6 @@ def build_neighbour_graph_v1(
     obstacles: (..., M, 3) obstacle centres (M may be 0).
     arena_size_m: the arena spans [0, size] on each axis.
     ego: indices of the agents whose graphs to build (default: all N).
-    stall: (..., N) the UAVs' `stall_feature`, for a model with the stall memory: a 7th self feature.
     present: (..., N) bool, False for a UAV that has left the world (crashed): it is in no other agent's graph.
     """
     p = np.asarray(positions, dtype=np.float64)
@@ -137,12 +135,9 @@ def build_neighbour_graph_v1(
         node = np.concatenate([node, np.zeros(node.shape[:-2] + (k - kk, NODE_DIM), dtype=np.float32)], axis=-2)
         mask = np.concatenate([mask, np.zeros(mask.shape[:-1] + (k - kk,), dtype=bool)], axis=-1)
     edge = np.ascontiguousarray(node[..., _EDGE_COLUMNS])  # onnxruntime would copy a strided input anyway
-    self_feat = np.empty(lead + (a, SELF_DIM if stall is None else SELF_DIM + 1), dtype=np.float32)
+    self_feat = np.empty(lead + (a, SELF_DIM), dtype=np.float32)
     self_feat[..., 0:3] = t_i - p_i
     self_feat[..., 3:6] = v_i
-    if stall is not None:
-        s = np.asarray(stall, dtype=np.float64)
-        self_feat[..., 6] = s if ego is None else s[..., ego_key]
     return NeighbourGraph(self_feat, node, edge, mask)
 
 
@@ -338,10 +333,9 @@ class RuntimeCoreV1(RuntimeCore):
                 present = np.array([is_flying(t) for t in tel])
                 c.neighbours_absent_grounded += int((~present).sum())
             targets, ego_idx = self._layout_v1(tuple(order), tuple(flying))
-            stall = self._stall_features(flying, ego_idx, p, targets) if self.actor.stall_horizon_s > 0 else None
             graph = build_neighbour_graph_v1(
                 p, v, targets, self.mission.obstacles, self.mission.arena_size_m,
-                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, stall=stall, present=present,
+                k=self.actor.k, sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, present=present,
             )  # fmt: skip
             accel = self.actor.accelerations(graph).astype(np.float64)
             # every array below is in the egos' order (`flying`): p and v are in sorted-id order, hence ego_idx

@@ -100,7 +100,7 @@ def test_world_plot_and_mission(tmp_path):
         (["train", "--collision-model", "bounce", "--out", "x"], "argument --collision-model: invalid choice"),
         (["train", "--device", "gpu", "--out", "x"], "argument --device: 'gpu' does not match auto|cpu|cuda"),
         (["train", "--replay-failed", "1", "--out", "x"], "replay_failed must be in [0, 1)"),
-        (["train", "--algo", "rmappo", "--stall-horizon-s", "2", "--out", "x"], "has no stall memory"),
+        (["train", "--stall-horizon-s", "2", "--out", "x"], "--stall-horizon-s is gone: the stall memory left swarmnav"),
         (["distill", "--teacher", "t.pt", "--out", "s.pt", "--lr", "-1"], "argument --lr: -1 is out of range"),
         # an option of another algorithm's config
         (["train", "--init-from", "missing.pt", "--out", "x"], "no such file"),
@@ -161,10 +161,9 @@ def _flag(leaf, value) -> list[str]:
     return [flag_of(leaf.name), *_text_of(value)]
 
 
-# The shared world config's options that an algorithm cannot honour, refused when its config is made: the flat
-# observation has no stall feature, and the off-policy trainer draws every scenario fresh.
-REFUSED_BY_DESIGN = {(algo, "stall_horizon_s") for algo in ("rmappo", "rmaddpg", "rmatd3")}
-REFUSED_BY_DESIGN |= {(algo, "replay_failed") for algo in ("rmaddpg", "rmatd3")}
+# The shared world config's options that an algorithm cannot honour, refused when its config is made: the
+# off-policy trainer draws every scenario fresh.
+REFUSED_BY_DESIGN = {(algo, "replay_failed") for algo in ("rmaddpg", "rmatd3")}
 
 
 def test_every_train_config_field_is_a_flag_of_its_own_name():

@@ -4,6 +4,7 @@ import hashlib
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -73,18 +74,6 @@ def test_closed_loop_parity_on_a_fresh_actor(fresh_actor):
         assert r["torch_success_rate"] == r["onnx_success_rate"]
 
 
-def test_a_model_with_the_stall_memory_exports_with_how_to_keep_it_and_agrees_with_torch(stall_model):
-    pt, path = stall_model
-    meta = {p.key: p.value for p in onnx.load(path).metadata_props}
-    assert json.loads(meta["self_features"])[-1] == "stall"
-    assert (meta["stall_horizon_s"], meta["stall_progress_m"], meta["stall_arrived_m"]) == ("1.0", "0.05", "0.1")
-    assert OnnxPolicy(path).stall_horizon_s == 1.0
-    report = open_loop_parity(pt, path, observations=1500)
-    assert report["max_abs_diff"] <= 1e-5 and report["edge_case_max_abs_diff"] <= 1e-5
-    closed = closed_loop_parity(pt, path, episodes=3)
-    assert all(r["differing_episodes"] == 0 for r in closed.values())
-
-
 SHIPPED_ONNX = DEFAULT_POLICY  # the file that `swarmnav sil` and the runtime fly by default
 
 
@@ -150,6 +139,43 @@ def test_bad_input_gets_one_line_and_a_nonzero_exit(fresh_actor, tmp_path):
         assert len(lines) == 1 and message in lines[0], (argv, lines)
 
 
+# a run that observed the stall memory (docs/TRAINING.md)
+STALL_CHECKPOINT = Path(__file__).resolve().parents[1] / "policies/training/ft13-stall/checkpoint.pt"
+
+
+def test_a_model_trained_with_the_stall_memory_is_refused_in_one_line_naming_the_file(fresh_actor, tmp_path):
+    """The stall memory (a 7th self feature) left swarmnav: its training checkpoint, an actor file and an ONNX
+    export that observe it are each refused in one line that names the file and why, at every command."""
+    from onnx_models import METADATA, write_linear_actor
+
+    pt, _ = fresh_actor
+    actor_file = tmp_path / "stall-actor.pt"
+    payload = torch.load(pt, weights_only=False)  # as the builds with the stall memory wrote one: 7 self inputs
+    payload["world"]["stall_horizon_s"] = 1.0
+    payload["actor"]["encoder.embed.weight"] = torch.zeros(64, 7)
+    torch.save(payload, actor_file)
+    exported = write_linear_actor(tmp_path / "stall.onnx", self_dim=7, metadata={
+        "self_features": json.dumps([*json.loads(METADATA["self_features"]), "stall"]), "stall_horizon_s": "1.0",
+        "stall_progress_m": "0.05", "stall_arrived_m": "0.1"})  # fmt: skip
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(STALL_CHECKPOINT.read_bytes())
+    cases = [
+        (("export", "--policy", str(STALL_CHECKPOINT), "--out", str(tmp_path / "a.onnx")), STALL_CHECKPOINT),
+        (("export", "--policy", str(actor_file), "--out", str(tmp_path / "b.onnx")), actor_file),
+        (("eval", "--policy", str(actor_file), "--episodes", "1", "--quiet"), actor_file),
+        (("eval", "--policy", str(exported), "--episodes", "1", "--quiet"), exported),
+        (("train", "--resume", "--out", str(run), "--quiet"), run / "checkpoint.pt"),
+        (("train", "--init-from", str(STALL_CHECKPOINT), "--out", str(tmp_path / "ft"), "--quiet"), STALL_CHECKPOINT),
+    ]
+    for argv, path in cases:
+        rc, lines, _ = run_cli(*argv)
+        assert rc == 2 and len(lines) == 1, (argv, lines)
+        assert f"error: {path}: " in lines[0] and "stall memory" in lines[0], (argv, lines)
+    with pytest.raises(SwarmnavError, match="stall memory"):
+        load_actor(STALL_CHECKPOINT)
+
+
 def test_runtime_refuses_models_of_another_contract(fresh_actor, tmp_path):
     _, path = fresh_actor
     model = onnx.load(path)
@@ -157,7 +183,7 @@ def test_runtime_refuses_models_of_another_contract(fresh_actor, tmp_path):
         ("observation_schema", "swarmnav.graph/0", "schema"), ("k", "16", "K=16"),
         ("self_features", json.dumps(["target_dx", "vx"]), "self features .* are not built by this runtime"),
         ("self_features", json.dumps(["target_dx", "target_dy", "target_dz", "vx", "vy", "vz", "stall"]),
-         "observes the stall memory but its metadata lacks how to keep it"),
+         "observes the stall memory"),
     ):  # fmt: skip
         m = onnx.load(path)
         for p in m.metadata_props:

@@ -162,64 +162,6 @@ def test_fewer_entities_than_slots_pads_with_empty_slots(k):
     assert not g.node_features[~g.mask].any()
 
 
-def test_stall_memory_counts_the_time_since_the_uav_last_got_closer():
-    from swarmnav.runtime.graph import STALL_PROGRESS_M, stall_feature, stall_update
-
-    best, since = np.array([3.0, 3.0, 3.0]), np.zeros(3)
-    # 1 cm short of the progress threshold, the threshold itself, and beyond it
-    d = np.array([3.0 - STALL_PROGRESS_M + 0.01, 3.0 - STALL_PROGRESS_M, 3.0 - STALL_PROGRESS_M - 0.01])
-    best, since = stall_update(best, since, d, 0.1, arrived_m=0.1)
-    np.testing.assert_allclose(since, [0.1, 0.1, 0.0])
-    np.testing.assert_allclose(best, [3.0, 3.0, d[2]])
-    # moving away, then hovering: the clock runs; closer than ever by more than the threshold resets it
-    for _ in range(4):
-        best, since = stall_update(best, since, np.array([3.5, 3.0, d[2]]), 0.1, arrived_m=0.1)
-    np.testing.assert_allclose(since, [0.5, 0.5, 0.4])
-    best, since = stall_update(best, since, np.array([2.0, 3.0, 0.05]), 0.1, arrived_m=0.1)
-    np.testing.assert_allclose(since, [0.0, 0.6, 0.0])  # the third is at its target (within arrived_m)
-    np.testing.assert_allclose(stall_feature(np.array([0.0, 1.0, 2.0, 5.0]), 2.0), [0.0, 0.5, 1.0, 1.0])
-
-
-def test_the_stall_memory_is_a_seventh_self_feature_of_the_ego_agents():
-    from swarmnav.runtime.graph import self_dim, self_feature_names
-
-    rng = np.random.default_rng(0)
-    p, v, t = rng.uniform(0, 2, (2, 4, 3)), rng.normal(0, 1, (2, 4, 3)), rng.uniform(0, 2, (2, 4, 3))
-    obs = rng.uniform(0, 2, (2, 3, 3))
-    stall = rng.uniform(0, 1, (2, 4))
-    plain = build_neighbour_graph(p, v, t, obs, (2, 2, 2))
-    memory = build_neighbour_graph(p, v, t, obs, (2, 2, 2), stall=stall)
-    assert memory.self_features.shape == (2, 4, 7) and self_dim(2.0) == 7 and self_dim(0.0) == SELF_DIM
-    assert self_feature_names(2.0)[-1] == "stall"
-    np.testing.assert_array_equal(memory.self_features[..., :6], plain.self_features)
-    np.testing.assert_allclose(memory.self_features[..., 6], stall, rtol=1e-7)
-    for name in ("node_features", "edge_features", "mask"):
-        np.testing.assert_array_equal(getattr(memory, name), getattr(plain, name))
-    one = build_neighbour_graph(p, v, t, obs, (2, 2, 2), stall=stall, ego=[2])
-    np.testing.assert_array_equal(one.self_features[:, 0], memory.self_features[:, 2])
-    assert one.as_inputs()["self_features"].shape == (2, 7)
-
-
-def test_the_runtimes_one_vehicle_stall_step_is_the_worlds_batched_update():
-    from swarmnav.runtime.graph import STALL_PROGRESS_M, stall_step, stall_update
-
-    rng = np.random.default_rng(3)
-    n, steps = 50, 200
-    # random walks toward and away from the target, some reaching it, with steps near the progress threshold
-    d = np.abs(3.0 + np.cumsum(rng.choice([-STALL_PROGRESS_M, -0.02, 0.0, 0.03, -0.2], (steps, n)), axis=0))
-    dt = rng.choice([0.1, 0.2, 0.05], steps)
-    best, since = d[0].copy(), np.zeros(n)
-    scalar = [(float(x), 0.0) for x in d[0]]
-    seen = []
-    for t in range(1, steps):
-        best, since = stall_update(best, since, d[t], dt[t], 0.1)
-        scalar = [stall_step(b, s, float(x), float(dt[t]), 0.1) for (b, s), x in zip(scalar, d[t], strict=True)]
-        assert [b for b, _ in scalar] == best.tolist() and [s for _, s in scalar] == since.tolist()
-        seen.append(since.copy())
-    seen = np.array(seen)
-    assert seen.max() > 1.0 and (seen == 0).mean() > 0.05 and (d <= 0.1).any()  # clocks ran, reset, and arrived
-
-
 # -- today's builder against the first one (tests/reference_v1.py) ---------------------------------------------------
 def graph_case(rng, lead, n, m, *, tied=False):
     """A random world of n UAVs and m obstacles in a random arena; `tied`: on a 0.5 m grid, where distances tie."""
@@ -233,7 +175,6 @@ def graph_case(rng, lead, n, m, *, tied=False):
         "k": int(rng.choice([1, 8, 24, 64, 200])),
         "sensor_range_m": float(rng.choice([0.05, 0.3, 2.0, 5.0, 100.0])),  # 0.05: nothing in range
         "ego": None if rng.random() < 0.5 else sorted(rng.choice(n, int(rng.integers(1, n + 1)), replace=False).tolist()),
-        "stall": rng.uniform(0, 1, lead + (n,)) if rng.random() < 0.3 else None,
         # crashed UAVs: some, or all but none
         "present": None if rng.random() < 0.5 else rng.random(lead + (n,)) < rng.choice([0.0, 0.5, 0.8]),
     }
@@ -242,7 +183,7 @@ def graph_case(rng, lead, n, m, *, tied=False):
 
 def test_the_builder_gives_the_first_builders_graph_value_for_value_on_many_random_worlds():
     """Random worlds (one and batched, 1-8 UAVs, 0-60 obstacles, K from 1 to 200, nothing to everything in range, ego
-    subsets, the stall memory, crashed UAVs): every feature, mask and shape equals the first builder's (as IEEE
+    subsets, crashed UAVs): every feature, mask and shape equals the first builder's (as IEEE
     values: a zero's sign may differ in a masked slot). Run twice per world: a reused builder gives the same."""
     from reference_v1 import build_neighbour_graph_v1
 

@@ -222,8 +222,10 @@ def hostile_models(folder: Path) -> list[tuple[str, Path, str]]:
     for value in ("not json", "[1]", "[" * 100_000):
         linear(f"evaluation = {value[:10]!r}", "metadata evaluation", metadata={"evaluation": value})
     linear("another observation schema", "observation schema", metadata={"observation_schema": "swarmnav.graph/0"})
-    linear("the stall feature, nothing to keep it with", "lacks how to keep it",
-           metadata={"self_features": json.dumps([*json.loads(METADATA["self_features"]), "stall"])}, self_dim=7)  # fmt: skip
+    stall = {"self_features": json.dumps([*json.loads(METADATA["self_features"]), "stall"])}
+    linear("the stall memory, gone from swarmnav", "observes the stall memory", metadata=stall, self_dim=7)
+    linear("the stall memory, as it was exported", "observes the stall memory", self_dim=7,
+           metadata={**stall, "stall_horizon_s": "1.0", "stall_progress_m": "0.05", "stall_arrived_m": "0.1"})  # fmt: skip
     linear("a misnamed input", "model inputs", input_names=("self", "node_features", "edge_features", "mask"))
     linear("5 self features", "input self_features has shape", self_dim=5)
     linear("a float mask", "input mask is tensor\\(float\\)", mask_type=TensorProto.FLOAT)

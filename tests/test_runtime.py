@@ -317,31 +317,6 @@ def test_telemetry_trigger_waits_for_the_whole_round_up_to_its_timeout(model, mi
         assert proc.counters()["partial_rounds"] == partial_before + 1
 
 
-def test_a_model_with_the_stall_memory_gets_it_kept_on_the_vehicles_clock(stall_model, mission_file):
-    from swarmnav.runtime.graph import build_neighbour_graph, stall_feature
-
-    actor = OnnxActor(stall_model[1])
-    assert actor.self_features[-1] == "stall" and actor.stall_horizon_s == 1.0 and actor.stall_arrived_m == 0.1
-    m = load_mission(mission_file)
-    core = RuntimeCore(actor, m, list(m.vehicle_ids), SafetyConfig(geofence=False))
-    ticks_ms = [100, 200, 200, 300, 700, 1300]  # one repeated telemetry (no time passed), gaps of 400 and 600 ms
-    since = np.array([0.0, 0.1, 0.1, 0.2, 0.6, 1.2])  # the feature caps at 1 (the 1 s horizon)
-    for t_ms, s in zip(ticks_ms, since, strict=True):
-        for t in telemetry_for(m, t_boot_ms=t_ms):  # every vehicle hovers at its start: no closer
-            core.accept(t)
-        got = np.array([sp.acceleration for sp in core.tick()])
-        stall = np.full(5, stall_feature(np.array(s), 1.0))
-        g = build_neighbour_graph(m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=stall)
-        np.testing.assert_allclose(got, np.clip(actor.accelerations(g), -2, 2), atol=1e-6)
-    assert not np.allclose(got, np.clip(actor.accelerations(build_neighbour_graph(
-        m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=np.zeros(5))), -2, 2), atol=1e-3)  # fmt: skip
-    core.set_mission(m)  # a new mission: the memory starts again
-    for t in telemetry_for(m, t_boot_ms=900):
-        core.accept(t)
-    g = build_neighbour_graph(m.starts, np.zeros((5, 3)), m.targets, m.obstacles, m.arena_size_m, stall=np.zeros(5))
-    np.testing.assert_allclose([sp.acceleration for sp in core.tick()], np.clip(actor.accelerations(g), -2, 2), atol=1e-6)
-
-
 # -- the safety layer on RuntimeCore, unit by unit (hand-built models whose every output is known) --------------------
 A_AXIS = 2.0  # the default limits: 2 m/s^2 on each axis
 
@@ -591,8 +566,7 @@ def test_the_shield_changes_only_unsafe_setpoints_flags_and_counts_them(linear):
         SafetyConfig(shield="maybe")
 
 
-@pytest.mark.parametrize("stall", [False, True])
-def test_the_tick_gives_the_first_ticks_setpoints_and_counters(stall, request):
+def test_the_tick_gives_the_first_ticks_setpoints_and_counters():
     """Today's tick (telemetry kept as arrays, a graph builder per mission) against the first one
     (tests/reference_v1.py) on scripted flights: 3 to 8 vehicles, swarm and one vehicle, shield on and off,
     telemetry missing, late, stale and from grounded vehicles, speeds that make the shield and the fence act:
@@ -601,7 +575,7 @@ def test_the_tick_gives_the_first_ticks_setpoints_and_counters(stall, request):
 
     from swarmnav.policies import shipped_policy
 
-    actor = OnnxActor(request.getfixturevalue("stall_model")[1] if stall else shipped_policy())
+    actor = OnnxActor(shipped_policy())
     flags_seen = 0
     for case in range(4):
         rng = np.random.default_rng(case)

@@ -26,14 +26,9 @@ def in_process(onnx, scenario, episodes, seed, uavs=None):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "deployment, scenario, uavs, memory",
-    [("swarm", "hard", None, False), ("per-vehicle", "easy", 3, False), ("per-vehicle", "medium", None, True)],
-)
-def test_lockstep_sil_reproduces_the_in_process_evaluation(fresh_onnx, stall_model, tmp_path, deployment, scenario, uavs, memory):
-    """The runtime flies what evaluation flies; with ``memory`` a model with the stall memory, which the
-    runtime keeps from MAVLink telemetry on each vehicle's clock as the training world keeps it."""
-    fresh_onnx = stall_model[1] if memory else fresh_onnx
+@pytest.mark.parametrize("deployment, scenario, uavs", [("swarm", "hard", None), ("per-vehicle", "easy", 3)])
+def test_lockstep_sil_reproduces_the_in_process_evaluation(fresh_onnx, tmp_path, deployment, scenario, uavs):
+    """The runtime flies what evaluation flies."""
     # `swarmnav eval` has no geofence: turn the runtime's off to compare step by step (an untrained actor hits walls)
     harness = SilHarness(fresh_onnx, scenario, episodes=3, seed=1_000_000, clock="lockstep", deployment=deployment,
                          uavs=uavs, work_dir=tmp_path, progress=False, geofence=False)  # fmt: skip

@@ -1,6 +1,7 @@
 """Training: checkpoints, exact resume, curriculum transfer, and a real learning check."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -209,37 +210,37 @@ def test_fine_tuning_starts_from_another_runs_networks(tmp_path):
     assert run["init_from"] == str(ckpt) and run["init_env_steps"] == PER_UPDATE and run["ppo"]["entropy_coef"] == 0.0
 
 
-def test_a_fine_tune_with_the_stall_memory_starts_with_the_actions_of_the_run_without_it(tmp_path):
-    source = small_trainer(tmp_path / "source")
-    source.train(max_env_steps=PER_UPDATE, progress_bar=False)
-    source.close()
-    ckpt = tmp_path / "source" / "checkpoint.pt"
-    tuned = small_trainer(tmp_path / "tuned", stall_horizon_s=2.0)
-    tuned.load_networks(ckpt)
-    tuned._open_stage(0)
-    try:
-        g = tuned.graph
-        assert g.self_features.shape[-1] == 7
-        x = {n: torch.from_numpy(v) for n, v in g.as_inputs().items()}
-        rest = (x["node_features"], x["edge_features"], x["mask"])
-        for stall in (0.0, 0.5, 1.0):  # the new input starts with zero weight: it changes nothing yet
-            self_features = x["self_features"].clone()
-            self_features[:, 6] = stall
-            with torch.no_grad():
-                assert torch.equal(tuned.actor(self_features, *rest), source.actor(self_features[:, :6], *rest))
-                assert torch.equal(
-                    tuned.critic(self_features, *rest, n_agents=5), source.critic(self_features[:, :6], *rest, n_agents=5)
-                )
-        tuned.train(max_env_steps=PER_UPDATE, progress_bar=False)
-        assert tuned.actor.encoder.embed.weight[:, 6].abs().sum() > 0  # and training gives it one
-    finally:
-        tuned.close()
-    policy = TorchPolicy(tmp_path / "tuned" / "actor.pt")
-    assert policy.stall_horizon_s == 2.0 and policy.actor.encoder.embed.in_features == 7
-    report = evaluate(policy, scenario_config("easy", uavs=5, obstacles=2), 2, EVALUATION_SEED_START)
-    assert report.summary["episodes"] == 2  # evaluation builds the graph the policy needs
-    with pytest.raises(SwarmnavError, match="it observes the stall memory"):
-        small_trainer(tmp_path / "back").load_networks(tmp_path / "tuned" / "checkpoint.pt")
+def test_a_run_written_while_the_stall_memory_existed_resumes_and_one_that_used_it_is_refused(tmp_path):
+    """Checkpoints of the builds that had the stall memory store ``stall_horizon_s`` in their config and its clocks in
+    their world state: with the option 0 (off) the run resumes exactly as if they were not there, and saves them no
+    more; with a horizon (a run that observed it) every way in refuses it, naming the file."""
+    run = small_trainer(tmp_path / "run")
+    run.train(max_env_steps=PER_UPDATE, progress_bar=False)
+    run.close()
+    path = tmp_path / "run" / "checkpoint.pt"
+    ckpt = torch.load(path, weights_only=False)
+    ckpt["config"]["world"]["stall_horizon_s"] = 0.0
+    ckpt["world"]["_closest"], ckpt["world"]["_stall_s"] = ckpt["world"]["_distance"].copy(), ckpt["world"]["_distance"] * 0
+    old = tmp_path / "old"
+    old.mkdir()
+    torch.save(ckpt, old / "checkpoint.pt")
+    trained = []
+    for folder in (tmp_path / "run", old):  # one after the other: resuming sets the process's torch RNG
+        trainer = MAPPOTrainer.resume(folder)
+        try:
+            trainer.train(max_env_steps=2 * PER_UPDATE, progress_bar=False)
+            trained.append(params(trainer.actor))
+        finally:
+            trainer.close()
+    assert_same(trained[0], trained[1])
+    saved = load_checkpoint(old / "checkpoint.pt")
+    assert "stall_horizon_s" not in saved["config"]["world"] and "_stall_s" not in saved["world"]
+    ckpt["config"]["world"]["stall_horizon_s"] = 2.0
+    torch.save(ckpt, old / "checkpoint.pt")
+    for attempt in (lambda: MAPPOTrainer.resume(old), lambda: load_actor(old / "checkpoint.pt"),
+                    lambda: small_trainer(tmp_path / "ft").load_networks(old / "checkpoint.pt")):  # fmt: skip
+        with pytest.raises(SwarmnavError, match="^" + re.escape(f"{old / 'checkpoint.pt'}: trained with the stall memory")):
+            attempt()
 
 
 def test_compiled_updates_compute_the_losses_and_gradients_of_eager_ones(tmp_path):
@@ -450,10 +451,14 @@ def test_every_committed_training_checkpoint_reads_its_flat_config_into_the_part
             with pytest.raises(SwarmnavError, match="geodesic progress reward"):
                 MAPPOConfig.from_dict(stored)
             continue
+        if stored.get("stall_horizon_s"):  # the stall memory, which swarmnav no longer has: refused
+            with pytest.raises(SwarmnavError, match="trained with the stall memory"):
+                MAPPOConfig.from_dict(stored)
+            continue
         config = MAPPOConfig.from_dict(stored)
         assert "ppo" not in stored and "world" not in stored  # written flat, before the parts
         for name, value in stored.items():  # every stored field lands on the option of its name
-            if name not in ("anneal_lr", "value_norm", "progress_reward"):  # what saved_config maps or drops
+            if name not in ("anneal_lr", "value_norm", "progress_reward", "stall_horizon_s"):  # mapped or dropped
                 assert flat_options(config)[name] == value, (path, name)
         assert MAPPOConfig.from_dict(config.to_dict()) == config  # and this build's nested dict reads back the same
 

@@ -314,17 +314,17 @@ def _same_step(a, b):
         assert getattr(a.graph, name).tobytes() == getattr(b.graph, name).tobytes(), name
 
 
-@pytest.mark.parametrize(("stall_horizon_s", "model"), [(0.0, "crash"), (2.0, "crash"), (0.0, "fly-on")])
-def test_worlds_split_between_two_processes_compute_what_one_batch_computes(stall_horizon_s, model):
+@pytest.mark.parametrize("model", ["crash", "fly-on"])
+def test_worlds_split_between_two_processes_compute_what_one_batch_computes(model):
     """ParallelWorld (half of the worlds in a worker process) against one BatchedWorld: the same rewards, ends,
     graphs and states bit for bit, new episodes' seeds asked for in the same order (a seed source whose answers
-    depend on that order, and that parks worlds after a while), and a state that moves between the two; with
-    and without the stall memory in the graph, under both collision models (which UAVs are alive too)."""
+    depend on that order, and that parks worlds after a while), and a state that moves between the two, under both
+    collision models (which UAVs are alive too)."""
     import dataclasses
 
     from swarmnav.sim_hil.parallel_world import ParallelWorld
 
-    cfg = dataclasses.replace(scenario_config("easy"), stall_horizon_s=stall_horizon_s, collision_model=model)
+    cfg = dataclasses.replace(scenario_config("easy"), collision_model=model)
 
     def seed_source():
         rng, asked = np.random.default_rng(7), [0]
@@ -387,33 +387,21 @@ def test_a_world_process_that_dies_is_one_clear_error():
         world.close()
 
 
-def test_the_stall_memory_runs_while_a_uav_gets_no_closer_and_restarts_with_each_episode():
-    import dataclasses
-
-    cfg = dataclasses.replace(CFG, stall_horizon_s=0.5, max_steps=10)
-    w = world_with([[1.0, 1.0, 1.0], [3.0, 1.0, 1.0]], [[1.0, 4.0, 1.0], [3.0, 4.0, 1.0]], FAR_OBSTACLE, cfg)
-    assert w.observe().self_features.shape == (1, 2, 7)
-    np.testing.assert_array_equal(w.observe().self_features[0, :, 6], 0.0)
-    stall = []
-    for _ in range(8):  # UAV 0 hovers, UAV 1 flies at its target (+y)
-        g = w.step(np.array([[[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])).graph
-        stall.append(g.self_features[0, :, 6].copy())
-    stall = np.array(stall)
-    np.testing.assert_allclose(stall[:, 0], np.minimum(np.arange(1, 9) * 0.1 / 0.5, 1.0), rtol=1e-6)
-    assert stall[-1, 1] == 0.0  # getting closer every step (after the first, 2 cm)
+def test_a_world_state_written_with_the_stall_memorys_clocks_loads_and_continues_without_them():
+    """Checkpoints of the builds that had the stall memory hold its clocks (``_closest``, ``_stall_s``) in their
+    world state, whether or not a run used it: the state loads, the clocks dropped, and continues as it would."""
+    w = world_with([[1.0, 1.0, 1.0], [3.0, 1.0, 1.0]], [[1.0, 4.0, 1.0], [3.0, 4.0, 1.0]], FAR_OBSTACLE)
+    w.step(np.array([[[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]]))
     state = w.state_dict()
-    again = BatchedWorld(cfg, 1)
-    again.load_state_dict(state)
-    np.testing.assert_array_equal(again.observe().self_features, w.observe().self_features)
-    w.seed_source = lambda _w: 5
-    for _ in range(2):
-        step = w.step(np.zeros((1, 2, 3)))
-    assert step.finished and np.all(step.graph.self_features[0, :, 6] == 0.0)  # the new episode's clocks start at 0
-    # a state written before the stall memory existed loads, its clocks starting at 0
-    old = {k: v for k, v in state.items() if k not in ("_closest", "_stall_s")}
-    again.load_state_dict(old)
-    np.testing.assert_array_equal(again.observe().self_features[0, :, 6], 0.0)
-    assert BatchedWorld(CFG, 1).observe().self_features.shape[-1] == 6  # off by default: the paper's observation
+    assert "_stall_s" not in state and w.observe().self_features.shape == (1, 2, 6)
+    again = BatchedWorld(CFG, 1)
+    again.load_state_dict({**state, "_closest": state["_distance"].copy(), "_stall_s": np.full((1, 2), 0.3)})
+    u = np.array([[[0.0, 0.5, 0.0], [0.0, 1.0, 0.0]]])
+    a, b = w.step(u), again.step(u)
+    np.testing.assert_array_equal(a.rewards, b.rewards)
+    for name in ("self_features", "node_features", "edge_features", "mask"):
+        np.testing.assert_array_equal(getattr(a.graph, name), getattr(b.graph, name))
+    assert again.state_dict().keys() == state.keys()
 
 
 def test_the_pettingzoo_env_passes_pettingzoos_own_api_test_and_crashed_agents_leave():

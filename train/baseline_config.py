@@ -15,12 +15,6 @@ from swarmnav.train.config import PPOConfig, TrainingWorldConfig, saved_config
 from swarmnav.train.options import build, check_options, option, part
 
 
-def _flat_observation_world(algo: str, world: TrainingWorldConfig) -> None:
-    if world.stall_horizon_s:
-        raise SwarmnavError(f"{algo} observes the flat observation, which has no stall memory: stall_horizon_s must be "
-                            f"0, got {world.stall_horizon_s}")  # fmt: skip
-
-
 @dataclass
 class RMAPPOConfig:
     algo: str = option("rmappo", "recurrent MAPPO on the flat observation", choices=("rmappo",))
@@ -37,7 +31,6 @@ class RMAPPOConfig:
 
     def __post_init__(self) -> None:
         check_options(self)
-        _flat_observation_world(self.algo, self.world)
 
     def rollout_steps(self, n_agents: int) -> int:
         """Env steps per world per update: buffer_size's share, rounded down to whole chunks (at least one)."""
@@ -90,7 +83,6 @@ class RMADDPGConfig:
 
     def __post_init__(self) -> None:
         check_options(self)
-        _flat_observation_world(self.algo, self.world)
         if self.world.replay_failed:
             raise SwarmnavError(f"{self.algo} draws every training scenario fresh: replay_failed must be 0, got "
                                 f"{self.world.replay_failed}")  # fmt: skip

@@ -16,10 +16,11 @@ from pathlib import Path
 import torch
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION, self_dim
+from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION
 from swarmnav.sim_hil.scenario import WorldConfig
-from swarmnav.train.config import MAPPOConfig
+from swarmnav.train.config import STALL_MEMORY_GONE, MAPPOConfig
 from swarmnav.train.networks import GraphActor
+from swarmnav.train.options import flatten_saved
 
 ACTOR_KIND = "swarmnav.actor"
 TRAINING_KIND = "swarmnav.training_checkpoint"
@@ -64,7 +65,18 @@ def read_payload(path: str | Path, kinds: tuple[str, ...], refusal: str) -> dict
         raise SwarmnavError(
             f"{path}: observation schema {payload.get('schema')!r} differs from this build's {GRAPH_SCHEMA_VERSION!r}"
         )
+    refuse_stall_memory(path, payload)
     return payload
+
+
+def refuse_stall_memory(path: str | Path, payload: dict) -> None:
+    """Refuse, in one line, a file trained with the stall memory. It left the graph without a schema change (the
+    layout without it is unchanged, docs/EXPORT.md), so a file says so in its world (actor files: stall_horizon_s)
+    or its config (training checkpoints); 0 there, written while the option existed, meant off."""
+    world = payload.get("world") if isinstance(payload.get("world"), dict) else {}
+    stall = flatten_saved(payload.get("config") or {}).get("stall_horizon_s") or world.get("stall_horizon_s")
+    if stall:
+        raise SwarmnavError(f"{path}: {STALL_MEMORY_GONE.format(stall)}")
 
 
 def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
@@ -88,10 +100,7 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
             "algo": cfg.algo, "hidden_dim": cfg.hidden_dim, "gnn_layers": cfg.gnn_layers, "k": cfg.k,
             "attention_heads": cfg.attention_heads,
             "world": dataclasses.asdict(
-                dataclasses.replace(
-                    scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement")),
-                    stall_horizon_s=cfg.world.stall_horizon_s,
-                )
+                scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
             ),
             "trained_env_steps": cfg.init_env_steps + payload["progress"]["env_steps"],
             "curriculum": payload["curriculum_name"],
@@ -103,7 +112,6 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
         state = payload["actor"]
     actor = GraphActor(
         meta["hidden_dim"], meta["gnn_layers"], tied_edge=meta["algo"] == "informappo", heads=int(meta.get("attention_heads", 1)),
-        self_dim=self_dim(stall_horizon_of(meta)),
     )  # fmt: skip
     try:
         actor.load_state_dict(state)
@@ -111,11 +119,6 @@ def load_actor(path: str | Path) -> tuple[GraphActor, dict]:
         raise SwarmnavError(f"{path}: actor weights do not match its own description ({exc})") from None
     actor.eval()
     return actor, meta
-
-
-def stall_horizon_of(meta: dict) -> float:
-    """The stall memory's horizon of an actor file's metadata (0: none; files written before it have none)."""
-    return float(meta.get("world", {}).get("stall_horizon_s", 0.0))
 
 
 def actor_file_from_checkpoint(checkpoint: str | Path, out: str | Path) -> Path:

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import self_dim
 from swarmnav.sim_hil.scenario import BOUNDARIES, COLLISION_MODELS, COLLISION_REWARDS, D_OTHER_MEASURES
 from swarmnav.train.options import build, check_options, derived, flatten_saved, option, part
 
@@ -19,6 +18,9 @@ GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 BASELINE_ALGORITHMS = ("rmappo", "rmaddpg", "rmatd3")
 ALGORITHMS = GRAPH_ALGORITHMS + BASELINE_ALGORITHMS
 LR_SCHEDULES = ("constant", "curriculum", "stage")
+# A run that observed the stall memory (a 7th self feature, stall_horizon_s > 0): swarmnav no longer builds it.
+STALL_MEMORY_GONE = ("trained with the stall memory (stall_horizon_s {:g}), a 7th self feature that swarmnav no longer "
+                     "builds (measured unused, docs/TRAINING.md): train or fly a model without it")  # fmt: skip
 
 
 @dataclass
@@ -36,9 +38,6 @@ class TrainingWorldConfig:
     replay_failed: float = option(0.0, "probability that a new episode replays a recent training scenario in which "
                                   "some UAV failed (after Prioritized Level Replay, train/runner.py TrainingSeeds); 0 "
                                   "draws every scenario fresh", low=0.0)  # fmt: skip
-    stall_horizon_s: float = option(0.0, "the observation's stall memory, s (runtime/graph.py stall_update): 0 is the "
-                                    "paper's memoryless observation; a horizon adds the self feature 'stall' (graph "
-                                    "actors only)", low=0.0)  # fmt: skip
 
     def __post_init__(self) -> None:
         check_options(self)
@@ -122,10 +121,6 @@ class MAPPOConfig:
     def tied_edge(self) -> bool:
         return self.algo == "informappo"
 
-    @property
-    def self_dim(self) -> int:
-        return self_dim(self.world.stall_horizon_s)
-
     def rollout_steps(self, n_agents: int) -> int:
         return max(1, self.ppo.buffer_size // (self.n_worlds * n_agents))
 
@@ -144,7 +139,8 @@ def saved_config(cls: type, data: dict):
     flat, under the same names; both open up to option names. Older still: ``anneal_lr`` before ``lr_schedule``,
     no ``collision_model`` before crash semantics (a graph run then trained in the fly-on world), no ``d_other``
     before it was an option (surface distances), the geodesic
-    progress reward (gone), ``value_norm`` (never read: the value normaliser is always on)."""
+    progress reward (gone), the stall memory (gone: ``stall_horizon_s`` 0 meant off), ``value_norm`` (never read: the
+    value normaliser is always on)."""
     flat = flatten_saved(data)
     if "anneal_lr" in flat:
         flat["lr_schedule"] = "stage" if flat.pop("anneal_lr") else "constant"
@@ -156,6 +152,9 @@ def saved_config(cls: type, data: dict):
             "this run trained with the geodesic progress reward, which swarmnav no longer has "
             "(measured no better than the paper's, docs/TRAINING.md)"
         )
+    stall = flat.pop("stall_horizon_s", 0.0)
+    if stall:
+        raise SwarmnavError(STALL_MEMORY_GONE.format(stall))
     flat.pop("value_norm", None)
     return build(cls, **flat)
 

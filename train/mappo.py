@@ -19,11 +19,11 @@ import torch
 from torch import nn
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import NeighbourGraph
+from swarmnav.runtime.graph import SELF_DIM, NeighbourGraph
 from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT
 from swarmnav.train.checkpoint import actor_payload, load_checkpoint, save_atomic
 from swarmnav.train.config import Curriculum, MAPPOConfig
-from swarmnav.train.networks import INIT_LOG_STD, GraphActor, GraphCritic, squashed_gaussian_log_prob, widen_self_inputs
+from swarmnav.train.networks import INIT_LOG_STD, GraphActor, GraphCritic, squashed_gaussian_log_prob
 from swarmnav.train.parallel_update import CRITIC_INPUTS, CriticProcess
 from swarmnav.train.runner import (
     CurriculumTrainerBase,
@@ -266,10 +266,10 @@ class MAPPOTrainer(CurriculumTrainerBase):
         )  # fmt: skip
         heads = config.attention_heads
         log_std = INIT_LOG_STD if config.init_log_std is None else config.init_log_std
-        self.actor = GraphActor(
-            config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads, init_log_std=log_std, self_dim=config.self_dim
-        ).to(self.device)
-        self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads, self_dim=config.self_dim)
+        self.actor = GraphActor(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads, init_log_std=log_std).to(
+            self.device
+        )
+        self.critic = GraphCritic(config.hidden_dim, config.gnn_layers, config.tied_edge, heads=heads)
         self.critic.to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         fused = True if config.compile else None  # the fused Adam kernel, one op per step instead of one per tensor
@@ -302,7 +302,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
         assert world is not None and self.graph is not None
         T, B, N, K = cfg.rollout_steps(world.config.n_uavs), world.n_worlds, world.config.n_uavs, cfg.k
         buf = {
-            "self_features": np.zeros((T, B * N, cfg.self_dim), np.float32),
+            "self_features": np.zeros((T, B * N, SELF_DIM), np.float32),
             "node_features": np.zeros((T, B * N, K, 14), np.float32),
             "edge_features": np.zeros((T, B * N, K, 7), np.float32),
             "mask": np.zeros((T, B * N, K), bool),
@@ -421,8 +421,7 @@ class MAPPOTrainer(CurriculumTrainerBase):
     def load_networks(self, path: str | Path) -> None:
         """Start from the actor, critic and value normaliser of another run's checkpoint (fine-tuning).
 
-        The optimisers, progress and RNGs stay this run's own; the networks must have this run's shape, except
-        that a run with the stall memory may start from one without it (its new input's weights start at zero).
+        The optimisers, progress and RNGs stay this run's own; the networks must have this run's shape.
         A set ``config.init_log_std`` replaces the loaded exploration std."""
         ckpt = load_checkpoint(path, kind=TRAINING_KIND)
         theirs = MAPPOConfig.from_dict(ckpt["config"])
@@ -432,15 +431,8 @@ class MAPPOTrainer(CurriculumTrainerBase):
                     f"{path}: cannot fine-tune from it: its {name} is {getattr(theirs, name)!r}, this run's is "
                     f"{getattr(self.config, name)!r}"
                 )
-        if theirs.world.stall_horizon_s > 0 and self.config.world.stall_horizon_s == 0:
-            raise SwarmnavError(f"{path}: cannot fine-tune from it: it observes the stall memory (stall_horizon_s "
-                                f"{theirs.world.stall_horizon_s}), this run does not")  # fmt: skip
-        widen = theirs.world.stall_horizon_s == 0 and self.config.world.stall_horizon_s > 0
         for name in ("actor", "critic", "value_norm"):
-            state = ckpt[name]
-            if widen and name != "value_norm":
-                state = widen_self_inputs(state, getattr(self, name))
-            getattr(self, name).load_state_dict(state)
+            getattr(self, name).load_state_dict(ckpt[name])
         if self.config.init_log_std is not None:
             with torch.no_grad():
                 self.actor.log_std.fill_(self.config.init_log_std)

@@ -88,9 +88,9 @@ class StarAttention(nn.Module):
 class GraphEncoder(nn.Module):
     """Ego embedding, then ``layers`` attention layers with the paper's residual update."""
 
-    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, heads: int = 1, self_dim: int = SELF_DIM):
+    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, heads: int = 1):
         super().__init__()
-        self.embed = nn.Linear(self_dim, hidden_dim)
+        self.embed = nn.Linear(SELF_DIM, hidden_dim)
         self.layers = nn.ModuleList(StarAttention(hidden_dim, tied_edge=tied_edge, heads=heads) for _ in range(layers))
 
     def forward(
@@ -121,11 +121,11 @@ class GraphActor(nn.Module):
 
     def __init__(
         self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, action_dim: int = 3, heads: int = 1,
-        init_log_std: float = INIT_LOG_STD, self_dim: int = SELF_DIM,
+        init_log_std: float = INIT_LOG_STD,
     ) -> None:  # fmt: skip
         super().__init__()
-        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads, self_dim)
-        self.head = _mlp([hidden_dim + self_dim, hidden_dim, hidden_dim, action_dim], final_gain=0.01)
+        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads)
+        self.head = _mlp([hidden_dim + SELF_DIM, hidden_dim, hidden_dim, action_dim], final_gain=0.01)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
 
     def forward(self, self_features, node_features, edge_features, mask) -> torch.Tensor:
@@ -144,9 +144,9 @@ class GraphCritic(nn.Module):
     per agent, and one value per world cannot predict five different returns.
     """
 
-    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, heads: int = 1, self_dim: int = SELF_DIM):
+    def __init__(self, hidden_dim: int = 64, layers: int = 2, tied_edge: bool = False, heads: int = 1):
         super().__init__()
-        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads, self_dim)
+        self.encoder = GraphEncoder(hidden_dim, layers, tied_edge, heads)
         self.head = _mlp([2 * hidden_dim, hidden_dim, hidden_dim, 1], final_gain=1.0)
 
     def forward(self, self_features, node_features, edge_features, mask, n_agents: int) -> torch.Tensor:
@@ -163,21 +163,6 @@ def squashed_gaussian_log_prob(u: torch.Tensor, mu: torch.Tensor, std: torch.Ten
     # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
     log_det = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
     return (log_normal - log_det).sum(-1)
-
-
-def widen_self_inputs(state: dict[str, torch.Tensor], module: nn.Module) -> dict[str, torch.Tensor]:
-    """A state dict of a network without the stall memory, for ``module`` (an actor or critic) with it.
-
-    The self features enter the ego embedding (its whole input) and the actor head's first layer (its input is
-    [x_agg, self features]), in both as the last columns: those columns start at zero, so the widened network
-    computes exactly what the loaded one did until training gives the new input a weight (--init-from)."""
-    target = module.state_dict()
-    out = dict(state)
-    for name in ("encoder.embed.weight", "head.0.weight"):
-        have, want = state.get(name), target.get(name)
-        if have is not None and want is not None and have.shape[0] == want.shape[0] and want.shape[1] > have.shape[1]:
-            out[name] = torch.cat([have, have.new_zeros(have.shape[0], want.shape[1] - have.shape[1])], dim=1)
-    return out
 
 
 def count_parameters(module: nn.Module) -> int:

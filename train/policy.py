@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from swarmnav.runtime.graph import NeighbourGraph
-from swarmnav.train.checkpoint import load_actor, stall_horizon_of
+from swarmnav.train.checkpoint import load_actor
 
 
 class TorchPolicy:
@@ -17,7 +17,6 @@ class TorchPolicy:
         self.actor, self.meta = load_actor(path)
         self.name = str(path)
         self.k = int(self.meta["k"])
-        self.stall_horizon_s = stall_horizon_of(self.meta)  # the observation's stall memory (0: none)
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
         x = graph.as_inputs()

@@ -29,7 +29,7 @@ from swarmnav.sim_hil.metrics import EpisodeResult, summarise
 from swarmnav.sim_hil.parallel_world import ParallelWorld
 from swarmnav.sim_hil.scenario import DEFAULT_PLACEMENT, EVALUATION_SEED_START, LEGACY_PLACEMENT, WorldConfig, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
-from swarmnav.train.checkpoint import read_payload, save_atomic
+from swarmnav.train.checkpoint import read_payload, refuse_stall_memory, save_atomic
 from swarmnav.train.config import Curriculum, Stage
 
 RECURRENT_ACTOR_KIND = "swarmnav.recurrent_actor"
@@ -199,7 +199,7 @@ class CurriculumTrainerBase:
         config = scenario_config(self.curriculum.stages[stage].scenario, uavs=self.n_uavs, placement=self.placement)
         world = self.config.world
         return dataclasses.replace(
-            config, collision_reward=world.collision_reward, stall_horizon_s=world.stall_horizon_s,
+            config, collision_reward=world.collision_reward,
             collision_model=world.collision_model, boundary=world.boundary, d_other=world.d_other,
         )  # fmt: skip
 
@@ -350,7 +350,9 @@ def checkpoint_algo(path: str | Path) -> str | None:
 
 def checkpoint_config(path: str | Path) -> dict:
     """The config dict a training checkpoint stored (memory-mapped, as checkpoint_algo)."""
-    return torch.load(path, map_location="cpu", weights_only=False, mmap=True)["config"]
+    payload = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    refuse_stall_memory(path, payload)
+    return payload["config"]
 
 
 def common_checkpoint(trainer: CurriculumTrainerBase, kind: str = RECURRENT_TRAINING_KIND) -> dict:
