@@ -11,17 +11,20 @@ from __future__ import annotations
 
 import numpy as np
 
+# The swap is its own inverse: (a, b, c) -> (b, a, -c) both ways. One gather and one multiply: the simulated vehicles
+# convert every state message they send, and np.stack of three slices cost 5-8 us a vector (a profile at 50 vehicles).
+_SWAP = np.array([1, 0, 2], dtype=np.intp)
+_FLIP = np.array([1.0, 1.0, -1.0])
+
 
 def world_to_ned(v) -> np.ndarray:
     """A world vector (x east, y north, z up) as NED (north, east, down); works on (..., 3)."""
-    v = np.asarray(v, dtype=np.float64)
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    return np.asarray(v, dtype=np.float64).take(_SWAP, axis=-1) * _FLIP
 
 
 def ned_to_world(v) -> np.ndarray:
     """A NED vector (north, east, down) as a world vector (x east, y north, z up)."""
-    v = np.asarray(v, dtype=np.float64)
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    return np.asarray(v, dtype=np.float64).take(_SWAP, axis=-1) * _FLIP
 
 
 def world_position_to_local_ned(p, origin_ned=(0.0, 0.0, 0.0)) -> np.ndarray:

@@ -19,6 +19,9 @@ things around it, without touching the cryptography:
 from __future__ import annotations
 
 import functools
+import hashlib
+import struct
+import sys
 import time
 
 from swarmnav.bridge import px4
@@ -58,16 +61,62 @@ def enable_signing(mav, secret_key: bytes, link_id: int) -> None:
     signing.allow_unsigned_callback = accepts_unsigned
 
 
+def _payload_only(mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+    return payload
+
+
 @functools.cache
 def codec_class(mavlink_class: type) -> type:
-    """A subclass of a pymavlink dialect's `MAVLink` whose signed frames carry at least the current time."""
+    """A subclass of a pymavlink dialect's `MAVLink` whose signed frames carry at least the current time.
+
+    Its MAVLink 2 frames are pymavlink's byte for byte (tests/test_security.py), framed here in one pass: pymavlink's
+    generic framing (a header object, a CRC object, the wire version parsed from a string, a bytearray grown five
+    times) cost 20 us a message, most of what 50 simulated vehicles spent sending (docs/VEHICLES.md, Speed)."""
+    dialect = sys.modules[mavlink_class.__module__]
+    header_class, crc16 = dialect.MAVLink_header, getattr(dialect, "mcrf4xx", None)
+    fast = float(dialect.WIRE_PROTOCOL_VERSION) == 2.0 and crc16 is not None
+    header_v2 = struct.Struct("<BBBBBBBHB")
+    signature_prefix = struct.Struct("<BQ")
+    crc_bytes = struct.Struct("<H")
+    signed_flag = dialect.MAVLINK_IFLAG_SIGNED
 
     class ClockedMAVLink(mavlink_class):
         def send(self, mavmsg, force_mavlink1: bool = False) -> None:
             signing = self.signing
             if signing.sign_outgoing:
                 signing.timestamp = max(signing.timestamp, timestamp_now())
-            super().send(mavmsg, force_mavlink1=force_mavlink1)
+            if force_mavlink1 or not fast or self.send_callback is not None:
+                super().send(mavmsg, force_mavlink1=force_mavlink1)
+                return
+            buf = self._frame(mavmsg)
+            self.file.write(buf)
+            self.seq = (self.seq + 1) % 256
+            self.total_packets_sent += 1
+            self.total_bytes_sent += len(buf)
+
+        def _frame(self, mavmsg) -> bytes:
+            """What pymavlink's MAVLink_message._pack makes of the message (MAVLink 2), and the state it leaves."""
+            mavmsg._pack = _payload_only  # the message's own pack() lays out its payload and hands it over
+            try:
+                payload = mavmsg.pack(self)
+            finally:
+                del mavmsg._pack
+            payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros, keeping one byte
+            signing = self.signing
+            signed = signing.sign_outgoing
+            msg_id = mavmsg._header.msgId
+            header = header_v2.pack(253, len(payload), signed_flag if signed else 0, 0, self.seq, self.srcSystem,
+                                    self.srcComponent, msg_id & 0xFFFF, msg_id >> 16)  # fmt: skip
+            crc = crc16(header[1:] + payload + bytes((mavmsg.crc_extra,)), 0xFFFF)
+            buf = header + payload + crc_bytes.pack(crc)
+            if signed:
+                buf += signature_prefix.pack(signing.link_id, signing.timestamp)[:7]
+                buf += hashlib.sha256(signing.secret_key + buf).digest()[:6]
+                signing.timestamp += 1
+            mavmsg._header = header_class(msg_id, signed_flag if signed else 0, 0, len(payload), self.seq, self.srcSystem,
+                                          self.srcComponent)  # fmt: skip
+            mavmsg._payload, mavmsg._crc, mavmsg._msgbuf = payload, crc, bytearray(buf)
+            return buf
 
     ClockedMAVLink.__name__ = ClockedMAVLink.__qualname__ = f"Clocked{mavlink_class.__name__}"
     return ClockedMAVLink

@@ -101,6 +101,16 @@ class _Stream:
 _MAX_BATCH_BYTES = 1200  # below any loopback or Ethernet MTU
 
 
+def next_phase_s(now_s: float, interval_s: float) -> float:
+    """When a stream that restarts at now_s next sends: the next multiple of its interval on the monotonic clock, at
+    least half an interval away. Every vehicle of a process then sends a stream of one rate at the same instants, so
+    one pass of the swarm's loop serves them all (50 vehicles woke it thousands of times a second when each kept the
+    phase of its own request), and a round of states leaves together; a stream's rate and order are unchanged, and
+    its phase is nothing a client can rely on (PX4's is when the stream was asked for)."""
+    due = (math.floor(now_s / interval_s) + 1) * interval_s
+    return due + interval_s if due - now_s < 0.5 * interval_s else due
+
+
 class _DatagramWriter:
     """The file pymavlink's MAVLink.send writes to, sending to the current peer.
 
@@ -196,7 +206,7 @@ class VehicleLink:
         self.mission = MissionServer(self.mav, self.system_id, self.mav.send, self.say, self._on_new_mission)
         self.autopilot = Autopilot(self.system_id, frame, self.params, lambda: self.mission.items, start_position,
                                    in_air=in_air, armed=armed)  # fmt: skip
-        self._position, self._velocity = np.asarray(start_position, dtype=np.float64).copy(), np.zeros(3)
+        self.set_state(np.asarray(start_position, dtype=np.float64).copy(), np.zeros(3))
         self.step_setpoint: TrajectorySetpoint | None = None  # the one echoing state_time_ms (lockstep)
         self.state_time_ms: int | None = None  # time_boot_ms of the latest LOCAL_POSITION_NED sent
         # Setpoint latency: when each recent LOCAL_POSITION_NED left, and, per setpoint that echoes one,
@@ -221,6 +231,10 @@ class VehicleLink:
             mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
         }  # fmt: skip
         self._mission_current_due_s = 0.0
+        # The earliest stream, MISSION_CURRENT or mission timer, with and without the step messages: send_due and
+        # next_due_s cost one comparison until then (the swarm asks all its links on every pass of its loop). What can
+        # move a deadline earlier (a received message, a restored vehicle) forgets them.
+        self._due_s = self._due_without_step_s = -math.inf
         self._reported = self._state_signature()
 
     # -- state -------------------------------------------------------------------------------
@@ -305,6 +319,18 @@ class VehicleLink:
     def set_state(self, position: np.ndarray, velocity: np.ndarray) -> None:
         """The vehicle's current world-frame state, used by every state message sent after this call."""
         self._position, self._velocity = position, velocity
+        self._state_messages_fields = None  # what the state messages say of it: worked out once, when first sent
+
+    def _state_fields(self) -> tuple[tuple, tuple, tuple, list]:
+        """(local NED position, NED velocity, (lat, lon, alt AMSL), NED velocity in cm/s) of the current state, as
+        Python numbers: the state changes once a world step and its messages go out at up to 100 Hz."""
+        if self._state_messages_fields is None:
+            v_ned = world_to_ned(self._velocity)
+            v_cm = np.clip(np.round(v_ned * 100), -32767, 32767).astype(int)
+            self._state_messages_fields = (tuple(world_position_to_local_ned(self._position, self.origin_ned).tolist()),
+                                           tuple(v_ned.tolist()), self.frame.origin.global_from_world(self._position),
+                                           v_cm.tolist())  # fmt: skip
+        return self._state_messages_fields
 
     def after_step(self, position: np.ndarray, velocity: np.ndarray) -> None:
         """After a world step: the land detector, auto-disarm, mission progress; then tell what changed."""
@@ -325,6 +351,7 @@ class VehicleLink:
 
     def restore(self, position: np.ndarray, *, armed: bool) -> None:
         """The harness starts an episode with this vehicle at `position` (in the air)."""
+        self._forget_due()
         self.set_state(position, np.zeros(3))
         self.autopilot.restore(position, self.clock_ms(), armed=armed)
         if self.autopilot.flying_offboard:
@@ -368,6 +395,7 @@ class VehicleLink:
                     self.stats.messages_refused += 1
                     self.say(mavlink.MAV_SEVERITY_WARNING, f"{msg.get_type()} not handled: {exc}")
             self._report_changes()
+            self._forget_due()
 
     def _for_me(self, msg, component: bool = True) -> bool:
         if getattr(msg, "target_system", None) not in (0, self.system_id):
@@ -439,8 +467,8 @@ class VehicleLink:
 
     def _masked(self, mask: int, bits: tuple[int, int, int], values) -> np.ndarray | None:
         """Three fields, NaN where the type_mask ignores them; None if a used one is infinite."""
-        out = np.array([math.nan if mask & bit else float(v) for bit, v in zip(bits, values)])
-        return None if np.isinf(out).any() else out
+        out = [math.nan if mask & bit else float(v) for bit, v in zip(bits, values)]
+        return None if any(math.isinf(x) for x in out) else np.array(out)
 
     def _decode_local_setpoint(self, msg) -> TrajectorySetpoint | str:
         """A SET_POSITION_TARGET_LOCAL_NED as PX4 reads it (mavlink_receiver.cpp), or why it is not flown."""
@@ -584,6 +612,7 @@ class VehicleLink:
         else:
             stream.interval_s = interval_us * 1e-6
         stream.next_due_s = 0.0
+        self._forget_due()
         return CommandResult(ACCEPTED)
 
     def _after_ack(self, msg, result: int) -> None:
@@ -676,20 +705,15 @@ class VehicleLink:
         self._send(self.mav.attitude_quaternion_encode(self.clock_ms(), math.cos(half), 0.0, 0.0, math.sin(half), 0.0, 0.0,
                                                        s.yaw_rate_rad_s))  # fmt: skip
 
-    def _global(self) -> tuple[float, float, float]:
-        return self.frame.origin.global_from_world(self._position)
-
     def _global_position_int(self) -> None:
-        lat, lon, alt = self._global()
-        v_cm = np.clip(np.round(world_to_ned(self._velocity) * 100), -32767, 32767).astype(int)
+        _, _, (lat, lon, alt), v_cm = self._state_fields()
         relative_mm = round((float(self._position[2]) - float(self.autopilot.state.home[2])) * 1000)
         heading = round(math.degrees(self.autopilot.state.yaw_rad) * 100) % 36000
         self._send(self.mav.global_position_int_encode(self.clock_ms(), round(lat * 1e7), round(lon * 1e7),
-                                                       round(alt * 1000), relative_mm, *v_cm.tolist(), heading))  # fmt: skip
+                                                       round(alt * 1000), relative_mm, *v_cm, heading))  # fmt: skip
 
     def _gps_raw_int(self) -> None:
-        lat, lon, alt = self._global()
-        v = world_to_ned(self._velocity)
+        _, v, (lat, lon, alt), _ = self._state_fields()
         ground_cm_s = round(math.hypot(v[0], v[1]) * 100)
         cog = round(math.degrees(math.atan2(v[1], v[0])) * 100) % 36000 if ground_cm_s else 65535
         self._send(self.mav.gps_raw_int_encode(self.clock_ms() * 1000, mavlink.GPS_FIX_TYPE_3D_FIX, round(lat * 1e7),
@@ -704,20 +728,18 @@ class VehicleLink:
             self._state_sent_s[t] = time.monotonic()
             if len(self._state_sent_s) > 512:  # forget states nobody answered
                 del self._state_sent_s[next(iter(self._state_sent_s))]
-        ned = world_position_to_local_ned(self._position, self.origin_ned)
-        v = world_to_ned(self._velocity)
-        self._send(self.mav.local_position_ned_encode(t, *ned.tolist(), *v.tolist()))
+        ned, v, _, _ = self._state_fields()
+        self._send(self.mav.local_position_ned_encode(t, *ned, *v))
 
     def _odometry(self) -> None:
         s = self.autopilot.state
-        ned = world_position_to_local_ned(self._position, self.origin_ned)
-        v = world_to_ned(self._velocity)
+        ned, v, _, _ = self._state_fields()
         c, si = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
         v_body = (c * v[0] + si * v[1], -si * v[0] + c * v[1], v[2])  # PX4 sends the velocity in the body frame
         half = s.yaw_rad / 2
         unknown = [math.nan] + [0.0] * 20
         self._send(self.mav.odometry_encode(self.clock_ms() * 1000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                                            *ned.tolist(), (math.cos(half), 0.0, 0.0, math.sin(half)), *v_body, 0.0, 0.0,
+                                            *ned, (math.cos(half), 0.0, 0.0, math.sin(half)), *v_body, 0.0, 0.0,
                                             s.yaw_rate_rad_s, unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE))  # fmt: skip
 
     def _battery_status(self) -> None:
@@ -761,6 +783,8 @@ class VehicleLink:
     def send_due(self, now_s: float, *, state_messages: bool) -> None:
         """Send the streams whose tick is due, together (the step messages only if state_messages); MISSION_CURRENT
         every second while there is a mission (PX4's mission manager)."""
+        if now_s < self.next_due_s(state_messages=state_messages):
+            return
         self._writer.begin()
         for msg_id, stream in self.streams.items():
             if stream.interval_s is None or now_s < stream.next_due_s:
@@ -770,19 +794,28 @@ class VehicleLink:
             self.send_message(msg_id)
             stream.next_due_s += stream.interval_s
             if stream.next_due_s <= now_s:  # late (or first tick): restart the schedule, no burst
-                stream.next_due_s = now_s + stream.interval_s
+                stream.next_due_s = next_phase_s(now_s, stream.interval_s)
         if self.mission.items and now_s >= self._mission_current_due_s:
             self._mission_current_due_s = now_s + 1.0
             self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
         self._writer.flush()
         self.mission.tick(now_s)
+        self._forget_due()
 
     def next_due_s(self, *, state_messages: bool) -> float:
-        due = [s.next_due_s for m, s in self.streams.items()
-               if s.interval_s is not None and (state_messages or m not in STEP_MESSAGES)]  # fmt: skip
-        if self.mission.items:
-            due.append(self._mission_current_due_s)
-        mission_due = self.mission.next_due_s()
-        if mission_due is not None:
-            due.append(mission_due)
-        return min(due, default=math.inf)
+        if self._due_s == -math.inf:
+            due = without_step = math.inf
+            for msg_id, stream in self.streams.items():
+                if stream.interval_s is not None:
+                    due = min(due, stream.next_due_s)
+                    if msg_id not in STEP_MESSAGES:
+                        without_step = min(without_step, stream.next_due_s)
+            others = [self._mission_current_due_s] if self.mission.items else []
+            mission_due = self.mission.next_due_s()
+            if mission_due is not None:
+                others.append(mission_due)
+            self._due_s, self._due_without_step_s = min([due, *others]), min([without_step, *others])
+        return self._due_s if state_messages else self._due_without_step_s
+
+    def _forget_due(self) -> None:
+        self._due_s = self._due_without_step_s = -math.inf

@@ -340,7 +340,6 @@ class SimulatedSwarm:
                 self._finished = True
             elif self.harness:
                 self._load_episode(self._episode + 1)
-        self._update_link_states()
         if not self._finished:
             self._announce_episode()
 

@@ -595,6 +595,56 @@ def test_px4s_unsigned_whitelist_names_the_messages_pymavlink_knows():
     assert set(px4.SIGNING_ACCEPTED_UNSIGNED) == ids
 
 
+
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+@pytest.mark.parametrize("dialect_name", ["common", "development"])
+def test_the_clocked_codec_frames_every_message_byte_for_byte_as_pymavlink(dialect_name, signed):
+    import importlib
+
+    from swarmnav.bridge.mavlink_signing import codec_class, enable_signing
+
+    dialect = importlib.import_module(f"pymavlink.dialects.v20.{dialect_name}")
+
+    class Wire:
+        def __init__(self):
+            self.frames = []
+
+        def write(self, buf):
+            self.frames.append(bytes(buf))
+
+    ours, theirs = Wire(), Wire()
+    fast = codec_class(dialect.MAVLink)(ours, srcSystem=7, srcComponent=1)
+    plain = dialect.MAVLink(theirs, srcSystem=7, srcComponent=1)
+    if signed:
+        key = bytes(range(32))
+        enable_signing(fast, key, 3)
+        enable_signing(plain, key, 3)
+        fast.signing.timestamp = plain.signing.timestamp = 1 << 46  # ahead of the clock: both count from here
+    messages = [
+        lambda m: m.heartbeat_encode(2, 12, 157, 393216, 4),
+        lambda m: m.local_position_ned_encode(123_456, 1.5, -2.25, -1.0, 0.1, 0.0, -0.3),
+        lambda m: m.odometry_encode(9_000_000, 1, 12, 1.0, 2.0, -1.0, (1.0, 0.0, 0.0, 0.0), 0.5, 0.0, 0.0, 0.0, 0.0,
+                                    0.1, [float("nan")] + [0.0] * 20, [0.0] * 21, 0, 0),
+        lambda m: m.statustext_encode(4, b"Offboard lost: holding", 0, 0),
+        lambda m: m.param_value_encode(b"COM_OF_LOSS_T", 1.0, 9, 300, 12),
+        lambda m: m.set_position_target_local_ned_encode(0xFFFFFFFF, 7, 1, 1, 3135, 0, 0, 0, 0, 0, 0, 0.5, -1, 0, 0, 0),
+        lambda m: m.system_time_encode(0, 0),  # every byte zero: one is kept
+    ]  # fmt: skip
+    for _ in range(300):  # past the sequence number's wrap
+        for make in messages:
+            fast.send(make(fast))
+            plain.send(make(plain))
+    assert ours.frames == theirs.frames
+    assert (fast.seq, fast.total_packets_sent, fast.total_bytes_sent) == (plain.seq, plain.total_packets_sent,
+                                                                          plain.total_bytes_sent)  # fmt: skip
+    parser = dialect.MAVLink(None)
+    if signed:
+        enable_signing(parser, bytes(range(32)), 3)
+    decoded = [parser.parse_char(frame) for frame in ours.frames[: len(messages)]]
+    assert [m.get_type() for m in decoded] == ["HEARTBEAT", "LOCAL_POSITION_NED", "ODOMETRY", "STATUSTEXT", "PARAM_VALUE",
+                                               "SET_POSITION_TARGET_LOCAL_NED", "SYSTEM_TIME"]  # fmt: skip
+
+
 # -- the wire, documented ---------------------------------------------------------------------------------------------
 WIRE_EXAMPLES = [
     (decode_telemetry, encode_telemetry,
