@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from swarmnav.bridge.loop_thread import LoopThread
 from swarmnav.bridge.mavlink_bridge import LAND_ON_EXIT_WAIT_S, MavlinkBridge, _print_to_stderr
 from swarmnav.bridge.mavlink_link import DEFAULT_BIND_HOST, PX4_SITL_FIRST_PORT, check_bind_host
 from swarmnav.runtime import wire
@@ -39,13 +40,14 @@ def vehicle_connection(vehicle: int, port_base: int, bind_host: str = DEFAULT_BI
     return f"udpin:{check_bind_host(bind_host)}:{port}"
 
 
-class HostBridge:
+class HostBridge(LoopThread):
     """Bridge ``vehicles`` (MAVLink system ids) to the swarm's Zenoh keys from one process and one Zenoh session.
 
     Vehicle v listens on ``udpin:<mavlink_bind>:<mavlink_port_base + v - 1>``; every other argument means what it
     means for MavlinkBridge and applies to each vehicle. ``keys`` makes the process the node ``bridge-host`` and
-    signs each vehicle's MAVLink with that vehicle link's own key. ``run()``, ``start()``, ``stop()``, ``join()`` as
-    MavlinkBridge's; ``bridges[v]`` is vehicle v's bridge (its counters, its link).
+    signs each vehicle's MAVLink with that vehicle link's own key. ``run()``, ``stop()`` and, from bridge/loop_thread.py
+    as MavlinkBridge's, ``start()``, ``join()`` and the with-statement; ``bridges[v]`` is vehicle v's bridge (its
+    counters, its link).
     """
 
     def __init__(self, vehicles: list[int], swarm: str = "swarm0", zenoh_config=None, zenoh_port: int | None = None,
@@ -68,6 +70,7 @@ class HostBridge:
         self.vehicles = list(vehicles)
         self._log_line = log or _print_to_stderr
         self._stop = threading.Event()
+        self.thread_name = "host bridge"
         self._thread: threading.Thread | None = None
         self._closed = False
         self.error: BaseException | None = None
@@ -100,40 +103,10 @@ class HostBridge:
         return {str(v): b.report() for v, b in self.bridges.items()}
 
     # -- lifecycle -----------------------------------------------------------------------------
-    def start(self) -> HostBridge:
-        self._thread = threading.Thread(target=self._run_in_thread, name="host-bridge", daemon=True)
-        self._thread.start()
-        return self
-
     def stop(self) -> None:
         self._stop.set()
         self._woken = False
         self._wake()
-
-    def join(self, timeout: float | None = 10.0) -> dict[int, dict[str, int]]:
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise TimeoutError(f"host bridge did not stop within {timeout} s")
-        if self.error is not None:
-            raise self.error
-        return self.counters
-
-    def __enter__(self) -> HostBridge:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._thread is not None:
-            self.stop()
-            self._thread.join(10.0)
-        else:
-            self.close()
-
-    def _run_in_thread(self) -> None:
-        try:
-            self.run()
-        except BaseException as exc:
-            self.error = exc
 
     def run(self, duration_s: float | None = None) -> dict[int, dict[str, int]]:
         if self._closed:

@@ -37,6 +37,7 @@ import zenoh
 from swarmnav.bridge import px4
 from swarmnav.bridge.flight import Command, Flight, FlightState
 from swarmnav.bridge.frames import local_ned_to_world_position, ned_to_world, world_to_ned
+from swarmnav.bridge.loop_thread import LoopThread
 from swarmnav.bridge.mavlink_link import (
     AUTOPILOT_COMPONENT_ID,
     DEFAULT_BIND_HOST,
@@ -97,12 +98,12 @@ def _print_to_stderr(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-class MavlinkBridge:
+class MavlinkBridge(LoopThread):
     """Bridge one vehicle (MAVLink system id ``vehicle``) to the swarm's Zenoh keys.
 
     The constructor validates its arguments and opens the MAVLink link and the Zenoh session (raising
     SwarmnavError with the reason); ``run()`` loops until ``stop()`` or ``duration_s`` and then closes
-    everything; ``start()`` runs it in a background thread, ``join()`` waits for it. ``limits`` is the
+    everything; ``start()`` runs it in a background thread, ``join()`` waits for it (bridge/loop_thread.py). ``limits`` is the
     operator's envelope (runtime/limits.py), enforced on every setpoint before it becomes MAVLink. ``keys`` (a
     `swarmnav keys init` folder) makes the bridge the node bridge-<vehicle> on Zenoh and signs its MAVLink with the
     vehicle link's key; ``mavlink_bind`` is where a UDP link listens when ``mavlink`` names no host (loopback);
@@ -137,6 +138,7 @@ class MavlinkBridge:
         if not swarm or any(c in swarm for c in "/*$?#"):
             raise SwarmnavError(f"swarm {swarm!r}: a swarm name is one Zenoh key segment (no / * $ ? #)")
         self.vehicle = vehicle
+        self.thread_name = f"bridge {vehicle}"
         self.swarm = swarm
         node, signing_key = None, None
         if keys is not None:  # the swarm's keys (runtime/keys.py): join as bridge-<vehicle>, docs/SECURITY.md
@@ -287,35 +289,10 @@ class MavlinkBridge:
             custom_mode=self._custom_mode, heartbeat_age_ms=age_ms, offboard=is_offboard(self._custom_mode),
         )  # fmt: skip
 
-    def start(self) -> MavlinkBridge:
-        """Run the bridge in a background thread (for tests and embedding)."""
-        self._thread = threading.Thread(target=self._run_in_thread, name=f"bridge-{self.vehicle}", daemon=True)
-        self._thread.start()
-        return self
-
     def stop(self) -> None:
         """Ask the loop to finish (thread- and signal-safe); it closes everything on its way out."""
         self._stop.set()
         self._wake()
-
-    def join(self, timeout: float | None = 10.0) -> dict[str, int]:
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise TimeoutError(f"bridge {self.vehicle} did not stop within {timeout} s")
-        if self.error is not None:
-            raise self.error
-        return self.counters
-
-    def __enter__(self) -> MavlinkBridge:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._thread is not None:
-            self.stop()
-            self._thread.join(10.0)
-        else:
-            self.close()
 
     def run(self, duration_s: float | None = None) -> dict[str, int]:
         """Bridge until ``stop()`` (or SIGINT/SIGTERM in run_bridge) or ``duration_s``; returns the counters."""
@@ -389,12 +366,6 @@ class MavlinkBridge:
         if wake_fd in readable:
             self._drain_wake()
         self.service(link_fd in readable, time.monotonic())
-
-    def _run_in_thread(self) -> None:
-        try:
-            self.run()
-        except BaseException as exc:  # surfaced by join()
-            self.error = exc
 
     def close(self) -> None:
         """Undeclare everything, close the session and the link (idempotent; run() does it on exit)."""
