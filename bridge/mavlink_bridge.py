@@ -89,6 +89,14 @@ COUNTER_NAMES = (
 )  # fmt: skip
 
 
+# What _handle_message acts on (a kind handled there belongs here too): the link skips every other message unparsed
+# (bridge/mavlink_link.py), about half of what a PX4 onboard link streams.
+READ_MESSAGES = frozenset(getattr(dialect, f"MAVLINK_MSG_ID_{name}") for name in (
+    "LOCAL_POSITION_NED", "HEARTBEAT", "ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS", "EXTENDED_SYS_STATE",
+    "COMMAND_ACK", "STATUSTEXT", "TIMESYNC",
+))  # fmt: skip
+
+
 def is_offboard(custom_mode: int) -> bool:
     """PX4 custom_mode = main_mode << 16 | sub_mode << 24; OFFBOARD is main mode 6."""
     return px4.is_offboard(custom_mode)
@@ -222,7 +230,8 @@ class MavlinkBridge(LoopThread):
         self._own_session = session is None
         self._session = session
         try:
-            self._link = VehicleLink(self.connection, vehicle, signing_key=signing_key, accept_mavlink1=accept_mavlink1)
+            self._link = VehicleLink(self.connection, vehicle, signing_key=signing_key, accept_mavlink1=accept_mavlink1,
+                                     read_messages=READ_MESSAGES)  # fmt: skip
             self._open_zenoh(zenoh_config, zenoh_port, keys, node)
         except BaseException:
             for opened in (self._session if self._own_session else None, self._link, self._wake_r, self._wake_w):
@@ -498,7 +507,7 @@ class MavlinkBridge(LoopThread):
 
     # -- from the vehicle ----------------------------------------------------------------------
     def _handle_message(self, m, now: float) -> None:
-        kind = m.get_type()
+        kind = m.get_type()  # every kind handled here is in READ_MESSAGES
         self._arrivals[m.get_msgId()] += 1
         if kind == "LOCAL_POSITION_NED":
             self._publish_telemetry(m, now)

@@ -8,6 +8,13 @@ the first HEARTBEAT from that autopilot; from then on every datagram from anothe
 counted, and replies go to that endpoint only, never to whoever else sent us a datagram (pymavlink's own udpin writes
 to every address it ever heard from). MAVLink 1 frames are refused unless asked for. With a signing key, frames are
 signed and only signed ones read (bridge/mavlink_signing.py, pymavlink's signing).
+
+A link told which messages its owner reads (``read_messages``) skips the other complete MAVLink 2 frames of the
+dialect unparsed (their header says their id and length): a PX4 onboard link streams about twice as many messages as
+the bridge acts on (ODOMETRY, ATTITUDE_QUATERNION, GPS_RAW_INT, ...), and pymavlink's pure-Python parse, CRC and
+signature check of each was most of what a bridge spent. A skipped frame changes nothing and counts nowhere; a frame
+with an id the dialect does not know, a MAVLink 1 frame, a truncated one and whatever follows one that is not a frame
+are parsed (and counted) as before.
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ BRIDGE_SIGNING_LINK_ID = 0  # the link id of the bridge's signed frames (its str
 DEFAULT_BIND_HOST = "127.0.0.1"  # where the bridge's UDP link listens unless told: loopback, the vehicle on this host
 _MAX_DATAGRAM = 65535
 _RECEIVE_BUFFER_BYTES = 1 << 20  # best effort: absorbs bursts while the loop is busy
+_V2_MAGIC = 0xFD
+_V2_HEADER_BYTES, _V2_CRC_BYTES, _V2_SIGNATURE_BYTES = 10, 2, 13
 
 
 def default_connection(vehicle: int, bind_host: str = DEFAULT_BIND_HOST) -> str:
@@ -102,7 +111,7 @@ class VehicleLink:
 
     def __init__(self, connection: str, vehicle: int, source_system: int = BRIDGE_SYSTEM_ID,
                  source_component: int = BRIDGE_COMPONENT_ID, signing_key: bytes | None = None,
-                 accept_mavlink1: bool = False) -> None:  # fmt: skip
+                 accept_mavlink1: bool = False, read_messages=None) -> None:  # fmt: skip
         self.connection = connection
         self.vehicle = vehicle
         try:
@@ -124,6 +133,8 @@ class VehicleLink:
         if self.signed:
             enable_signing(self.codec, signing_key, BRIDGE_SIGNING_LINK_ID)
         self.accept_mavlink1 = accept_mavlink1
+        # message ids skipped unparsed (see the module docstring): the dialect's, less the ones read
+        self._skipped_ids = frozenset() if read_messages is None else frozenset(dialect.mavlink_map) - set(read_messages)
         self.peer: tuple | None = None  # where frames to the vehicle go (UDP)
         self.endpoint: tuple | None = None  # UDP: the vehicle's address, from its first HEARTBEAT; then locked
         if self._udp:
@@ -174,11 +185,27 @@ class VehicleLink:
             if self.endpoint is not None and address != self.endpoint:
                 self.other_endpoint += 1  # not the vehicle: not even parsed, so nothing of it can reach any state
                 continue
-            self._reset_parser()
-            self._parse(data, accepted, address)
-            if self.codec.buf_len() > 0:  # the datagram ended inside a frame: truncated or a lying length
-                self.bad_data += 1
+            self._parse_datagram(data, accepted, address)
         return accepted
+
+    def _parse_datagram(self, data: bytes, accepted: list, address) -> None:
+        start, end, skipped = 0, len(data), self._skipped_ids
+        while skipped and start + _V2_HEADER_BYTES <= end and data[start] == _V2_MAGIC:
+            size = _V2_HEADER_BYTES + data[start + 1] + _V2_CRC_BYTES + (_V2_SIGNATURE_BYTES if data[start + 2] & 1 else 0)
+            if start + size > end:
+                break  # truncated: pymavlink's parser says so below
+            if data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16 not in skipped:
+                self._parse_chunk(data[start : start + size], accepted, address)
+            start += size
+        if start < end:
+            self._parse_chunk(data[start:] if start else data, accepted, address)
+
+    def _parse_chunk(self, data: bytes, accepted: list, address) -> None:
+        # Each chunk parses from a clean state: a truncated frame cannot swallow the next datagram's.
+        self._reset_parser()
+        self._parse(data, accepted, address)
+        if self.codec.buf_len() > 0:  # the chunk ended inside a frame: truncated or a lying length
+            self.bad_data += 1
 
     def _reset_parser(self) -> None:
         self.codec.buf = bytearray()

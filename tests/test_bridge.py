@@ -777,6 +777,45 @@ def _corrupted_datagrams(vehicle: FakeVehicle, intruder_mav, rng: random.Random,
     return out
 
 
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_a_link_told_what_it_reads_skips_the_rest_unparsed_and_still_counts_what_is_not_a_frame(signed):
+    from swarmnav.bridge.mavlink_link import VehicleLink
+    from swarmnav.bridge.mavlink_signing import enable_signing
+
+    key = bytes(range(32))
+    read = {dialect.MAVLINK_MSG_ID_HEARTBEAT, dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
+    links = [VehicleLink("udpin:127.0.0.1:0", 1, signing_key=key if signed else None, read_messages=messages)
+             for messages in (read, None)]  # fmt: skip
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+    if signed:
+        enable_signing(mav, key, 0)
+    try:
+        heartbeat = mav.heartbeat_encode(2, 12, 129, 0, 4).pack(mav)
+        odometry = mav.odometry_encode(1, 1, 12, 1.0, 2.0, 3.0, (1.0, 0.0, 0.0, 0.0), 0, 0, 0, 0, 0, 0, [0.0] * 21,
+                                       [0.0] * 21, 0, 0).pack(mav)  # fmt: skip
+        position = mav.local_position_ned_encode(77, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0).pack(mav)
+        broken_odometry = bytearray(mav.odometry_encode(2, 1, 12, *[0.0] * 3, (1.0, 0.0, 0.0, 0.0), *[0.0] * 6,
+                                                        [0.0] * 21, [0.0] * 21, 0, 0).pack(mav))  # fmt: skip
+        broken_odometry[12] ^= 0xFF  # a payload byte: its CRC (and signature) fail
+        unknown = bytes([0xFD, 3, 0, 0, 9, 1, 1, 0x60, 0xEA, 0x00]) + b"abc" + b"\x00\x00"  # id 60000: not in the dialect
+        datagram = heartbeat + odometry + bytes(broken_odometry) + position + unknown
+        got = []
+        for link in links:
+            sender.sendto(datagram, link.local_address)
+            assert select.select([link.fileno()], [], [], 2.0)[0]
+            got.append(([m.get_type() for m in link.receive()], link.bad_data, link.bad_signature))
+        (told, told_bad, told_bad_signature), (everything, bad, bad_signature) = got
+        assert told == ["HEARTBEAT", "LOCAL_POSITION_NED"]  # the ODOMETRYs were skipped, broken or not
+        assert (told_bad, told_bad_signature) == (1, 0)  # the frame of an unknown id is still bad data
+        assert everything == ["HEARTBEAT", "ODOMETRY", "LOCAL_POSITION_NED"]
+        assert bad + bad_signature == 2  # the broken ODOMETRY (bad CRC, or a signature that fails) and the unknown id
+    finally:
+        sender.close()
+        for link in links:
+            link.close()
+
+
 def test_garbage_mavlink_is_counted_and_every_valid_frame_still_arrives(swarm):
     _, listener, make_bridge, logs = swarm
     bridge = make_bridge()
