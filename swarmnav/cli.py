@@ -318,9 +318,9 @@ def train_config(args: argparse.Namespace):
     """The algorithm's config with the defaults of its dataclass, overridden only where the user said so."""
     from swarmnav.train.options import build
 
-    values = typed.config_values(args)
-    _options_of(args.algo, values)
-    config = build(train_configs()[args.algo], algo=args.algo, **values)
+    values, algo = typed.config_values(args), run_option(args, "algo")
+    _options_of(algo, values)
+    config = build(train_configs()[algo], algo=algo, **values)
     return fine_tune_config(config, config.init_from) if values.get("init_from") else config
 
 
@@ -337,6 +337,39 @@ def fine_tune_config(config, init_from: str):
     ckpt = load_checkpoint(init_from, kind=TRAINING_KIND)
     steps = int(ckpt["config"].get("init_env_steps", 0)) + int(ckpt["progress"]["env_steps"])
     return dataclasses.replace(config, init_from=str(init_from), init_env_steps=steps)
+
+
+TRAIN_RUN_DEFAULTS = {"algo": "ec-informappo", "curriculum": "cl", "scenario": "hard", "steps": 5_000_000, "seed": 0,
+                      "placement": DEFAULT_PLACEMENT, "uavs": None}  # fmt: skip  # uavs None: the scenario's own
+
+
+def run_option(args: argparse.Namespace, name: str):
+    """A `swarmnav train` run-shape flag's value: the one given, else its default (TRAIN_RUN_DEFAULTS)."""
+    value = getattr(args, name)
+    return TRAIN_RUN_DEFAULTS[name] if value is None else value
+
+
+def resume_shape_changes(args: argparse.Namespace, run: dict) -> list[str]:
+    """The run-shape flags given with --resume (algorithm, curriculum, scenario, steps, seed, UAVs, placement) whose
+    value is not the run's, as "--flag value (the run's: value)"; ``run`` is the checkpoint (runner.checkpoint_run).
+    The curriculum's flags are judged by the stages they make, so `--scenario` beside `--curriculum cl` changes
+    nothing, as when the run started."""
+    from swarmnav.sim_hil.scenario import scenario_config
+    from swarmnav.train.config import curriculum_preset
+    from swarmnav.train.runner import placement_of
+
+    stages = [(scenario, int(steps)) for scenario, steps in run["curriculum"]]
+    have = {"algo": run["algo"], "curriculum": run["curriculum_name"], "seed": run["seed"], "placement": placement_of(run),
+            "uavs": run["n_uavs"] or scenario_config(stages[-1][0]).n_uavs}  # fmt: skip
+    given = {name: getattr(args, name) for name in TRAIN_RUN_DEFAULTS if getattr(args, name) is not None}
+    changed = [f"--{name} {given[name]} (the run's: {have[name]})" for name in have if given.get(name, have[name]) != have[name]]
+    if not changed and given.keys() & {"curriculum", "scenario", "steps"}:
+        steps = given.get("steps", sum(n for _, n in stages))
+        made = curriculum_preset(have["curriculum"], given.get("scenario", stages[-1][0]), steps).stages
+        if [(s.scenario, s.env_steps) for s in made] != stages:
+            flags = " ".join(f"--{name} {given[name]}" for name in ("scenario", "steps") if name in given)
+            changed.append(f"{flags} (the run's stages: {', '.join(f'{s} {n:,}' for s, n in stages)})")
+    return changed
 
 
 def resume_overrides(args: argparse.Namespace, stored) -> dict:
@@ -364,11 +397,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume:
         if not (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out}: nothing to resume (no checkpoint.pt); drop --resume to start a run")
-        from swarmnav.train.runner import checkpoint_algo, checkpoint_config
+        from swarmnav.train.runner import checkpoint_algo, checkpoint_config, checkpoint_run
 
         algo = checkpoint_algo(out / "checkpoint.pt")
         if algo not in train_configs():
             raise SwarmnavError(f"{out / 'checkpoint.pt'}: not a swarmnav training checkpoint")
+        changed = resume_shape_changes(args, checkpoint_run(out / "checkpoint.pt"))
+        if changed:
+            raise SwarmnavError(f"{'; '.join(changed)} with --resume: a resumed run keeps the algorithm, curriculum, "
+                                "steps, seed, UAVs and placement it started with")  # fmt: skip
         overrides = resume_overrides(args, train_configs()[algo].from_dict(checkpoint_config(out / "checkpoint.pt")))
         trainer = _trainer_class(algo).resume(out, **overrides)
         notes = ", ".join(f"{typed.flag_of(name)} {value}" for name, value in overrides.items())
@@ -377,14 +414,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         if (out / "checkpoint.pt").exists():
             raise SwarmnavError(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
         config = train_config(args)
-        curriculum = curriculum_preset(args.curriculum, args.scenario, args.steps)
-        trainer = _trainer_class(args.algo)(config, curriculum, args.seed, out, n_uavs=args.uavs, placement=args.placement)
+        algo, name, seed = run_option(args, "algo"), run_option(args, "curriculum"), run_option(args, "seed")
+        curriculum = curriculum_preset(name, run_option(args, "scenario"), run_option(args, "steps"))
+        trainer = _trainer_class(algo)(config, curriculum, seed, out, n_uavs=args.uavs, placement=run_option(args, "placement"))
         init_from = typed.config_values(args).get("init_from")  # only the graph algorithms' (train_config refuses others)
         if init_from:
             trainer.load_networks(init_from)
         stages = ", ".join(f"{s.scenario} {s.env_steps:,}" for s in curriculum.stages)
         start = f" from {init_from} ({config.init_env_steps:,} env steps)" if init_from else ""
-        print(f"training {args.algo} curriculum {args.curriculum} ({stages}) seed {args.seed}{start} -> {out}")
+        print(f"training {algo} curriculum {name} ({stages}) seed {seed}{start} -> {out}")
     try:
         actor = trainer.train(progress_bar=not args.quiet)
     finally:
@@ -642,19 +680,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train EC-InforMAPPO / InforMAPPO (or a baseline) over a curriculum", allow_abbrev=False,
                        description="Every option of the algorithm's config (train/config.py, train/baseline_config.py) "
                        "is a flag of its own name, --field-name; docs/TRAINING.md explains each choice.")  # fmt: skip
-    p.add_argument("--algo", choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"), default="ec-informappo",
-                   help="the paper's method, or a baseline of docs/BASELINES.md (its config's options follow)")  # fmt: skip
-    p.add_argument("--curriculum", choices=("cl", "cl-3m-2m", "none"), default="cl")
-    p.add_argument("--scenario", choices=SCENARIOS, default="hard", help="the scenario of --curriculum none")
-    p.add_argument("--steps", type=typed.int_in(1, 10**12), default=5_000_000, help="env steps over the whole curriculum")
-    p.add_argument("--seed", type=typed.seed, default=0)
-    p.add_argument("--uavs", type=typed.uav_count, default=None)
-    p.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
-                   help="obstacle placement of the training worlds (default: %(default)s, docs/WORLD.md)")  # fmt: skip
+    # The run's shape: defaults None so that --resume can tell a flag given from one left out (TRAIN_RUN_DEFAULTS)
+    p.add_argument("--algo", choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"),
+                   help="the paper's method, or a baseline of docs/BASELINES.md (its config's options follow; "
+                   "default: ec-informappo)")  # fmt: skip
+    p.add_argument("--curriculum", choices=("cl", "cl-3m-2m", "none"), help="default: cl")
+    p.add_argument("--scenario", choices=SCENARIOS, help="the scenario of --curriculum none (default: hard)")
+    p.add_argument("--steps", type=typed.int_in(1, 10**12), help="env steps over the whole curriculum (default: 5000000)")
+    p.add_argument("--seed", type=typed.seed, help="default: 0")
+    p.add_argument("--uavs", type=typed.uav_count, help="default: the scenario's (5)")
+    p.add_argument("--placement", choices=PLACEMENTS,
+                   help=f"obstacle placement of the training worlds (default: {DEFAULT_PLACEMENT}, docs/WORLD.md)")  # fmt: skip
     p.add_argument("--out", required=True, help="run folder: logs, checkpoints, the final actor.pt")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its checkpoint (it may change only the speed options: "
-                   "--torch-threads, --device, --compile, --update-procs, --rollout-procs)")  # fmt: skip
+                   "--torch-threads, --device, --compile, --update-procs, --rollout-procs; the run's other flags may "
+                   "be repeated with the run's values)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     typed.add_config_options(p.add_argument_group("options of the algorithm's config"), train_configs(), skip=("algo",))
     for old, new in (("--heads", "--attention-heads"), ("--worlds", "--n-worlds"), ("--threads", "--torch-threads")):

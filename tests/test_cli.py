@@ -254,6 +254,40 @@ def test_a_resumed_run_may_change_only_how_fast_it_goes(tmp_path):
         resume_overrides(parse(["train", "--resume", "--compile", "--out", "x"]), RMAPPOConfig())
 
 
+def test_a_resumed_run_keeps_its_shape(tmp_path):
+    """--resume refuses, in one line, a run-shape flag (algorithm, curriculum, steps, seed, UAVs, placement) whose value
+    is not the run's, instead of ignoring it; the start's own flags repeated with --resume are fine."""
+    import shutil
+    from pathlib import Path
+
+    from swarmnav.cli import build_parser, resume_shape_changes
+    from swarmnav.train.runner import checkpoint_run
+
+    shutil.copy(Path(__file__).parents[1] / "policies/training/ft9b-replay-event/checkpoint.pt", tmp_path)
+    run = checkpoint_run(tmp_path / "checkpoint.pt")  # ec-informappo, curriculum none, hard 10M, seed 0, 5 UAVs, box
+    parse = build_parser().parse_args
+    start = ["--algo", "ec-informappo", "--curriculum", "none", "--scenario", "hard", "--steps", "10000000", "--seed", "0"]
+    assert resume_shape_changes(parse(["train", "--resume", "--out", "x"]), run) == []
+    start += ["--uavs", "5", "--placement", "box"]
+    assert resume_shape_changes(parse(["train", "--resume", "--out", "x", *start]), run) == []
+    refused = {
+        "--seed 3": "--seed 3 (the run's: 0)",
+        "--algo informappo": "--algo informappo (the run's: ec-informappo)",
+        "--steps 4000000": "--steps 4000000 (the run's stages: hard 10,000,000)",
+        "--scenario easy": "--scenario easy (the run's stages: hard 10,000,000)",
+        "--curriculum cl": "--curriculum cl (the run's: none)",
+        "--uavs 6": "--uavs 6 (the run's: 5)",
+        "--placement separated": "--placement separated (the run's: box)",
+    }
+    for flags, said in refused.items():
+        assert resume_shape_changes(parse(["train", "--resume", "--out", "x", *flags.split()]), run) == [said]
+    proc = subprocess.run([sys.executable, "-m", "swarmnav.cli", "train", "--resume", "--out", str(tmp_path), "--seed", "3"],
+                          capture_output=True, text=True)  # fmt: skip
+    said = [line for line in proc.stderr.splitlines() if not line.startswith("pybullet build time")]  # pybullet's own
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(said) == 1
+    assert "--seed 3 (the run's: 0) with --resume: a resumed run keeps the algorithm" in proc.stderr
+
+
 def test_the_gate_and_replicate_command_lines_are_the_options_they_mean(tmp_path, monkeypatch):
     """train/gate.py and train/replicate.py build `swarmnav train` commands: each parses, and the config it makes is
     the arm's world and the system's algorithm, as fast as both cores go."""

@@ -348,6 +348,12 @@ def checkpoint_algo(path: str | Path) -> str | None:
     return (payload.get("config") or {}).get("algo")
 
 
+def checkpoint_run(path: str | Path) -> dict:
+    """A training checkpoint's whole payload, memory-mapped as in checkpoint_algo: its run's shape (algo, curriculum,
+    seed, n_uavs, placement) is read without loading its networks and buffers."""
+    return torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+
+
 def checkpoint_config(path: str | Path) -> dict:
     """The config dict a training checkpoint stored (memory-mapped, as checkpoint_algo)."""
     payload = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
