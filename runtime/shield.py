@@ -37,8 +37,16 @@ active constraints (and, where the limits' norm is below the box's corner, onto 
 feasible one among those projections (`project_onto_constraints`, every subset at once, batched). Constraint
 generation keeps the subsets few (`closest_acceleration`): solve with the box and a working set, add the constraint
 the answer misses most, repeat; one or two rounds near one obstacle. No QP library, no tolerance on optimality.
-Most ticks need none of it: a nominal acceleration that meets every constraint passes unchanged, bit for bit, and
-that test is one matmul of dot products and a few whole-array operations.
+Most ticks need none of it: a nominal acceleration that meets every constraint passes unchanged, bit for bit.
+
+**The common tick's cost.** On these arrays (5 egos, 50 entities) numpy's cost per call, not the arithmetic, is
+the cost, so the test that every nominal already meets every constraint is one chain of about twenty whole-array
+calls into buffers made once per layout (`_ClearTest`): every obstacle, neighbour, wall and limit is one column of
+the same barrier expression, decided by one comparison. Only where it fails does `_filter` run, the filter as it was
+before that test (a matmul of dot products, its own test, the halfspaces, the solver): the figures are the same, bit
+for bit (tests/reference_shield_v2.py keeps that filter). The test is for one world, the runtime's call; many worlds
+at once (an evaluation's 32) go straight to `_filter`, since among them some UAV needs the solver on almost every
+step.
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ from swarmnav.runtime.limits import VehicleLimits
 SHIELD_MODES = ("off", "cbf")
 _FEASIBLE_TOL = 1e-9  # m/s^2: a candidate acceleration may miss a constraint by this much (float rounding)
 _SINGULAR = 1e-9  # Gram determinant below which two or three constraint normals count as parallel
+_BOX_NORMALS = np.concatenate([np.eye(3), -np.eye(3)])  # the box's rows: +-e_k . a >= -a_max_axis_k
 _FAR_M2 = 1e18  # a squared distance that puts an entity out of sight (the ego itself, a UAV that left the world)
 
 
@@ -80,7 +89,8 @@ class ShieldConfig:
 class ShieldResult:
     """The filtered accelerations of the egos and what the shield did to each."""
 
-    acceleration: np.ndarray  # (..., A, 3) m/s^2, world frame
+    # A result that changed nothing shares its flags and deltas with every other such result: read-only arrays.
+    acceleration: np.ndarray  # (..., A, 3) m/s^2, world frame (always the caller's own array)
     intervened: np.ndarray  # (..., A) bool: differs from the nominal
     infeasible: np.ndarray  # (..., A) bool: no acceleration met every constraint; braking instead
     delta_mps2: np.ndarray  # (..., A) |a - a_nominal|
@@ -98,7 +108,7 @@ class ShieldCounters:
     def add(self, result: ShieldResult, counted: np.ndarray | None = None) -> None:
         """Count a result; ``counted`` (same shape as result.intervened) selects the decisions that were flown."""
         intervened, infeasible, delta = result.intervened, result.infeasible, result.delta_mps2
-        if not (intervened.any() or infeasible.any()):  # the common tick: nothing done, nothing to sum
+        if not (np.count_nonzero(intervened) or np.count_nonzero(infeasible)):  # the common tick: nothing to sum
             self.decisions += int(intervened.size if counted is None else np.count_nonzero(counted))
             return
         if counted is not None:
@@ -251,7 +261,7 @@ def closest_acceleration(
     still open, so the rounds are few (one or two near a single obstacle) and each enumerates a handful of planes.
     Returns (the accelerations, which problems were feasible)."""
     e, k = bounds.shape
-    box_normals = np.broadcast_to(np.concatenate([np.eye(3), -np.eye(3)]), (e, 6, 3))
+    box_normals = np.broadcast_to(_BOX_NORMALS, (e, 6, 3))
     box_bounds = np.broadcast_to(-np.concatenate([a_max_axis, a_max_axis]), (e, 6))
     out = np.empty((e, 3))
     feasible = np.ones(e, dtype=bool)
@@ -310,6 +320,123 @@ class _FilterLayout:
         self.step_ends = np.empty((2, b, na, 3))
 
 
+class _ClearTest:
+    """The common tick's one batched test, for one world's layout (UAVs, obstacles, egos) with gamma = 1: does every
+    ego's nominal already meet every constraint (obstacles, neighbours, walls, the limits)? Twenty-one whole-array
+    numpy calls into buffers and views made once: on these small arrays numpy's cost per call, not the arithmetic, is
+    the tick's cost, and a call whose operands broadcast, or whose output is strided, costs about twice one whose
+    operands all have its shape.
+
+    Every constraint is one column of g = d - gap + w (dt - k min(w, 0)) >= 0 over (egos, columns), so that
+    one chain of operations and one minimum decide them all:
+    - an entity j (a UAV, an obstacle): d = |p_i - p_j|, w = (p_i - p_j) . (v_i + a_i dt / share_j - v_j) / d, the
+      normal speed after the step, k = 1 / (2 beta_j): g is `_filter`'s barrier after the step, the quantity whose
+      sign the halfspace n . a >= lb states. rel and q are kept axis first, (2, 3, ...), so that |rel|^2 and rel . q
+      are one product and one sum over the axis (whose fourth row adds d2's floor: an ego's own column out of sight);
+    - a wall: d = +-p_k, gap = +-fence_k, w = +-(v + a dt)_k, k = 1 / (2 b): the step's end and its stopping point
+      both inside the fence (`_filter`'s x1 and stop);
+    - a limit: d = -+a_k, gap = -a_max_axis_k, w = 0: |a_k| <= a_max_axis_k; where the norm binds, one more column,
+      a_max^2 - |a|^2.
+    The walls' and limits' columns go through the entities' arithmetic too (on points far away), then are
+    overwritten: every call writes whole arrays. NaN or inf anywhere makes the minimum NaN or -inf: the test fails
+    and `_filter` does the rest (and refuses a NaN nominal). This test and `_filter`'s differ only by rounding where
+    a constraint is met with no slack, and there the solver returns the nominal unchanged too (it meets every
+    constraint within the solver's tolerance)."""
+
+    def __init__(self, shield: Shield, lead: tuple[int, ...], n: int, m: int, ego: tuple[int, ...]) -> None:
+        b, na, e = math.prod(lead), len(ego), n + m  # the entities: the N UAVs, then the M obstacles
+        ball = shield._ball is not None
+        c = e + 12 + ball  # the columns: the entities, 6 walls and 6 limits (+e_k, then -e_k), the norm
+        dt, share = shield.dt_s, shield.config.neighbour_share
+        inv2beta = 0.5 / shield.braking_mps2
+        self.dt, self.extra_share = dt, 1.0 / share - 1.0  # a neighbour's q: v_i + a_i dt + (1 / share - 1) a_i dt - v_j
+        self.ego = None if ego == tuple(range(n)) else np.array(ego, dtype=np.int64)
+        # the entities' positions and velocities (the walls' and limits' columns: far away, at rest)
+        self.entity = np.zeros((b, 2, c, 3))
+        self.entity[:, 0, e:, 0] = 1e9
+        self.uav_position, self.obstacles, self.uav_velocity = (
+            self.entity[:, 0, :n], self.entity[:, 0, n:e], self.entity[:, 1, :n])  # fmt: skip
+        # the egos': p and v + a dt (rel's and q's), then a and 0 (the limits')
+        self.own = np.zeros((2, 2, b, na, 3))
+        self.ego_position, self.step_velocity, self.nominal = self.own[0, 0], self.own[1, 0], self.own[0, 1]
+        self.ego_velocity = None if self.ego is None else np.empty((b, na, 3))
+        self.a_dt, self.dt_full = np.empty((b, na, 3)), np.full((b, na, 3), dt)
+        self.own_col = self.own[:, 0].transpose(0, 3, 1, 2)[..., None]  # (2, 3, b, A, 1)
+        self.entity_row = self.entity.transpose(1, 3, 0, 2)[:, :, :, None, :]  # (2, 3, b, 1, C)
+        self.a_dt_col = self.a_dt.transpose(2, 0, 1)[..., None]
+        # rel = p_i - p_j and q = v_i + a_i dt / share_j - v_j: (2, 3, b, A, C); their products with rel, d2's floor
+        self.rel_q = np.empty((2, 3, b, na, c))
+        self.rel, self.q_uav = self.rel_q[0], self.rel_q[1, ..., :n]
+        self.products = np.zeros((2, 4, b, na, c))
+        self.products[0, 3] = 1e-24
+        self.products[0, 3][:, np.arange(na), list(ego)] = _FAR_M2
+        self.products_xyz = self.products[:, :3]
+        self.sums = np.empty((2, b, na, c))  # |rel|^2 (floored), rel . q
+        self.d2, self.rel_dot_q, self.uav_d2 = self.sums[0], self.sums[1], self.sums[0, ..., :n]
+        self.dw = np.empty((2, b, na, c))  # d, w
+        self.d, self.w = self.dw[0], self.dw[1]
+        self.walls_limits = self.dw[..., e : e + 12].reshape(2, b, na, 2, 2, 3)
+        assert self.walls_limits.base is not None  # a view, not a copy
+        self.own_wall = self.own.transpose(0, 2, 3, 1, 4)[:, :, :, None]  # (2, b, A, 1, 2, 3)
+        self.signs = np.array([[[1.0], [-1.0]], [[-1.0], [1.0]]])  # (+e_k, -e_k) x (walls, limits)
+        self.d_ball = self.d[..., -1] if ball else None
+        is_uav = np.arange(e) < n
+        none = np.zeros(0)
+        columns = (
+            (np.where(is_uav, shield._uav_gap_m, shield._obstacle_gap_m), shield.fence_low, -shield._a_axis,
+             -shield.fence_high, -shield._a_axis, [-shield._ball**2] if ball else none),  # gap
+            (np.where(is_uav, share * inv2beta, inv2beta), np.full(3, inv2beta), np.zeros(3), np.full(3, inv2beta),
+             np.zeros(3 + ball)),  # k
+            (np.full(e, dt), np.full(3, dt), np.zeros(3), np.full(3, dt), np.zeros(3 + ball)),  # dt
+        )  # fmt: skip
+        # the per-column constants spread over the whole array: same-shape operands are the cheap numpy calls
+        self.gap, minus_k, self.dt_col = (np.broadcast_to(np.concatenate(x), (b, na, c)).copy() for x in columns)
+        self.minus_k = -minus_k
+        self.zero = np.zeros((b, na, c))
+        self.g, self.met = np.empty((b, na, c)), np.empty((b, na, c), dtype=bool)
+        self.size = self.met.size
+        # the flags of a result that passes (shared by every such result, so read-only)
+        self.no_flags, self.no_delta = np.zeros(lead + (na,), dtype=bool), np.zeros(lead + (na,))
+        self.no_flags.flags.writeable = self.no_delta.flags.writeable = False
+
+    def passes(self, p, v, obstacles, a0, present) -> bool:
+        """True when every ego's nominal meets every constraint (p, v: (b, N, 3), or (N, 3) for one world; a0 the
+        same with A rows; obstacles (M, 3) or (b, M, 3); present None or (b, N))."""
+        np.copyto(self.uav_position, p)
+        np.copyto(self.obstacles, obstacles)
+        np.copyto(self.uav_velocity, v)
+        if self.ego is None:
+            np.copyto(self.ego_position, self.uav_position)
+            ve = self.uav_velocity  # (b, N, 3) as the buffers are: a call whose operands have one shape is the cheap one
+        else:
+            np.take(self.uav_position, self.ego, axis=1, out=self.ego_position)
+            ve = np.take(self.uav_velocity, self.ego, axis=1, out=self.ego_velocity)
+        np.copyto(self.nominal, a0)
+        a_dt = np.multiply(a0, self.dt_full, out=self.a_dt)
+        np.add(a_dt, ve, out=self.step_velocity)
+        np.subtract(self.own_col, self.entity_row, out=self.rel_q)
+        if self.extra_share == 1.0:
+            np.add(self.q_uav, self.a_dt_col, out=self.q_uav)
+        else:
+            np.add(self.q_uav, self.a_dt_col * self.extra_share, out=self.q_uav)
+        np.multiply(self.rel_q, self.rel, out=self.products_xyz)
+        np.add.reduce(self.products, axis=1, out=self.sums)
+        if present is not None and np.count_nonzero(present) < present.size:  # a crashed UAV: out of sight
+            np.maximum(self.uav_d2, np.where(present, 0.0, _FAR_M2)[:, None, :], out=self.uav_d2)
+        d, w, g = self.d, self.w, self.g
+        np.sqrt(self.d2, out=d)
+        np.divide(self.rel_dot_q, d, out=w)
+        np.multiply(self.own_wall, self.signs, out=self.walls_limits)
+        if self.d_ball is not None:
+            np.negative(np.vecdot(a0, a0), out=self.d_ball)
+        np.minimum(w, self.zero, out=g)
+        np.multiply(g, self.minus_k, out=g)
+        np.add(g, self.dt_col, out=g)
+        np.multiply(g, w, out=g)
+        np.add(g, d, out=g)
+        return np.count_nonzero(np.greater_equal(g, self.gap, out=self.met)) == self.size  # NaN: not met
+
+
 class Shield:
     """The CBF filter for one vehicle type in one arena: `filter` is batched over worlds and egos.
 
@@ -356,7 +483,9 @@ class Shield:
         self._box_bounds = -np.concatenate([self._a_axis, self._a_axis])
         self._inv2beta = 0.5 / self.braking_mps2
         self._layouts: dict[tuple, _FilterLayout] = {}
+        self._tests: dict[tuple, _ClearTest] | None = {} if self.config.gamma == 1.0 else None
         self._everyone: dict[int, tuple[int, ...]] = {}
+        self._last_ego: tuple[list | None, tuple[int, ...]] = (None, ())
 
     # -- the barrier -------------------------------------------------------------------------------------------
     def _lower_bound(self, s: np.ndarray, w: np.ndarray, beta: float | np.ndarray) -> np.ndarray:
@@ -405,30 +534,57 @@ class Shield:
         A Shield keeps its scratch arrays between calls: one caller at a time (the runtime ticks under a lock)."""
         p = np.asarray(positions, dtype=np.float64)
         v = np.asarray(velocities, dtype=np.float64)
-        a0 = np.asarray(nominal, dtype=np.float64)
-        a_abs = np.abs(a0)
-        a_largest = float(a_abs.max()) if a_abs.size else 0.0
-        if not math.isfinite(a_largest):  # max is NaN or inf where any element is
-            raise ValueError("nominal accelerations contain NaN or inf")
+        given = a0 = np.asarray(nominal, dtype=np.float64)
         lead, n = p.shape[:-2], p.shape[-2]
         if ego is None:
             ego_key = self._everyone.get(n) or self._everyone.setdefault(n, tuple(range(n)))
+        elif type(ego) is list and ego == self._last_ego[0]:  # the runtime's egos, tick after tick
+            ego_key = self._last_ego[1]
         else:
             ego_key = tuple(map(int, ego)) if isinstance(ego, (list, tuple)) else tuple(np.atleast_1d(ego).tolist())
+            if type(ego) is list:
+                self._last_ego = (list(ego), ego_key)
         na = len(ego_key)
         if a0.shape != lead + (na, 3):
             raise ValueError(f"nominal has shape {a0.shape}, expected {lead + (na, 3)}")
         b = math.prod(lead)
         obs = np.asarray(obstacles, dtype=np.float64)
         m = obs.shape[-2]
-        p, v, a0 = p.reshape(b, n, 3), v.reshape(b, n, 3), a0.reshape(b, na, 3)
+        if len(lead) > 1:  # (b, ...) arrays below; one world or one axis of worlds as given
+            p, v, a0 = p.reshape(b, n, 3), v.reshape(b, n, 3), a0.reshape(b, na, 3)
+            if obs.ndim > 2:
+                obs = obs.reshape(b, m, 3)
+        if present is not None:
+            present = np.asarray(present, dtype=bool).reshape(b, n)
+        if self._tests is None or b > 1:
+            # gamma < 1: `_filter`'s own test (which keeps (1 - gamma) of today's barrier). Many worlds at once (an
+            # evaluation): some world needs the solver on almost every call, so the test would only add its cost.
+            return self._filter(p.reshape(b, n, 3), v.reshape(b, n, 3), obs, a0.reshape(b, na, 3), lead, ego_key, present)
+        key = (lead, n, m, ego_key)
+        test = self._tests.get(key)
+        if test is None:
+            if len(self._tests) >= 32:
+                self._tests.clear()
+            test = self._tests[key] = _ClearTest(self, lead, n, m, ego_key)
+        if test.passes(p, v, obs, a0, present):  # the common tick: nothing to do
+            return ShieldResult(given.copy(), test.no_flags, test.no_flags, test.no_delta)
+        return self._filter(p.reshape(1, n, 3), v.reshape(1, n, 3), obs, a0.reshape(1, na, 3), lead, ego_key, present)
+
+    def _filter(self, p, v, obs, a0, lead, ego_key, present) -> ShieldResult:
+        """`filter` as it was before `_ClearTest`, on (b, ...) arrays: its test of the common tick (for gamma < 1 the
+        only one), then the constraints of the egos whose nominal breaks one, solved."""
+        a_abs = np.abs(a0)
+        a_largest = float(a_abs.max()) if a_abs.size else 0.0
+        if not math.isfinite(a_largest):  # max is NaN or inf where any element is
+            raise ValueError("nominal accelerations contain NaN or inf")
+        b, n, na, m = p.shape[0], p.shape[1], a0.shape[1], obs.shape[-2]
         lay = self._layout(b, n, m, ego_key)
         gap, inv2beta, inv_share, itself, own = lay.gap, lay.inv2beta, lay.inv_share, lay.itself, lay.own
         # One matmul of dot products (see below), its operands filled into the layout's buffers: the UAVs, the
         # obstacles and the UAVs' velocities (`ents` is its first N + M rows), the egos' positions, velocities and
         # a dt.
         lay.uav_position[...] = p
-        lay.obstacle_position[...] = obs if obs.ndim == 2 else obs.reshape(b, m, 3)
+        lay.obstacle_position[...] = obs
         lay.uav_velocity[...] = v
         if lay.all_egos:
             pe, ve = p, v
@@ -449,7 +605,7 @@ class Shield:
         with_self = dots.reshape(-1).take(own).reshape(b, 3, na, 1)  # p_i . p_i, v_i . p_i, a_i dt . p_i
         d2 = with_self[:, 0] + _rowdot(ents, ents)[:, None, :] - 2.0 * p_e + itself
         if present is not None:
-            gone = ~np.asarray(present, dtype=bool).reshape(b, n)
+            gone = ~present
             if gone.any():
                 d2[:, :, :n] += np.where(gone, _FAR_M2, 0.0)[:, None, :]
         d = np.sqrt(np.maximum(d2, 1e-24))
@@ -470,17 +626,14 @@ class Shield:
         ends = lay.step_ends  # (2, b, A, 3): x1, then the stopping point
         x1 = np.add(pe, np.multiply(y, dt, out=ends[0]), out=ends[0])
         stop = np.add(x1, y * np.abs(y) * self._inv2beta, out=ends[1])
-        inside = a_largest <= self._a_axis_min if self._a_uniform else (a_abs <= self._a_axis).all()
-        if self._ball is not None:
-            inside = inside and squared_norm(a0).max() <= self._ball**2
         ok = g >= 0.0
-        # min(x1, stop) - low >= 0 is min(x1, stop) >= low, exactly (a difference of finite doubles is never a
-        # negative number rounded to zero), so the common tick compares both points with the fence directly.
-        if inside and partial == 0.0 and ok.all() and (ends >= self.fence_low).all() and (ends <= self.fence_high).all():
-            shape = lead + (na,)
-            return ShieldResult(a0.reshape(lead + (na, 3)).copy(), np.zeros(shape, bool), np.zeros(shape, bool), np.zeros(shape))
         low_room, high_room = np.minimum(x1, stop) - self.fence_low, self.fence_high - np.maximum(x1, stop)
+        # For gamma = 1 `filter` comes here only where `_ClearTest` failed: no test of the common tick again (where
+        # the two disagree by rounding, below finds no ego to solve and returns the same arrays).
         if partial > 0.0:
+            inside = a_largest <= self._a_axis_min if self._a_uniform else (a_abs <= self._a_axis).all()
+            if self._ball is not None:
+                inside = inside and squared_norm(a0).max() <= self._ball**2
             stop0 = pe + ve * np.abs(ve) * self._inv2beta
             low_room -= partial * (np.minimum(pe, stop0) - self.fence_low)
             high_room -= partial * (self.fence_high - np.maximum(pe, stop0))
@@ -502,7 +655,7 @@ class Shield:
         wi, ai, normals, bound, broken = wi[cut], ai[cut], normals[cut], bound[cut], ~ok[wi, ai, ei][cut]
         s_wall = np.concatenate([pe - self.fence_low, self.fence_high - pe], axis=-1)  # (b, A, 6): +e_k, then -e_k
         lb_wall = self._lower_bound(s_wall, np.concatenate([ve, -ve], axis=-1), beta)
-        cut_wall = lb_wall > -np.concatenate([self._a_axis, self._a_axis])
+        cut_wall = lb_wall > self._box_bounds
         wj, aj, kj = np.nonzero(cut_wall)
         flat_a0 = a0.reshape(-1, 3)
         need = (np.abs(flat_a0) > self._a_axis).any(-1)

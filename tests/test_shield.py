@@ -367,3 +367,101 @@ def test_the_filter_gives_the_first_filters_accelerations_bit_for_bit():
                 assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes(), (case, name)
         interventions += int(want.intervened.sum())
     assert interventions > 100  # the solver's cases, not only the common tick's
+
+
+def _same(want, got, where) -> None:
+    for name in ("acceleration", "intervened", "infeasible", "delta_mps2"):
+        a, b = getattr(want, name), getattr(got, name)
+        assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes(), (where, name)
+
+
+def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_on_random_worlds():
+    """Today's filter (one batched test of the common tick for one world, then the filter as it was) against the
+    filter before that test (tests/reference_shield_v2.py): one world, up to 12 worlds and a 2-D batch, 1-6 UAVs
+    among 0-50 obstacles, states up to v_max and close to obstacles, ego subsets, crashed UAVs, nominal commands
+    from zero through exactly the limits to beyond them, other limits (a binding norm) and settings (gamma < 1): every
+    output array is the same, bit for bit, twice in a row."""
+    from reference_shield_v2 import Shield as ShieldV2
+
+    rng = np.random.default_rng(2626)
+    passed = solved = 0
+    for case in range(400):
+        limits = VehicleLimits() if case % 3 else VehicleLimits(a_max_mps2=float(rng.uniform(1.5, 3.0)),
+                                                                 a_max_axis_mps2=tuple(rng.uniform(1.0, 2.5, 3)))  # fmt: skip
+        config = ShieldConfig() if case % 5 else ShieldConfig(gamma=float(rng.uniform(0.2, 1.0)), margin_m=0.05)
+        before, now = ShieldV2(limits, config=config), Shield(limits, config=config)
+        lead = [(), (int(rng.integers(1, 13)),), (2, int(rng.integers(1, 4)))][case % 3]
+        n, m = int(rng.integers(1, 7)), int(rng.integers(0, 51))
+        p = rng.uniform(0.3, [5.7, 5.7, 1.7], lead + (n, 3))
+        v = rng.normal(0, 0.8, lead + (n, 3)) * rng.random()
+        obstacles = rng.uniform(0, [6, 6, 2], (lead + (m, 3)) if rng.random() < 0.5 else (m, 3))
+        ego = None if rng.random() < 0.5 else sorted(rng.choice(n, int(rng.integers(1, n + 1)), replace=False).tolist())
+        a = len(ego) if ego is not None else n
+        nominal = rng.uniform(-3, 3, lead + (a, 3)) * rng.random() * (rng.random() < 0.8)
+        if case % 4 == 0:  # a saturated policy: every axis exactly at the box
+            nominal = np.sign(nominal) * np.asarray(limits.a_max_axis_mps2)
+        present = (rng.random(lead + (n,)) < 0.7) if rng.random() < 0.4 else None
+        want = before.filter(p, v, obstacles, nominal, ego=ego, present=present)
+        for _ in range(2):
+            _same(want, now.filter(p, v, obstacles, nominal, ego=ego, present=present), case)
+        passed += not want.intervened.any()
+        solved += int(want.intervened.sum())
+    assert passed > 40 and solved > 300  # both paths: the common tick's and the solver's
+
+
+@pytest.mark.parametrize("gain", [1.0, 50.0])
+def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_in_flight(gain):
+    """The states a flight meets: 8 hard worlds flown with scripted goto (gain 1; gain 50, bang-bang through
+    whatever is there) behind the shield, each step filtered by today's filter and by the one before it
+    (tests/reference_shield_v2.py), batched and world by world: the same arrays, bit for bit, and the same flight."""
+    from reference_shield_v2 import Shield as ShieldV2
+
+    config = scenario_config("hard")
+    now, before = world_shield(config), ShieldV2(world_limits(config), uav_radius_m=config.uav_radius_m,
+                                                 obstacle_radius_m=config.obstacle_radius_m,
+                                                 sensor_range_m=config.sensor_range_m, dt_s=config.dt_s)  # fmt: skip
+    goto = GotoController(config, gain=gain)
+    world = BatchedWorld(config, 8)
+    try:
+        graph = world.reset(list(range(2_600_000, 2_600_008)))
+        steps = interventions = 0
+        while world.active.any() and steps < 60:
+            nominal = np.clip(goto.act(graph), -1, 1) * config.a_max_mps2
+            args = (world.positions, world.velocities, world.obstacles, nominal)
+            want = before.filter(*args, present=world.alive)
+            _same(want, now.filter(*args, present=world.alive), steps)
+            if steps % 10 == 0:
+                for w in range(8):
+                    one = [x[w] for x in args]
+                    _same(before.filter(*one, present=world.alive[w]), now.filter(*one, present=world.alive[w]), (steps, w))
+            interventions += int(want.intervened.sum())
+            graph = world.step(want.acceleration / config.a_max_mps2).graph
+            steps += 1
+        assert interventions > 20
+    finally:
+        world.close()
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered")  # an inf meets a zero in the common tick's test first
+def test_a_nan_or_inf_nominal_is_refused_in_one_world_and_among_many():
+    shield = Shield(VehicleLimits())
+    p, v = np.full((4, 2, 3), [3.0, 3.0, 1.0]) + [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], np.zeros((4, 2, 3))
+    for bad in (np.nan, np.inf):
+        nominal = np.zeros((4, 2, 3))
+        nominal[2, 1, 0] = bad
+        with pytest.raises(ValueError, match="NaN or inf"):
+            shield.filter(p, v, np.zeros((0, 3)), nominal)
+        with pytest.raises(ValueError, match="NaN or inf"):
+            shield.filter(p[2], v[2], np.zeros((0, 3)), nominal[2])
+
+
+def test_a_result_that_changed_nothing_cannot_be_changed_in_place():
+    """The common tick's flags are shared by every such result: read-only, so no caller can corrupt the next."""
+    shield = Shield(VehicleLimits())
+    result = shield.filter(np.array([[3.0, 3.0, 1.0]]), np.zeros((1, 3)), np.zeros((0, 3)), np.zeros((1, 3)))
+    assert not result.intervened.any()
+    with pytest.raises(ValueError):
+        result.intervened[0] = True
+    result.acceleration[0] = 1.0  # the acceleration is the caller's own copy
+    again = shield.filter(np.array([[3.0, 3.0, 1.0]]), np.zeros((1, 3)), np.zeros((0, 3)), np.zeros((1, 3)))
+    assert not again.acceleration.any()
