@@ -39,8 +39,7 @@ class TrajectorySetpoint:
 
     @property
     def flies_something(self) -> bool:
-        return bool(np.isfinite(self.position).any() or np.isfinite(self.velocity).any()
-                    or np.isfinite(self.acceleration).any())  # fmt: skip
+        return bool(np.isfinite(np.concatenate((self.position, self.velocity, self.acceleration))).any())
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarmnav.bridge.mavlink_bridge import MIN_SETPOINT_RATE_HZ
 from swarmnav.policies import shipped_policy
 from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.errors import SwarmnavError
@@ -63,6 +64,7 @@ PROGRESS_WRITE_S = 5.0  # the results JSON is rewritten at most this often while
 HOST_BRIDGE_FROM_UAVS = 10
 HOST_BRIDGE_VEHICLES = 10
 BRIDGES = ("auto", "per-vehicle", "host")
+LOCKSTEP_SETPOINT_RATE_HZ = MIN_SETPOINT_RATE_HZ  # the bridges' re-send rate on the lockstep clock (see _run)
 RUNTIMES = ("policy", "echo")  # echo: bench_e2e's transport floor, a setpoint for each state at once
 
 
@@ -293,6 +295,11 @@ class SilHarness:
         # at the end the harness stops everything, so a bridge leaves its vehicle holding rather than landing it.
         envelope = self._envelope_args()
         rate = ["--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold"]
+        # Lockstep: a bridge re-sends the latest setpoint on the wall clock while the world waits for a step, which
+        # the vehicles' clock does not count; at 50 vehicles those copies were most of the setpoints the one vehicles
+        # process parsed (it fell behind its streams and every bridge held its vehicle). The fewest a bridge sends.
+        if self.clock == "lockstep":
+            rate += ["--setpoint-rate", str(LOCKSTEP_SETPOINT_RATE_HZ)]
         for first in range(1, n + 1, HOST_BRIDGE_VEHICLES) if self.host_bridge else ():
             last = min(n, first + HOST_BRIDGE_VEHICLES - 1)
             self._spawn(f"bridge{first}-{last}", [
@@ -302,8 +309,8 @@ class SilHarness:
         for i in range(0 if self.host_bridge else n):
             self._spawn(f"bridge{i + 1}", [
                 "-m", "swarmnav.cli", "bridge", "--vehicle", str(i + 1), "--swarm", self.swarm,
-                "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port),
-                "--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold", *envelope, *keys,
+                "--mavlink", f"udpin:127.0.0.1:{gcs_base + i}", "--zenoh-port", str(zenoh_port), *rate, *envelope,
+                *keys,
             ])  # fmt: skip
         trajectories = self.work_dir / "trajectories.npz"
         world = self._spawn("vehicles", [

@@ -483,7 +483,8 @@ class VehicleLink:
         if p is None or v is None or a is None:
             return "a setpoint value is infinite"
         yaw = self.autopilot.state.yaw_rad
-        here_ned = world_position_to_local_ned(self._position, self.origin_ned)
+        if frame in (px4.FRAME_LOCAL_OFFSET_NED, px4.FRAME_BODY_OFFSET_NED):
+            here_ned = np.array(self._state_fields()[0])  # the local NED position the state messages give
         if frame in (px4.FRAME_BODY_NED, px4.FRAME_BODY_OFFSET_NED):  # velocity and acceleration are body-frame
             v, a = body_to_ned(v, yaw), body_to_ned(a, yaw)
         if frame == px4.FRAME_LOCAL_OFFSET_NED:
