@@ -3,6 +3,7 @@
     python -m swarmnav.runtime.bench_ab --before REF [--rounds 3] runtime --onnx M.onnx --calls 3000
     python -m swarmnav.runtime.bench_ab --before REF world --seconds 10
     python -m swarmnav.runtime.bench_ab --before REF --rounds 2 train --seconds 60
+    python -m swarmnav.runtime.bench_ab --before REF --rounds 2 e2e --uavs 5 --episodes 2
 
 The earlier commit's package is extracted (`git archive`) into a temporary folder and imported in its own process
 in place of this tree; both sides run *this tree's* benchmark code, so they are measured the same way, on the
@@ -30,7 +31,8 @@ from swarmnav.runtime.benchmark import machine_info
 _LAYERS = ("swarmnav", "runtime", "bridge", "sim_hil", "train", "export", "policies")
 _REPO = Path(__file__).resolve().parent.parent
 # the benchmark functions (this tree's files), run against whichever package is imported
-_BENCHES = {"runtime": "runtime/bench.py", "world": "sim_hil/bench.py", "train": "train/bench.py"}
+_BENCHES = {"runtime": "runtime/bench.py", "world": "sim_hil/bench.py", "train": "train/bench.py",
+            "e2e": "sim_hil/bench_e2e.py"}  # fmt: skip
 _RUNNER = """
 import json, runpy, sys
 bench, path, kwargs, out = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4]
@@ -83,7 +85,7 @@ def _flatten(prefix: str, value, out: dict) -> dict:
 
 
 _COMPARED = ("median_us", "p99_us", "steps_per_s", "steps_per_cpu_s", "_over_inference", "_share_of_tick", "rollout_s",
-             "update_s")  # fmt: skip
+             "update_s", "_above_floor_us", "_one_core")  # fmt: skip
 
 
 def comparison(before: dict, after: dict) -> list[dict]:
@@ -142,9 +144,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calls", type=int, default=3000, help="runtime: ticks per round")
     p.add_argument("--seconds", type=float, default=10.0, help="world, train: seconds per round")
     p.add_argument("--scenario", default="hard", help="world, train: the scenario")
+    p.add_argument("--uavs", type=int, default=5, help="e2e: this many UAVs")
+    p.add_argument("--episodes", type=int, default=2, help="e2e: episodes of 10 s per round, floor and loop each")
+    p.add_argument("--rate", type=float, default=None, help="e2e: LOCAL_POSITION_NED Hz (50 up to 10 UAVs, 20 above)")
     args = p.parse_args(argv)
     if args.bench == "runtime":
         kwargs = {"onnx_path": str(Path(args.onnx).resolve()), "ticks": args.calls}
+    elif args.bench == "e2e":  # the sizes of `swarmnav bench e2e`: above 20 UAVs no obstacles (no room for the targets)
+        kwargs = {"uavs": args.uavs, "rate_hz": args.rate or (50.0 if args.uavs <= 10 else 20.0),
+                  "episodes": args.episodes, "obstacles": None if args.uavs <= 20 else 0}  # fmt: skip
     else:
         kwargs = {"seconds": args.seconds, "scenario": args.scenario}
     figures = run_before_after(args.bench, args.before, args.rounds, kwargs, tuple(args.overlay))

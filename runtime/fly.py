@@ -205,8 +205,9 @@ class FlyProcess:
             setpoints = self._tick_locked() if due else None
         if setpoints is not None:
             self._publish(setpoints)
-            return
-        self._wake.set()
+        # No wake for the main thread: it sleeps until the round's deadline, which it reads itself (_round_wait_s).
+        # Waking it for each state that did not complete a round handed the GIL to it and back four times a round of
+        # 5, and on a loaded host each hand-over waits for the other thread to be scheduled (docs/BENCHMARKS.md, e2e).
 
     def _on_mission(self, sample) -> None:
         """A new mission (next SIL episode, or a re-plan): swap it in and acknowledge with its scenario."""
@@ -290,6 +291,16 @@ class FlyProcess:
         self._publish(setpoints)
         return True
 
+    def _round_wait_s(self) -> float:
+        """Telemetry trigger: how long the main thread may sleep, until the round's timeout (from its first state) or,
+        with no state since the last tick, the idle deadline; at most one tick period (the counters, a stop)."""
+        with self._lock:
+            started = self._round_started_at
+            deadline = (self._last_tick_at if started is None else started) + self.round_timeout_s
+        if deadline == -math.inf:  # no tick yet and no state: the first idle tick one period from the start
+            return self.period_s
+        return min(max(deadline - time.monotonic(), 0.0), self.period_s)
+
     def run(self, duration_s: float | None = None) -> None:
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_tick = time.monotonic()
@@ -305,7 +316,7 @@ class FlyProcess:
                 next_tick = max(next_tick + self.period_s, now)
                 self.tick_once()
             else:
-                self._wake.wait(timeout=self.period_s)
+                self._wake.wait(timeout=self._round_wait_s())
                 self._wake.clear()
                 self._tick_round_if_due(idle_deadline=self._last_tick_at + self.round_timeout_s)
             if time.monotonic() >= next_counters:
