@@ -187,16 +187,16 @@ class RuntimeCore:
                     setpoints.append(self._setpoint(vid, item.telemetry, hold, FLAG_HOLD_STALE_SELF, wall_ns))
         if flying:
             if everyone:  # rows in id order: the graph's order
-                p, v, targets, in_flight = self._position, self._velocity, self._target_rows, self._flying
+                p, v, in_flight = self._position, self._velocity, self._flying
             else:
                 rows = np.flatnonzero(fresh)
-                p, v, targets, in_flight = self._position[rows], self._velocity[rows], self._target_rows[rows], self._flying[rows]
+                p, v, in_flight = self._position[rows], self._velocity[rows], self._flying[rows]
             present = None  # the common tick: nobody grounded
             if not in_flight.all():
                 present = in_flight
                 c.neighbours_absent_grounded += int(np.count_nonzero(~present))
             builder, ego_idx, everyone_ego = self._layout(fresh, everyone, flying)
-            graph = builder.build(p, v, targets, present=present)
+            graph = builder.build(p, v, None, present=present)  # the layout's targets, set when it was made
             accel = self.actor.accelerations(graph).astype(np.float64)
             # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
             p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
@@ -255,7 +255,7 @@ class RuntimeCore:
                         acceleration=tuple(accel), flags=flags)  # fmt: skip
 
     def _layout(self, fresh: np.ndarray, everyone: bool, flying: list[int]) -> tuple[NeighbourGraphBuilder, list[int], bool]:
-        """The graph builder for this set of live vehicles and egos (the mission's obstacles prepared in it), the
+        """The graph builder for this set of live vehicles and egos (the mission's obstacles and targets in it), the
         egos' rows among the live vehicles, and whether those are all of them in order; cached: the set rarely
         changes."""
         key = (fresh.tobytes(), tuple(flying)) if not (everyone and flying is self.egos) else None
@@ -266,6 +266,7 @@ class RuntimeCore:
         ego_idx = [order.index(vid) for vid in flying]
         builder = NeighbourGraphBuilder(len(order), self.mission.obstacles, self.mission.arena_size_m, k=self.actor.k,
                                         sensor_range_m=self.actor.sensor_range_m, ego=ego_idx)  # fmt: skip
+        builder.set_targets(self._target_rows[fresh])  # the mission's: they do not move
         self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx,
                               "everyone_ego": ego_idx == list(range(len(order)))}  # fmt: skip
         return builder, ego_idx, self._layout_cache["everyone_ego"]

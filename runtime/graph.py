@@ -72,29 +72,29 @@ class NeighbourGraph:
 _EDGE_COLUMNS = np.array([0, 1, 2, 3, 4, 5, 9])
 _WALL_AXIS_SELECT = np.repeat(np.eye(3), 2, axis=0)  # wall w lies across axis w // 2
 _WALL_HIGH = np.tile([0.0, 1.0], 3)[:, None]  # odd walls are at the far side of the arena
-_SELF_ROWS = np.array([6, 7, 8, 3, 4, 5])  # the entity table's rows that are the self features
+_NEVER_M2 = 1e300  # a squared distance beyond any sensor range: what an ego never sees
 _BUILDERS = threading.local()  # per thread: build_neighbour_graph's builders, one per layout (scratch is not shared)
 _MAX_CACHED_BUILDERS = 32
 
 
 class NeighbourGraphBuilder:
     """`build_neighbour_graph` for one layout (N UAVs, M obstacles, the arena, K, the range, the egos), prepared once:
-    the obstacle part, the entity types and every scratch array live in buffers that each `build` refills.
+    the obstacles, the walls, the entity types and every scratch array live in buffers that each `build` refills.
 
-    The onboard runtime keeps one per mission (its obstacles never move); build_neighbour_graph keeps one per layout
-    and thread and copies the obstacles in. Not thread-safe: a builder's scratch belongs to one caller at a time.
-    The graphs it returns are fresh arrays, never its buffers.
+    The onboard runtime keeps one per mission (its obstacles and targets never move); build_neighbour_graph keeps one
+    per layout and thread and copies the obstacles in. Not thread-safe: a builder's scratch belongs to one caller at
+    a time. The graphs it returns are fresh arrays, never its buffers.
 
-    How (the cost of a build is the number of numpy operations, not their size): every entity is a column of one
-    float64 table of absolute values, [position, velocity, target - position] (..., 9, C): the UAVs, the obstacles,
-    every UAV's target and a point of each wall plane. Seen from all egos at once that is one subtraction, entity
-    minus ego, into the node table (..., A, 14, C + 1), feature by feature over whole rows; a wall's offset is then
-    kept on its axis only. An ego sees its own target only, never itself (a range of -1 at those columns). Then
-    the distances, one sort of each ego's keys, and the K nearest columns gathered (a masked slot gathers the last
-    column, all zeros) and rounded to float32 once. Each feature is the float64 operation the first builder did,
-    so a graph is value for value the one it built (tests/test_graph.py keeps that builder and checks); the
-    slot order of two entities at exactly the same distance may differ (both are nearest first), and so may the
-    sign of a zero.
+    How (the cost of a build is the number of numpy operations, not their size, so a build is 17 of them, each over
+    whole contiguous rows): every entity is a column of a feature-major float64 table of absolute values (6, ..., C):
+    the UAVs, the obstacles, every UAV's target and a point of each wall plane. Seen from all egos at once that is
+    one subtraction, entity minus ego, into the node table (14, ..., A, C); a wall's offset is then kept on its axis
+    only. The squared distances are summed with a fourth row that puts what an ego never sees (itself, the other
+    UAVs' targets) beyond any range; one sort of each ego's keys, and the K nearest columns of every feature row
+    gathered at once, out-of-range slots zeroed and rounded to float32 once. Each feature is the float64 operation
+    the first builder did, so a graph is value for value the one it built (tests/test_graph.py keeps that builder
+    and checks); the slot order of two entities at exactly the same distance may differ (both are nearest first),
+    and so may the sign of a zero.
     """
 
     def __init__(
@@ -115,107 +115,114 @@ class NeighbourGraphBuilder:
             raise IndexError(f"ego indices {list(ego_key)} out of range for {n} UAVs")
         self.ego = tuple(i % n for i in ego_key)
         self._all_egos = self.ego == tuple(range(n))
-        self._ego_index = np.array(self.ego, dtype=np.int64)
+        egos = self._ego_index = np.array(self.ego, dtype=np.int64)
         a, nm = len(self.ego), n + m
         walls = nm + n  # the first wall's column
         c = walls + N_WALLS  # columns: UAVs, obstacles, the UAVs' targets, walls
         self.n_uavs, self.k, self.sensor_range_m, self.lead = n, int(k), float(sensor_range_m), lead
-        self._n_entities = nm + 1 + N_WALLS  # what each ego may see: everything but itself and the others' targets
-        self._kk = min(int(k), self._n_entities)
+        kk = self._kk = min(int(k), nm + 1 + N_WALLS)  # what each ego may see: everything but itself, others' targets
         self._positions_shape = lead + (n, 3)
-        entities = np.zeros(lead + (9, c))
-        entities[..., 0:3, n:nm] = np.swapaxes(obs, -1, -2)
-        entities[..., 0:3, walls:] = (_WALL_HIGH * np.asarray(arena_size_m, dtype=np.float64)).T
-        self._entities = entities
-        table = np.zeros(lead + (a, NODE_DIM, c + 1))  # the last column stays zero: the empty slot
+        self._feature_first = (len(lead) + 1,) + tuple(range(len(lead) + 1))  # (..., N, 3) -> (3, ..., N)
+        rows = int(np.prod(lead, dtype=np.int64))
+        # One float64 buffer: the entities (6, ..., C), then the node table seen from the egos (14, ..., A, C)
+        ent_size = 6 * rows * c
+        self._flat = np.zeros(ent_size + NODE_DIM * rows * a * c)
+        entities = self._flat[:ent_size].reshape((6,) + lead + (c,))
+        table = self._flat[ent_size:].reshape((NODE_DIM,) + lead + (a, c))
+        self._table_rows = table.reshape(NODE_DIM, -1)  # feature f of ego row r, column j: [f, r * C + j]
+        wall_points = (_WALL_HIGH * np.asarray(arena_size_m, dtype=np.float64)).T
+        entities[0:3, ..., walls:] = wall_points.reshape((3,) + (1,) * len(lead) + (N_WALLS,))
         for kind, (lo, hi) in enumerate(((0, n), (n, nm), (nm, walls), (walls, c))):
-            table[..., 10 + kind, lo:hi] = 1.0
-        self._table = table
-        self._flat_table = table.reshape(-1)
-        rows = int(np.prod(lead + (a,), dtype=np.int64))
-        # where feature f of ego row r starts in the flat table: slot s then gathers column order[r, s] of it
-        self._feature_start = (np.arange(rows * NODE_DIM) * (c + 1)).reshape(lead + (a, 1, NODE_DIM))
-        self._empty_column = c
-        # an entity is in range when its distance is at most this: the range; -1 (never) at each ego's own column
-        # and at the other UAVs' targets
-        self._range = np.full((a, c), float(sensor_range_m))
-        self._range[:, nm:walls] = -1.0
-        self._range[np.arange(a), self._ego_index] = -1.0
-        self._range[np.arange(a), nm + self._ego_index] = float(sensor_range_m)
-        self._slots = np.arange(self._kk)
-        self._squares = np.empty(lead + (a, 3, c))
+            table[10 + kind, ..., lo:hi] = 1.0
+        # the squares of an ego's offsets, and a fourth row: 0, or beyond any range where the ego never sees
+        self._squares = np.zeros((4,) + lead + (a, c))
+        never = self._squares[3]
+        never[..., nm:walls] = _NEVER_M2
+        never[..., np.arange(a), egos] = _NEVER_M2
+        never[..., np.arange(a), nm + egos] = 0.0
         self._distance_sq = np.empty(lead + (a, c))
+        # the gather: slot s of ego row r is column order[r, s] + r * C of every feature row
+        ego_rows = np.arange(rows * a).reshape(lead + (a,))
+        self._row_start = (ego_rows * c)[..., None]
+        self._columns = np.empty(lead + (a, kk), dtype=np.int64)
+        # self features [p_target - p, v]: the table's offset to the ego's own target, its velocity in the entities
+        world = (ego_rows // a)[..., None]
+        own_target = ent_size + np.arange(3) * (rows * a * c) + (ego_rows * c + nm + egos)[..., None]
+        velocity = (3 + np.arange(3)) * (rows * c) + world * c + egos[:, None]
+        self._self_index = np.concatenate([own_target, velocity], axis=-1)
         # views into the buffers, made once (slicing costs as much as a small operation)
-        self._uav_position, self._uav_velocity = entities[..., 0:3, :n], entities[..., 3:6, :n]
-        self._uav_to_target, self._target = entities[..., 6:9, :n], entities[..., 0:3, nm:walls]
-        self._obstacles = entities[..., 0:3, n:nm]
-        self._motion = entities[..., None, 0:6, :]
-        self._uav_motion = entities[..., 0:6, :n]
-        self._table_motion = table[..., 0:6, :c]
-        self._table_to_target, self._uav_to_target_seen = table[..., 6:9, :n], entities[..., None, 6:9, :n]
-        self._table_walls = table[..., 0:3, walls:c]
-        self._wall_axis = np.ascontiguousarray(_WALL_AXIS_SELECT.T)  # (3, 6): wall w keeps the offset on its axis
-        self._table_relative, self._table_distance = table[..., 0:3, :c], table[..., 9, :c]
-        self._squares_xyz = self._squares[..., 0, :], self._squares[..., 1, :], self._squares[..., 2, :]
+        self._uav_position, self._uav_velocity = entities[0:3, ..., :n], entities[3:6, ..., :n]
+        self._target, self._obstacles = entities[0:3, ..., nm:walls], entities[0:3, ..., n:nm]
+        self._motion, self._uav_motion = entities[..., None, :], entities[..., :n]
+        self._table_motion = table[0:6]
+        self._table_to_target = table[6:9, ..., :n]
+        self._target_seen, self._uav_position_seen = entities[0:3, ..., None, nm:walls], entities[0:3, ..., None, :n]
+        self._table_walls = table[0:3, ..., walls:]
+        self._wall_axis = np.ascontiguousarray(_WALL_AXIS_SELECT.T).reshape((3,) + (1,) * (len(lead) + 1) + (N_WALLS,))
+        self._table_relative, self._table_distance = table[0:3], table[9]
+        self._node_axes = tuple(range(1, len(lead) + 3)) + (0,)  # (14, ..., A, K) -> (..., A, K, 14)
+        self._node_shape = lead + (a, int(k), NODE_DIM)
+        self.set_obstacles(obs)
 
     def set_obstacles(self, obstacles: np.ndarray) -> None:
         """New obstacle centres (as many, same leading shape) for the next builds."""
-        self._obstacles[...] = np.swapaxes(np.asarray(obstacles, dtype=np.float64), -1, -2)
+        self._obstacles[...] = np.asarray(obstacles, dtype=np.float64).transpose(self._feature_first)
+
+    def set_targets(self, targets: np.ndarray) -> None:
+        """The UAVs' targets (..., N, 3) for the next builds that are given none (a mission's targets do not move)."""
+        self._target[...] = np.asarray(targets, dtype=np.float64).transpose(self._feature_first)
 
     def build(
         self,
         positions: np.ndarray,
         velocities: np.ndarray,
-        targets: np.ndarray,
+        targets: np.ndarray | None,
         *,
         present: np.ndarray | None = None,
     ) -> NeighbourGraph:
-        """The graph of the egos; arguments as in build_neighbour_graph."""
+        """The graph of the egos; arguments as in build_neighbour_graph (targets None: those set before)."""
         p = np.asarray(positions, dtype=np.float64)
-        v = np.asarray(velocities, dtype=np.float64)
-        tgt = np.asarray(targets, dtype=np.float64)
         if p.shape != self._positions_shape:
             raise ValueError(f"positions have shape {p.shape}, this graph builder expects {self._positions_shape}")
         n, kk, k = self.n_uavs, self._kk, self.k
-        pT = p.swapaxes(-1, -2)
-        self._uav_position[...] = pT
-        self._uav_velocity[...] = v.swapaxes(-1, -2)
-        self._target[...] = tgt.swapaxes(-1, -2)
-        np.subtract(self._target, pT, out=self._uav_to_target)
-        ego_motion = self._uav_motion if self._all_egos else self._uav_motion[..., self._ego_index]  # (..., 6, A)
+        self._uav_position[...] = p.transpose(self._feature_first)
+        self._uav_velocity[...] = np.asarray(velocities, dtype=np.float64).transpose(self._feature_first)
+        if targets is not None:
+            self.set_targets(targets)
+        ego_motion = self._uav_motion if self._all_egos else self._uav_motion[..., self._ego_index]  # (6, ..., A)
 
-        # Every entity seen from each ego, then the walls' offsets on their axes only.
-        np.subtract(self._motion, ego_motion.swapaxes(-1, -2)[..., None], out=self._table_motion)
-        self._table_to_target[...] = self._uav_to_target_seen
+        # Every entity seen from each ego, the UAVs' offsets to their targets, the walls' offsets on their axes only.
+        np.subtract(self._motion, ego_motion[..., None], out=self._table_motion)
+        np.subtract(self._target_seen, self._uav_position_seen, out=self._table_to_target)
         np.multiply(self._table_walls, self._wall_axis, out=self._table_walls)
-        # |rel| as squared_norm computes it, into the distance row
-        sq, (x2, y2, z2), d2, dist = self._squares, self._squares_xyz, self._distance_sq, self._table_distance
-        np.square(self._table_relative, out=sq)
-        np.add(x2, y2, out=d2)
-        np.add(d2, z2, out=d2)
-        np.sqrt(d2, out=dist)
-
-        # Nearest first; what the ego does not see sorts last (key inf) and is masked out.
-        seen = dist <= self._range
+        # x^2 + y^2 + z^2 in squared_norm's order, then the row of what is never seen; reduced over the first axis,
+        # numpy adds row by row in that order
+        d2 = self._distance_sq
+        np.square(self._table_relative, out=self._squares[0:3])
+        np.add.reduce(self._squares, axis=0, out=d2)
         if present is not None:  # a UAV that left the world is no one's neighbour
             gone = ~np.asarray(present, dtype=bool)
             if gone.any():
-                seen[..., :n] &= ~gone[..., None, :]
-        # One full sort per ego: at some 60 keys np.argpartition alone costs as much, before ordering the K it keeps
-        # (5 x 57 keys: argsort 8.7 us, argpartition 9.3 us, and 13 us more to sort and gather the K on a busy core).
-        order = np.where(seen, dist, np.inf).argsort(axis=-1)[..., :kk]
-        mask = self._slots < seen.sum(axis=-1)[..., None]
-        order = np.where(mask, order, self._empty_column)
-        node = self._flat_table.take(order[..., None] + self._feature_start).astype(np.float32)
-        if kk < k:  # fewer entities than slots: pad with empty slots
-            node = np.concatenate([node, np.zeros(node.shape[:-2] + (k - kk, NODE_DIM), dtype=np.float32)], axis=-2)
-            mask = np.concatenate([mask, np.zeros(mask.shape[:-1] + (k - kk,), dtype=bool)], axis=-1)
+                d2[..., :n] += np.where(gone, _NEVER_M2, 0.0)[..., None, :]
+        np.sqrt(d2, out=self._table_distance)
+
+        # Nearest first (by the squared distance: the same order), every feature of the K nearest gathered at once;
+        # what is out of range or never seen is masked and zeroed. One full sort per ego: at some 60 keys
+        # np.argpartition alone costs as much, before ordering the K it keeps.
+        order = d2.argsort(axis=-1)[..., :kk]
+        np.add(order, self._row_start, out=self._columns)
+        slots = self._table_rows.take(self._columns, axis=1)  # (14, ..., A, kk)
+        seen = slots[9] <= self.sensor_range_m
+        np.multiply(slots, seen, out=slots)
+        if kk == k:
+            node, mask = slots.transpose(self._node_axes).astype(np.float32), seen
+        else:  # fewer entities than slots: the rest are empty
+            node = np.zeros(self._node_shape, dtype=np.float32)
+            node[..., :kk, :] = slots.transpose(self._node_axes)
+            mask = np.zeros(self._node_shape[:-1], dtype=bool)
+            mask[..., :kk] = seen
         edge = node.take(_EDGE_COLUMNS, axis=-1)
-        # self features [p_target_i - p_i, v_i]: the egos' own columns of the entity table
-        rows = self._entities.take(_SELF_ROWS, axis=-2)[..., :n]
-        if not self._all_egos:
-            rows = rows.take(self._ego_index, axis=-1)
-        self_feat = rows.swapaxes(-1, -2).astype(np.float32)
+        self_feat = self._flat[self._self_index].astype(np.float32)  # indexing: faster than take here
         return NeighbourGraph(self_feat, node, edge, mask)
 
 

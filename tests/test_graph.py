@@ -222,8 +222,9 @@ def test_on_tied_distances_the_slots_hold_the_same_entities_nearest_first():
 
 
 def test_a_builder_reused_for_new_states_gives_fresh_graphs_that_it_never_touches_again():
-    """The runtime's builder, made once per mission: each build equals a one-off build of that state, and a graph it
-    returned is not changed by the builds after it (its arrays are the caller's)."""
+    """The runtime's builder, made once per mission: each build equals a one-off build of that state, a graph it
+    returned is not changed by the builds after it (its arrays are the caller's), and targets set once serve the
+    builds given none."""
     from swarmnav.runtime.graph import NeighbourGraphBuilder
 
     rng = np.random.default_rng(5)
@@ -238,5 +239,8 @@ def test_a_builder_reused_for_new_states_gives_fresh_graphs_that_it_never_touche
         np.testing.assert_array_equal(got.node_features, want.node_features)
         np.testing.assert_array_equal(got.mask, want.mask)
     np.testing.assert_array_equal(first.node_features, kept)
+    builder.set_targets(t)  # a mission's targets, set once: builds given none use them
+    for name in ("self_features", "node_features", "edge_features", "mask"):
+        np.testing.assert_array_equal(getattr(builder.build(p, v, None), name), getattr(first, name))
     with pytest.raises(ValueError, match="positions have shape"):
         builder.build(p[:4], v[:4], t[:4])
