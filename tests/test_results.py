@@ -284,7 +284,8 @@ def test_the_shield_section_pairs_each_policy_with_itself_alone_and_table_2_stay
     alone = {**evaluation("EC-InforMAPPO-CL", "hard", 96.0), "policy": "policies/run-a/teacher.onnx",
              "timeout_rate": 1.0, "shield": {"mode": "off"}}  # fmt: skip
     shielded = {**alone, "success_rate": 98.8, "collision_rate": 0.1,
-                "shield": {"mode": "cbf", "intervention_rate": 0.066, "mean_delta_a_mps2": 1.28, "infeasible_steps": 14}}  # fmt: skip
+                "shield": {"mode": "cbf", "intervention_rate": 0.066, "mean_delta_a_mps2": 1.28,
+                           "infeasible_steps": 14}}  # fmt: skip
     unpaired = {**shielded, "policy": "policies/run-b/teacher.onnx"}  # no shield-off twin: no row
     table = render_table([alone, shielded, unpaired])
     section = table.split("## The safety shield", 1)[1].split("\n## ", 1)[0]
