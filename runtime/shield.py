@@ -291,6 +291,16 @@ def closest_acceleration(
     return out, feasible
 
 
+def _bounded_get(cache: dict, key, make):
+    """``cache[key]``, made by ``make()`` on a miss; a cache of 32 layouts is emptied before it grows past them."""
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= 32:
+            cache.clear()
+        value = cache[key] = make()
+    return value
+
+
 class _FilterLayout:
     """`Shield.filter`'s constants and buffers for one layout (worlds, UAVs, obstacles, egos)."""
 
@@ -507,13 +517,7 @@ class Shield:
         once per layout: the centre distance kept, 1 / (2 beta), beta, the ego's share of the constraint and its
         inverse, an out-of-sight distance at each ego's own column, and where each ego meets itself in `filter`'s
         dot products."""
-        key = (b, n, m, ego)
-        layout = self._layouts.get(key)
-        if layout is None:
-            if len(self._layouts) >= 32:
-                self._layouts.clear()
-            layout = self._layouts[key] = _FilterLayout(self, b, n, m, ego)
-        return layout
+        return _bounded_get(self._layouts, (b, n, m, ego), lambda: _FilterLayout(self, b, n, m, ego))
 
     def filter(
         self,
@@ -560,12 +564,7 @@ class Shield:
             # gamma < 1: `_filter`'s own test (which keeps (1 - gamma) of today's barrier). Many worlds at once (an
             # evaluation): some world needs the solver on almost every call, so the test would only add its cost.
             return self._filter(p.reshape(b, n, 3), v.reshape(b, n, 3), obs, a0.reshape(b, na, 3), lead, ego_key, present)
-        key = (lead, n, m, ego_key)
-        test = self._tests.get(key)
-        if test is None:
-            if len(self._tests) >= 32:
-                self._tests.clear()
-            test = self._tests[key] = _ClearTest(self, lead, n, m, ego_key)
+        test = _bounded_get(self._tests, (lead, n, m, ego_key), lambda: _ClearTest(self, lead, n, m, ego_key))
         if test.passes(p, v, obs, a0, present):  # the common tick: nothing to do
             return ShieldResult(given.copy(), test.no_flags, test.no_flags, test.no_delta)
         return self._filter(p.reshape(1, n, 3), v.reshape(1, n, 3), obs, a0.reshape(1, na, 3), lead, ego_key, present)
