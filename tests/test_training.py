@@ -442,7 +442,8 @@ def committed(pattern: str) -> list:
     return [ROOT / name for name in names.split() if (ROOT / name).is_file()]
 
 
-def test_every_committed_training_checkpoint_reads_its_flat_config_into_the_parts():
+def test_every_committed_training_checkpoint_reads_its_config_into_the_parts():
+    """Checkpoints written before the config's parts store it flat; later ones store it nested. Both read."""
     paths = committed("policies/**checkpoint.pt")
     assert len(paths) >= 10
     for path in paths:
@@ -456,7 +457,9 @@ def test_every_committed_training_checkpoint_reads_its_flat_config_into_the_part
                 MAPPOConfig.from_dict(stored)
             continue
         config = MAPPOConfig.from_dict(stored)
-        assert "ppo" not in stored and "world" not in stored  # written flat, before the parts
+        if "ppo" in stored or "world" in stored:  # written nested, by a build with the parts: it reads back as written
+            assert config.to_dict() == stored, path
+            continue
         for name, value in stored.items():  # every stored field lands on the option of its name
             if name not in ("anneal_lr", "value_norm", "progress_reward", "stall_horizon_s"):  # mapped or dropped
                 assert flat_options(config)[name] == value, (path, name)
