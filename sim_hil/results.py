@@ -67,6 +67,12 @@ CURRICULUM_CLAIMS = (
     ("EC-InforMAPPO-CL-3M-2M", "EC-InforMAPPO (5M, hard only)"),
     ("EC-InforMAPPO-CL", "EC-InforMAPPO-CL-3M-2M"),
 )
+# The same claims among the Table 2 replica's systems (sim_hil/table2.py), where EC-InforMAPPO is the hard-only run.
+REPLICA_CURRICULUM_CLAIMS = (
+    ("EC-InforMAPPO-CL", "EC-InforMAPPO"),
+    ("EC-InforMAPPO-CL-3M-2M", "EC-InforMAPPO"),
+    ("EC-InforMAPPO-CL", "EC-InforMAPPO-CL-3M-2M"),
+)
 FROM_SCRATCH = re.compile(r"^(?P<algo>[\w-]+) \((?P<budget>[\d.]+[kM]), (?P<scenario>\w+) only\)$")
 P_CALL = 0.05  # a difference is called below this two-sided p-value
 PERMUTATIONS = 10_000
@@ -172,11 +178,12 @@ def render_table(evaluations: list[dict]) -> str:
         "UAV's flight (`--collision-model crash`) and the walls are a collision (docs/WORLD.md).",
         "",
     ]
-    lines.extend(render_table2(table2_cells(evaluations)))
+    cells = table2_cells(evaluations)
+    lines.extend(render_table2(cells))
     lines.extend(render_shipped(evaluations))
     lines.extend(render_shield(evaluations))
-    lines.extend(render_claims(rows))
-    lines.append("")
+    lines.extend(render_claims(cells, replica_claim_pairs(cells), "## The paper's claims, on the Table 2 replica"))
+    lines.extend(render_claims(rows, claim_pairs(rows), "## The paper's claims, in the other worlds and runs"))
     lines.extend(render_return_scale(evaluations))
     lines.extend([
         "## Appendix: the other worlds and runs",
@@ -653,12 +660,20 @@ def claim_pairs(rows: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
     return pairs
 
 
-def render_claims(rows: dict[str, dict[str, dict]]) -> list[str]:
-    pairs = claim_pairs(rows)
+def replica_claim_pairs(cells: dict[str, dict[str, dict]]) -> list[tuple[str, str, str]]:
+    """(better, worse, scenario) of the paper's claims among the Table 2 replica's systems, where both cells exist:
+    its ordering of the algorithms on every scenario, then its curriculum claims on hard."""
+    both = lambda a, b, scenario: scenario in cells.get(a, {}) and scenario in cells.get(b, {})  # noqa: E731
+    pairs = [(a, b, scenario) for scenario in SCENARIOS for a, b in ORDERING if both(a, b, scenario)]
+    return pairs + [(a, b, "hard") for a, b in REPLICA_CURRICULUM_CLAIMS if both(a, b, "hard")]
+
+
+def render_claims(rows: dict[str, dict[str, dict]], pairs: list[tuple[str, str, str]], title: str) -> list[str]:
+    """The claims table for ``pairs`` of ``rows`` ({label: {scenario: evaluation}}) under ``title``."""
     if not pairs:
         return []
     lines = [
-        "## The paper's claims",
+        title,
         "",
         f"Success rates, ours (paper's): the paper's claims are about success. A difference is called at p < "
         f"{P_CALL:g}: a two-sided permutation test with episodes as the trials ({PERMUTATIONS:,} relabellings; "
@@ -679,6 +694,7 @@ def render_claims(rows: dict[str, dict[str, dict]]) -> list[str]:
             f"{p_text(p)} | {verdict(p, a, b)} | {a['average_return']:.1f} vs {b['average_return']:.1f} | "
             f"{p_text(p_ret)} | {verdict(p_ret, a, b, 'average_return')} |"
         )
+    lines.append("")
     return lines
 
 

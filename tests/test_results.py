@@ -294,3 +294,16 @@ def test_the_shield_section_pairs_each_policy_with_itself_alone_and_table_2_stay
     replica = table.split("## The safety shield", 1)[0]
     assert "98.8" not in replica  # Table 2 is the policy alone
     assert "[cbf shield]" in row(table, "EC-InforMAPPO-CL [cbf shield]")[0]
+
+
+def test_the_claims_are_judged_on_the_table_2_replica_too():
+    cells = [evaluation("EC-InforMAPPO", scenario, 90.0) for scenario in ("easy", "hard")]
+    cells += [evaluation("InforMAPPO", "hard", 92.0), evaluation("EC-InforMAPPO-CL", "hard", 95.0)]
+    fly_on = {**evaluation("RMAPPO", "hard", 99.0), "collision_model": "fly-on"}  # not a Table 2 cell: no claim
+    table = render_table(cells + [fly_on])
+    replica = table.split("## The paper's claims, on the Table 2 replica")[1].split("\n## ")[0]
+    claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in replica.splitlines() if " > " in line}
+    assert list(claims) == ["EC-InforMAPPO > InforMAPPO", "EC-InforMAPPO-CL > EC-InforMAPPO"]
+    assert claims["EC-InforMAPPO > InforMAPPO"][1:3] == ["hard", "90.0 vs 92.0 (94.9 vs 93.0)"]
+    assert claims["EC-InforMAPPO-CL > EC-InforMAPPO"][2] == "95.0 vs 90.0 (97.0 vs 94.9)"
+    assert table.index("## Table 2, replicated") < table.index("## The paper's claims, on the Table 2 replica")
