@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarmnav.runtime import kernels as _kernels
 from swarmnav.runtime.actor import OnnxActor, check_model_within_limits
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import NeighbourGraphBuilder, squared_norm
@@ -59,8 +60,14 @@ class RuntimeCore:
         egos: list[int],
         safety: SafetyConfig | None = None,
         limits: VehicleLimits | None = None,
+        kernels: str | None = None,
     ) -> None:
         self.actor = actor
+        # the graph, the shield's clear test and the geofence's: numpy or compiled (runtime/kernels.py), the same setpoints
+        self.kernels = _kernels.resolve(kernels)
+        if self.kernels == "numba":
+            _kernels.warm_up()  # compiled, or loaded from the cache, before the first tick (docs/FLIGHT.md: the cost)
+        self._fence_clear = _kernels.kernel("fence") if self.kernels == "numba" else None
         self.safety = safety or SafetyConfig()
         self.limits = limits or VehicleLimits()
         check_model_within_limits(actor, self.limits)
@@ -113,6 +120,7 @@ class RuntimeCore:
         self._shield = None if self.safety.shield == "off" else Shield(
             self.limits, uav_radius_m=mission.uav_radius_m, obstacle_radius_m=mission.obstacle_radius_m,
             sensor_range_m=self.actor.sensor_range_m, dt_s=self.actor.dt_s, fence_low=low, fence_high=high,
+            kernels=self.kernels,
         )  # fmt: skip
         # telemetry of vehicles that left the mission is forgotten
         self._latest = {vid: item for vid, item in self._latest.items() if vid in self._targets}
@@ -223,7 +231,8 @@ class RuntimeCore:
                 accel, clamped = enforce_acceleration(self.limits, accel)
                 c.clamped += int(clamped.sum())
                 flags[clamped] |= FLAG_CLAMPED
-            if cfg.geofence:
+            if cfg.geofence and not (self._fence_clear is not None and
+                                     self._fence_clear(p_ego, v_ego, self._fence_low, self._fence_high, a_axis)):  # fmt: skip
                 accel, fenced = geofence(p_ego, v_ego, accel, self._fence_low, self._fence_high, a_axis)
                 if fenced.any():
                     c.geofence += int(fenced.sum())
@@ -265,7 +274,7 @@ class RuntimeCore:
         order = self._ids[fresh].tolist()
         ego_idx = [order.index(vid) for vid in flying]
         builder = NeighbourGraphBuilder(len(order), self.mission.obstacles, self.mission.arena_size_m, k=self.actor.k,
-                                        sensor_range_m=self.actor.sensor_range_m, ego=ego_idx)  # fmt: skip
+                                        sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, kernels=self.kernels)  # fmt: skip
         builder.set_targets(self._target_rows[fresh])  # the mission's: they do not move
         self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx,
                               "everyone_ego": ego_idx == list(range(len(order)))}  # fmt: skip

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarmnav.runtime import kernels as _kernels
+
 GRAPH_SCHEMA_VERSION = "swarmnav.graph/1"
 SELF_FEATURES = ("target_dx", "target_dy", "target_dz", "vx", "vy", "vz")
 NODE_FEATURES = (
@@ -106,6 +108,7 @@ class NeighbourGraphBuilder:
         k: int = DEFAULT_K,
         sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
         ego: np.ndarray | list[int] | tuple[int, ...] | None = None,
+        kernels: str | None = None,
     ) -> None:
         obs = np.asarray(obstacles, dtype=np.float64)
         n, m = int(n_uavs), obs.shape[-2]
@@ -162,15 +165,28 @@ class NeighbourGraphBuilder:
         self._table_relative, self._table_distance = table[0:3], table[9]
         self._node_axes = tuple(range(1, len(lead) + 3)) + (0,)  # (14, ..., A, K) -> (..., A, K, 14)
         self._node_shape = lead + (a, int(k), NODE_DIM)
+        # One world (the runtime's build) may run as one compiled kernel (runtime/kernels.py): the same values.
+        # Batches of worlds (training's) stay numpy: there each call already covers many rows.
+        if kernels is not None and kernels not in _kernels.KERNEL_CHOICES:
+            _kernels.resolve(kernels)  # refused in one line
+        self.kernels = "numpy" if lead else _kernels.resolve(kernels)
+        self._kernel = _kernels.kernel("graph") if self.kernels == "numba" else None
+        self._wall_rows = np.ascontiguousarray(wall_points.T)  # (6, 3)
+        self._nobody_gone = np.zeros(n, dtype=np.bool_)
+        self._target_rows = np.zeros((n, 3))
         self.set_obstacles(obs)
 
     def set_obstacles(self, obstacles: np.ndarray) -> None:
         """New obstacle centres (as many, same leading shape) for the next builds."""
-        self._obstacles[...] = np.asarray(obstacles, dtype=np.float64).transpose(self._feature_first)
+        obs = np.asarray(obstacles, dtype=np.float64)
+        self._obstacles[...] = obs.transpose(self._feature_first)
+        self._obstacle_rows = np.array(obs, dtype=np.float64, order="C").reshape(-1, 3)
 
     def set_targets(self, targets: np.ndarray) -> None:
         """The UAVs' targets (..., N, 3) for the next builds that are given none (a mission's targets do not move)."""
-        self._target[...] = np.asarray(targets, dtype=np.float64).transpose(self._feature_first)
+        t = np.asarray(targets, dtype=np.float64)
+        self._target[...] = t.transpose(self._feature_first)
+        self._target_rows = np.array(t, dtype=np.float64, order="C").reshape(-1, 3)
 
     def build(
         self,
@@ -184,11 +200,13 @@ class NeighbourGraphBuilder:
         p = np.asarray(positions, dtype=np.float64)
         if p.shape != self._positions_shape:
             raise ValueError(f"positions have shape {p.shape}, this graph builder expects {self._positions_shape}")
+        if targets is not None:
+            self.set_targets(targets)
+        if self._kernel is not None:
+            return self._build_compiled(p, velocities, present)
         n, kk, k = self.n_uavs, self._kk, self.k
         self._uav_position[...] = p.transpose(self._feature_first)
         self._uav_velocity[...] = np.asarray(velocities, dtype=np.float64).transpose(self._feature_first)
-        if targets is not None:
-            self.set_targets(targets)
         ego_motion = self._uav_motion if self._all_egos else self._uav_motion[..., self._ego_index]  # (6, ..., A)
 
         # Every entity seen from each ego, the UAVs' offsets to their targets, the walls' offsets on their axes only.
@@ -225,6 +243,17 @@ class NeighbourGraphBuilder:
         self_feat = self._flat[self._self_index].astype(np.float32)  # indexing: faster than take here
         return NeighbourGraph(self_feat, node, edge, mask)
 
+    def _build_compiled(self, p: np.ndarray, velocities: np.ndarray, present: np.ndarray | None) -> NeighbourGraph:
+        """`build` for one world as one call of the compiled kernel (row-major float64 inputs, as it was compiled for)."""
+        if not p.flags.c_contiguous:
+            p = np.ascontiguousarray(p)
+        v = np.asarray(velocities, dtype=np.float64)
+        if not v.flags.c_contiguous or v.shape != p.shape:
+            v = np.ascontiguousarray(np.broadcast_to(v, p.shape))
+        gone = self._nobody_gone if present is None else ~np.asarray(present, dtype=np.bool_).reshape(self.n_uavs)
+        return NeighbourGraph(*self._kernel(p, v, self._target_rows, self._obstacle_rows, self._wall_rows,
+                                            self._ego_index, gone, self.k, self._kk, self.sensor_range_m))  # fmt: skip
+
 
 def build_neighbour_graph(
     positions: np.ndarray,
@@ -237,6 +266,7 @@ def build_neighbour_graph(
     sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
     ego: np.ndarray | list[int] | None = None,
     present: np.ndarray | None = None,
+    kernels: str | None = None,
 ) -> NeighbourGraph:
     """Build the neighbour graph of every agent (or of the ``ego`` agents only).
 
@@ -245,12 +275,13 @@ def build_neighbour_graph(
     arena_size_m: the arena spans [0, size] on each axis.
     ego: indices of the agents whose graphs to build (default: all N).
     present: (..., N) bool, False for a UAV that has left the world (crashed): it is in no other agent's graph.
+    kernels: runtime/kernels.py's choice for one world (None: $SWARMNAV_KERNELS, else auto); the same graph either way.
     """
     p = np.asarray(positions, dtype=np.float64)
     obs = np.asarray(obstacles, dtype=np.float64)
     ego_key = None if ego is None else tuple(np.atleast_1d(ego).tolist())
     size = arena_size_m if type(arena_size_m) is tuple else tuple(np.asarray(arena_size_m, dtype=np.float64).tolist())
-    key = (p.shape, obs.shape, size, k, sensor_range_m, ego_key)
+    key = (p.shape, obs.shape, size, k, sensor_range_m, ego_key, kernels)
     try:
         cache = _BUILDERS.by_layout
     except AttributeError:
@@ -259,7 +290,9 @@ def build_neighbour_graph(
     if builder is None:
         if len(cache) >= _MAX_CACHED_BUILDERS:
             cache.clear()
-        builder = cache[key] = NeighbourGraphBuilder(p.shape[-2], obs, size, k=k, sensor_range_m=sensor_range_m, ego=ego_key)
+        builder = cache[key] = NeighbourGraphBuilder(
+            p.shape[-2], obs, size, k=k, sensor_range_m=sensor_range_m, ego=ego_key, kernels=kernels
+        )
     else:
         builder.set_obstacles(obs)
     return builder.build(p, velocities, targets, present=present)

@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarmnav.runtime import kernels as _kernels
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.graph import DEFAULT_SENSOR_RANGE_M, squared_norm
 from swarmnav.runtime.limits import VehicleLimits
@@ -291,6 +292,12 @@ def closest_acceleration(
     return out, feasible
 
 
+def _rows(x: np.ndarray) -> np.ndarray:
+    """One world's (..., 3) array as the C-ordered (rows, 3) float64 array the compiled kernels take."""
+    x = x.reshape(-1, 3)
+    return x if x.flags.c_contiguous else np.ascontiguousarray(x)
+
+
 def _bounded_get(cache: dict, key, make):
     """``cache[key]``, made by ``make()`` on a miss; a cache of 32 layouts is emptied before it grows past them."""
     value = cache.get(key)
@@ -408,10 +415,19 @@ class _ClearTest:
         # the flags of a result that passes (shared by every such result, so read-only)
         self.no_flags, self.no_delta = np.zeros(lead + (na,), dtype=bool), np.zeros(lead + (na,))
         self.no_flags.flags.writeable = self.no_delta.flags.writeable = False
+        # the compiled test (runtime/kernels.py), for one world
+        self._kernel = _kernels.kernel("clear") if b == 1 and shield.kernels == "numba" else None
+        self._ego_index, self._everyone_present = np.array(ego, dtype=np.int64), np.ones(n, dtype=np.bool_)
+        self._params = np.concatenate([[dt, 1.0 / share - 1.0, shield._uav_gap_m, shield._obstacle_gap_m, share * inv2beta,
+                                        inv2beta, shield._ball**2 if ball else -1.0], shield.fence_low, shield.fence_high,
+                                       shield._a_axis]).astype(np.float64)  # fmt: skip
 
     def passes(self, p, v, obstacles, a0, present) -> bool:
         """True when every ego's nominal meets every constraint (p, v: (b, N, 3), or (N, 3) for one world; a0 the
         same with A rows; obstacles (M, 3) or (b, M, 3); present None or (b, N))."""
+        if self._kernel is not None:  # one world, compiled: the same chain of operations in one call
+            return self._kernel(_rows(p), _rows(v), _rows(obstacles), _rows(a0), self._ego_index,
+                                self._everyone_present if present is None else present.reshape(-1), self._params)  # fmt: skip
         np.copyto(self.uav_position, p)
         np.copyto(self.obstacles, obstacles)
         np.copyto(self.uav_velocity, v)
@@ -452,7 +468,8 @@ class Shield:
 
     limits: the vehicle's envelope (acceleration box and norm, and the fence box its centre stays in, unless
     ``fence_low``/``fence_high`` narrow it, as a mission's arena does); dt_s: how long each acceleration holds (the
-    world's step, the runtime's tick)."""
+    world's step, the runtime's tick); kernels: the one-world clear test's path (runtime/kernels.py; None:
+    $SWARMNAV_KERNELS, else auto), the same decisions either way."""
 
     def __init__(
         self,
@@ -465,7 +482,11 @@ class Shield:
         config: ShieldConfig | None = None,
         fence_low: np.ndarray | None = None,
         fence_high: np.ndarray | None = None,
+        kernels: str | None = None,
     ) -> None:
+        if kernels is not None and kernels not in _kernels.KERNEL_CHOICES:
+            _kernels.resolve(kernels)  # refused in one line
+        self._kernels_choice, self._kernels = kernels, None
         for name, value in (("uav_radius_m", uav_radius_m), ("obstacle_radius_m", obstacle_radius_m),
                             ("sensor_range_m", sensor_range_m), ("dt_s", dt_s)):  # fmt: skip
             if not (math.isfinite(value) and value > 0.0):
@@ -496,6 +517,13 @@ class Shield:
         self._tests: dict[tuple, _ClearTest] | None = {} if self.config.gamma == 1.0 else None
         self._everyone: dict[int, tuple[int, ...]] = {}
         self._last_ego: tuple[list | None, tuple[int, ...]] = (None, ())
+
+    @property
+    def kernels(self) -> str:
+        """The path of the one-world clear test: "numpy" or "numba" (runtime/kernels.py; resolved on first use)."""
+        if self._kernels is None:
+            self._kernels = _kernels.resolve(self._kernels_choice)
+        return self._kernels
 
     # -- the barrier -------------------------------------------------------------------------------------------
     def _lower_bound(self, s: np.ndarray, w: np.ndarray, beta: float | np.ndarray) -> np.ndarray:

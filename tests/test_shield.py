@@ -11,6 +11,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog, nnls
 
+from swarmnav.runtime import kernels as runtime_kernels
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.runtime.limits import VehicleLimits
 from swarmnav.runtime.shield import Shield, ShieldConfig, ShieldCounters, closest_acceleration
@@ -21,6 +22,10 @@ from swarmnav.sim_hil.world import BatchedWorld
 
 FEW = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 HORIZON_STEPS = 25  # 2.5 s: braking from full speed takes 0.75 s; the rest shows the UAV stays clear, still pushing
+
+# The one-world clear test runs numpy or compiled (runtime/kernels.py): the tests of one world run on both paths.
+KERNELS = ["numpy", "numba"] if runtime_kernels.resolve("auto") == "numba" else ["numpy"]
+on_both_paths = pytest.mark.parametrize("kernels", KERNELS)
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)
 vector = st.tuples(finite, finite, finite).map(np.array)
@@ -41,6 +46,12 @@ def unit(x) -> np.ndarray:
 def barrier(gap_m: float, normal_speed_mps: float, braking_mps2: float) -> float:
     """h = gap - stopping distance of the normal approach speed, written out independently of the shield."""
     return gap_m - max(-normal_speed_mps, 0.0) ** 2 / (2.0 * braking_mps2)
+
+
+def world_shield_on(config: WorldConfig, kernels: str) -> Shield:
+    """world_shield (sim_hil/evaluate.py) with its one-world clear test on the given path."""
+    return Shield(world_limits(config), uav_radius_m=config.uav_radius_m, obstacle_radius_m=config.obstacle_radius_m,
+                  sensor_range_m=config.sensor_range_m, dt_s=config.dt_s, kernels=kernels)  # fmt: skip
 
 
 def open_world(n_uavs: int, n_obstacles: int, size_m: float = 20.0) -> WorldConfig:
@@ -77,11 +88,12 @@ def full_thrust_at(world: BatchedWorld, i: int, point: np.ndarray) -> np.ndarray
 
 
 # -- one constraint: never infeasible from a safe state, never a collision ---------------------------------------------
+@on_both_paths
 @FEW
 @given(direction=vector, gap=st.floats(0.05, 1.5), velocity=vector, chase=st.booleans())
-def test_full_thrust_at_an_obstacle_from_any_safe_state_never_hits_it(direction, gap, velocity, chase):
+def test_full_thrust_at_an_obstacle_from_any_safe_state_never_hits_it(direction, gap, velocity, chase, kernels):
     config = open_world(1, 1)
-    shield = world_shield(config)
+    shield = world_shield_on(config, kernels)
     margin = shield.config.margin_m
     centre = np.full(3, 10.0)
     n = unit(direction)
@@ -93,12 +105,13 @@ def test_full_thrust_at_an_obstacle_from_any_safe_state_never_hits_it(direction,
     assert collisions.sum() == 0 and infeasible.sum() == 0
 
 
+@on_both_paths
 @FEW
 @given(direction=vector, gap=st.floats(0.05, 1.5), v1=vector, v2=vector, corners=st.none() | st.tuples(vector, vector))
-def test_two_shielded_uavs_at_full_thrust_at_each_other_never_collide(direction, gap, v1, v2, corners):
+def test_two_shielded_uavs_at_full_thrust_at_each_other_never_collide(direction, gap, v1, v2, corners, kernels):
     """Full thrust at each other, or (corners) each at a fixed corner of the box: one fleeing at v_max, one chasing."""
     config = open_world(2, 0)
-    shield = world_shield(config)
+    shield = world_shield_on(config, kernels)
     n = unit(direction)
     p1 = np.full(3, 10.0)
     p2 = p1 - n * (0.4 + gap)  # n points from UAV 2 to UAV 1
@@ -114,11 +127,12 @@ def test_two_shielded_uavs_at_full_thrust_at_each_other_never_collide(direction,
     assert collisions.sum() == 0 and infeasible.sum() == 0
 
 
+@on_both_paths
 @FEW
 @given(start=st.tuples(st.floats(0.4, 5.6), st.floats(0.4, 5.6), st.floats(0.4, 1.6)), velocity=vector, corner=vector)
-def test_full_thrust_into_the_walls_and_corners_never_touches_them(start, velocity, corner):
+def test_full_thrust_into_the_walls_and_corners_never_touches_them(start, velocity, corner, kernels):
     config = WorldConfig(n_uavs=1, n_obstacles=0, d_min_m=1e-9)
-    shield = world_shield(config)
+    shield = world_shield_on(config, kernels)
     p, v = np.array(start), speed_up_to_v_max(velocity)
     low, high = shield.fence_low, shield.fence_high
     assume(all(barrier(p[k] - low[k], v[k], 2.0) >= 0 and barrier(high[k] - p[k], -v[k], 2.0) >= 0 for k in range(3)))
@@ -128,11 +142,12 @@ def test_full_thrust_into_the_walls_and_corners_never_touches_them(start, veloci
 
 
 # -- the hard world: every collision of a shielded swarm follows an infeasible step ------------------------------------
+@on_both_paths
 @settings(max_examples=2, deadline=None)
 @given(seed=st.integers(1_000_000, 2_000_000))
-def test_in_hard_worlds_a_shielded_swarm_collides_only_after_an_infeasible_step(seed):
+def test_in_hard_worlds_a_shielded_swarm_collides_only_after_an_infeasible_step(seed, kernels):
     config = scenario_config("hard")
-    shield = world_shield(config)
+    shield = world_shield_on(config, kernels)
     rush = GotoController(config, gain=50.0)  # bang-bang: every axis at a_max toward the target, through whatever is there
     worlds = 6
     world = BatchedWorld(config, worlds)
@@ -187,8 +202,9 @@ def test_a_shielded_acceleration_passes_the_shield_unchanged(seed):
     assert not again.intervened[safe].any()
 
 
-def test_an_infeasible_state_brakes_at_the_limit_along_the_normal_and_is_counted():
-    shield = Shield(VehicleLimits())
+@on_both_paths
+def test_an_infeasible_state_brakes_at_the_limit_along_the_normal_and_is_counted(kernels):
+    shield = Shield(VehicleLimits(), kernels=kernels)
     # 2 cm from the margin, at 1.5 m/s straight at an obstacle: no acceleration can stop it in time
     obstacle = np.array([[2.0, 3.0, 1.0]])
     p = np.array([[[2.0 + 0.6 + shield.config.margin_m + 0.02, 3.0, 1.0]]])
@@ -204,8 +220,9 @@ def test_an_infeasible_state_brakes_at_the_limit_along_the_normal_and_is_counted
     assert counters.as_dict()["mean_delta_a_mps2"] == pytest.approx(np.linalg.norm([4.0, -1.0, 2.0]))
 
 
-def test_a_crashed_uav_is_no_ones_neighbour():
-    shield = Shield(VehicleLimits())
+@on_both_paths
+def test_a_crashed_uav_is_no_ones_neighbour(kernels):
+    shield = Shield(VehicleLimits(), kernels=kernels)
     p = np.array([[3.0, 3.0, 1.0], [3.0, 3.0 + 0.5, 1.0]])
     v = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
     nominal = np.array([[0.0, 2.0, 0.0], [0.0, -2.0, 0.0]])
@@ -215,11 +232,12 @@ def test_a_crashed_uav_is_no_ones_neighbour():
 
 
 # -- batched equals one by one ---------------------------------------------------------------------------------------
+@on_both_paths
 @FEW
 @given(seed=st.integers(0, 2**31))
-def test_batched_equals_one_world_and_one_ego_at_a_time(seed):
+def test_batched_equals_one_world_and_one_ego_at_a_time(seed, kernels):
     rng = np.random.default_rng(seed)
-    shield = world_shield(scenario_config("hard"))
+    shield = world_shield_on(scenario_config("hard"), kernels)
     p = rng.uniform(0.3, [5.7, 5.7, 1.7], (3, 5, 3))
     v = rng.uniform(-0.9, 0.9, (3, 5, 3))
     obstacles = rng.uniform(0.0, [6.0, 6.0, 2.0], (3, 45, 3))
@@ -375,7 +393,8 @@ def _same(want, got, where) -> None:
         assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes(), (where, name)
 
 
-def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_on_random_worlds():
+@on_both_paths
+def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_on_random_worlds(kernels):
     """Today's filter (one batched test of the common tick for one world, then the filter as it was) against the
     filter before that test (tests/reference_shield_v2.py): one world, up to 12 worlds and a 2-D batch, 1-6 UAVs
     among 0-50 obstacles, states up to v_max and close to obstacles, ego subsets, crashed UAVs, nominal commands
@@ -389,7 +408,7 @@ def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_on_random
         limits = VehicleLimits() if case % 3 else VehicleLimits(a_max_mps2=float(rng.uniform(1.5, 3.0)),
                                                                  a_max_axis_mps2=tuple(rng.uniform(1.0, 2.5, 3)))  # fmt: skip
         config = ShieldConfig() if case % 5 else ShieldConfig(gamma=float(rng.uniform(0.2, 1.0)), margin_m=0.05)
-        before, now = ShieldV2(limits, config=config), Shield(limits, config=config)
+        before, now = ShieldV2(limits, config=config), Shield(limits, config=config, kernels=kernels)
         lead = [(), (int(rng.integers(1, 13)),), (2, int(rng.integers(1, 4)))][case % 3]
         n, m = int(rng.integers(1, 7)), int(rng.integers(0, 51))
         p = rng.uniform(0.3, [5.7, 5.7, 1.7], lead + (n, 3))
@@ -409,15 +428,16 @@ def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_on_random
     assert passed > 40 and solved > 300  # both paths: the common tick's and the solver's
 
 
+@on_both_paths
 @pytest.mark.parametrize("gain", [1.0, 50.0])
-def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_in_flight(gain):
+def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_in_flight(gain, kernels):
     """The states a flight meets: 8 hard worlds flown with scripted goto (gain 1; gain 50, bang-bang through
     whatever is there) behind the shield, each step filtered by today's filter and by the one before it
     (tests/reference_shield_v2.py), batched and world by world: the same arrays, bit for bit, and the same flight."""
     from reference_shield_v2 import Shield as ShieldV2
 
     config = scenario_config("hard")
-    now, before = world_shield(config), ShieldV2(world_limits(config), uav_radius_m=config.uav_radius_m,
+    now, before = world_shield_on(config, kernels), ShieldV2(world_limits(config), uav_radius_m=config.uav_radius_m,
                                                  obstacle_radius_m=config.obstacle_radius_m,
                                                  sensor_range_m=config.sensor_range_m, dt_s=config.dt_s)  # fmt: skip
     goto = GotoController(config, gain=gain)
@@ -442,9 +462,10 @@ def test_the_filter_gives_the_second_filters_accelerations_bit_for_bit_in_flight
         world.close()
 
 
+@on_both_paths
 @pytest.mark.filterwarnings("ignore:invalid value encountered")  # an inf meets a zero in the common tick's test first
-def test_a_nan_or_inf_nominal_is_refused_in_one_world_and_among_many():
-    shield = Shield(VehicleLimits())
+def test_a_nan_or_inf_nominal_is_refused_in_one_world_and_among_many(kernels):
+    shield = Shield(VehicleLimits(), kernels=kernels)
     p, v = np.full((4, 2, 3), [3.0, 3.0, 1.0]) + [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], np.zeros((4, 2, 3))
     for bad in (np.nan, np.inf):
         nominal = np.zeros((4, 2, 3))
@@ -455,9 +476,10 @@ def test_a_nan_or_inf_nominal_is_refused_in_one_world_and_among_many():
             shield.filter(p[2], v[2], np.zeros((0, 3)), nominal[2])
 
 
-def test_a_result_that_changed_nothing_cannot_be_changed_in_place():
+@on_both_paths
+def test_a_result_that_changed_nothing_cannot_be_changed_in_place(kernels):
     """The common tick's flags are shared by every such result: read-only, so no caller can corrupt the next."""
-    shield = Shield(VehicleLimits())
+    shield = Shield(VehicleLimits(), kernels=kernels)
     result = shield.filter(np.array([[3.0, 3.0, 1.0]]), np.zeros((1, 3)), np.zeros((0, 3)), np.zeros((1, 3)))
     assert not result.intervened.any()
     with pytest.raises(ValueError):
