@@ -3,8 +3,10 @@
 Simulated vehicles stream LOCAL_POSITION_NED over UDP in real time; the bridges (one per vehicle, or one for all,
 bridge/host_bridge.py) and the runtime run as separate processes over real Zenoh (mutual TLS, signed MAVLink, as
 `swarmnav sil`); the runtime ticks as soon as every vehicle has reported (telemetry trigger), so the figure is the
-pipeline, not a tick period. Latency is measured at the vehicles: from sending LOCAL_POSITION_NED to receiving the
-setpoint that echoes its time_boot_ms.
+pipeline, not a tick period. Latency is measured at the vehicles: from the datagram with a LOCAL_POSITION_NED leaving
+to the setpoint that echoes its time_boot_ms arriving in that vehicle's socket (the kernel's receive time: one thread
+serves every simulated vehicle, and when it reads a vehicle's socket is the simulator's business, reported apart as
+``host_read_delay_mean_us``).
 
 The floor is the same run with an echo in the runtime's place (``python -m swarmnav.sim_hil.bench_e2e --echo``):
 the same MAVLink/UDP and Zenoh hops, the same processes and keys, and a setpoint published for each state the
@@ -33,6 +35,7 @@ def _run(policy, uavs: int, rate_hz: float, obstacles: int | None, bridges: str,
                          obstacles=obstacles, progress=False, trigger="telemetry", position_rate_hz=rate_hz,
                          bridges=bridges, runtime=runtime)  # fmt: skip
     report = harness.run()
+    per_vehicle = report.counters["vehicles"]["per_vehicle"]
     return {
         "latency_s": harness.latency_s,
         "wall_s": report.wall_s,
@@ -40,6 +43,8 @@ def _run(policy, uavs: int, rate_hz: float, obstacles: int | None, bridges: str,
         "lockstep_timeouts": report.counters["vehicles"]["lockstep_timeouts"],
         "late_steps": report.counters["vehicles"]["late_steps"],
         "median_by_vehicle_s": report.counters["vehicles"]["latency_median_by_vehicle_s"],
+        "read_delay_us": sum(v.get("setpoint_read_delay_us", 0) for v in per_vehicle),
+        "setpoints_timed": sum(v.get("setpoints_timed", 0) for v in per_vehicle),
     }
 
 
@@ -66,6 +71,7 @@ def _pooled(runs: list[dict]) -> dict:
         "lockstep_timeouts": sum(r["lockstep_timeouts"] for r in runs),
         "late_steps": sum(r["late_steps"] for r in runs),
         "median_by_vehicle_us": [round(float(x) * 1e6, 1) for x in np.nanmedian(by_vehicle, axis=0)],
+        "host_read_delay_mean_us": sum(r["read_delay_us"] for r in runs) / max(sum(r["setpoints_timed"] for r in runs), 1),
     }
 
 
@@ -96,6 +102,10 @@ def bench_e2e(policy: str | None = None, uavs: int = 5, rate_hz: float = 50.0, e
         # where the time above the floor goes, per vehicle in the order the vehicles send their states
         "floor_median_by_vehicle_us": floor["median_by_vehicle_us"],
         "latency_median_by_vehicle_us": loop["median_by_vehicle_us"],
+        # after a setpoint's arrival (where latency ends), how long it waited for the one thread serving every
+        # simulated vehicle of the host to read it: the simulator's, not the transport's
+        "floor_host_read_delay_mean_us": floor["host_read_delay_mean_us"],
+        "host_read_delay_mean_us": loop["host_read_delay_mean_us"],
     }
 
 

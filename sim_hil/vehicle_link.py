@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import socket
 import struct
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -80,6 +81,10 @@ class VehicleStats:
     # with a signing key (PX4 with a key and MAV_SIGN_CFG 2, docs/SECURITY.md): frames refused before they were read
     unsigned_rejected: int = 0  # unsigned (or MAVLink 1), and not on PX4's whitelist
     signature_rejected: int = 0  # signed, but with another key or a timestamp already seen (a replay)
+    # setpoint latency (docs/BENCHMARKS.md, e2e): the setpoints that answered a state, and the sum of the time each
+    # waited in the vehicle's socket before this host read it (one thread reads every vehicle of the host)
+    setpoints_timed: int = 0
+    setpoint_read_delay_us: int = 0
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,12 @@ class _Stream:
 
 
 _MAX_BATCH_BYTES = 1200  # below any loopback or Ethernet MTU
+# Linux's SO_TIMESTAMPNS (Python's socket module does not name it): each datagram carries the wall time the kernel
+# received it, so a setpoint's arrival at the vehicle is not the moment the one thread serving every simulated
+# vehicle of the host gets round to reading it.
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None
+_TIMESPEC = struct.Struct("@qq")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
 
 
 def next_phase_s(now_s: float, interval_s: float) -> float:
@@ -123,9 +134,17 @@ class _DatagramWriter:
         self.link = link
         self.pending: list[bytes] | None = None
         self.pending_bytes = 0
+        self.state_ms: int | None = None  # the LOCAL_POSITION_NED in `pending`: its send time is taken when it leaves
+
+    def state_written(self, time_boot_ms: int) -> None:
+        """A LOCAL_POSITION_NED was just written: time its send when its datagram leaves (now, if not batching)."""
+        if self.pending is None:
+            self.link.state_left(time_boot_ms)
+        else:
+            self.state_ms = time_boot_ms
 
     def begin(self) -> None:
-        self.pending, self.pending_bytes = [], 0
+        self.pending, self.pending_bytes, self.state_ms = [], 0, None
 
     def write(self, buf: bytes) -> None:
         self.link.stats.messages_sent += 1
@@ -149,6 +168,9 @@ class _DatagramWriter:
             link.sock.sendto(datagram, link.peer)
         except OSError:
             link.stats.send_errors += 1
+        if self.state_ms is not None and self.pending is not None:  # the state is in this datagram
+            link.state_left(self.state_ms)
+            self.state_ms = None
 
 
 def _float_of_int(value: int) -> float:
@@ -194,6 +216,7 @@ class VehicleLink:
         self.config = frame.config
         self.clock_ms = clock_ms
         self.origin_ned = np.asarray(origin_ned, dtype=np.float64)
+        self._origin_ned_floats = tuple(float(x) for x in self.origin_ned)
         self.stats = VehicleStats()
         self._writer = _DatagramWriter(self)
         self.mav = codec_class(mavlink.MAVLink)(self._writer, srcSystem=self.system_id,
@@ -209,10 +232,18 @@ class VehicleLink:
         self.set_state(np.asarray(start_position, dtype=np.float64).copy(), np.zeros(3))
         self.step_setpoint: TrajectorySetpoint | None = None  # the one echoing state_time_ms (lockstep)
         self.state_time_ms: int | None = None  # time_boot_ms of the latest LOCAL_POSITION_NED sent
-        # Setpoint latency: when each recent LOCAL_POSITION_NED left, and, per setpoint that echoes one,
-        # the time from that send to the setpoint's arrival (first echo only).
+        # Setpoint latency: the wall time each recent LOCAL_POSITION_NED's datagram left, and, per setpoint that echoes
+        # one, the time from that send to the setpoint's arrival in the vehicle's socket (first echo only).
         self._state_sent_s: dict[int, float] = {}
         self.latencies_s: list[float] = []
+        self._arrived_s = 0.0  # wall time the datagram being handled arrived (the kernel's stamp where there is one)
+        self._kernel_stamps = False
+        if _SO_TIMESTAMPNS is not None and _ANCILLARY_BYTES:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kernel_stamps = True
+            except OSError:
+                pass
         self._last_setpoint_s: float | None = None  # wall time of the latest valid setpoint
         self._said_at: dict[str, float] = {}
         self._statustext_id = 0
@@ -234,7 +265,7 @@ class VehicleLink:
         # The earliest stream, MISSION_CURRENT or mission timer, with and without the step messages: send_due and
         # next_due_s cost one comparison until then (the swarm asks all its links on every pass of its loop). What can
         # move a deadline earlier (a received message, a restored vehicle) forgets them.
-        self._due_s = self._due_without_step_s = -math.inf
+        self._due_s = self._due_without_step_s = self._due_step_s = -math.inf
         self._reported = self._state_signature()
 
     # -- state -------------------------------------------------------------------------------
@@ -364,11 +395,20 @@ class VehicleLink:
         mav = self.mav
         while True:
             try:
-                data, addr = self.sock.recvfrom(65535)
+                if self._kernel_stamps:
+                    data, ancillary, _, addr = self.sock.recvmsg(65535, _ANCILLARY_BYTES)
+                else:
+                    data, addr = self.sock.recvfrom(65535)
+                    ancillary = ()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
+            self._arrived_s = time.time()
+            for level, kind, stamp in ancillary:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(stamp) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(stamp)
+                    self._arrived_s = sec + nsec * 1e-9
             # Each datagram parses from a clean state: a truncated frame cannot swallow the next datagram's.
             mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mavlink.HEADER_LEN_V1 + 2
             mav.have_prefix_error = False
@@ -465,10 +505,11 @@ class VehicleLink:
         self.stats.setpoints_unsupported += 1
         self.say(mavlink.MAV_SEVERITY_WARNING, f"Setpoint refused: {why}")
 
-    def _masked(self, mask: int, bits: tuple[int, int, int], values) -> np.ndarray | None:
+    @staticmethod
+    def _masked(mask: int, bits: tuple[int, int, int], values) -> tuple[float, float, float] | None:
         """Three fields, NaN where the type_mask ignores them; None if a used one is infinite."""
-        out = [math.nan if mask & bit else float(v) for bit, v in zip(bits, values)]
-        return None if any(math.isinf(x) for x in out) else np.array(out)
+        out = tuple(math.nan if mask & bit else float(v) for bit, v in zip(bits, values))
+        return None if math.isinf(out[0]) or math.isinf(out[1]) or math.isinf(out[2]) else out
 
     def _decode_local_setpoint(self, msg) -> TrajectorySetpoint | str:
         """A SET_POSITION_TARGET_LOCAL_NED as PX4 reads it (mavlink_receiver.cpp), or why it is not flown."""
@@ -482,6 +523,14 @@ class VehicleLink:
         a = self._masked(mask, (px4.IGNORE_AX, px4.IGNORE_AY, px4.IGNORE_AZ), (msg.afx, msg.afy, msg.afz))
         if p is None or v is None or a is None:
             return "a setpoint value is infinite"
+        if frame == px4.FRAME_LOCAL_NED:
+            # What every offboard client sends, at the swarm's rate: NED -> world (north, east, down -> east, north,
+            # up) in Python floats, ned_to_world's very operations (its NaNs bit for bit too); numpy's per-call
+            # overhead on three-vectors was most of a setpoint's cost at 50 vehicles (docs/BENCHMARKS.md, e2e).
+            o = self._origin_ned_floats
+            position = (p[1] + o[1], p[0] + o[0], (p[2] + o[2]) * -1.0)
+            return self._trajectory(msg, position, (v[1], v[0], v[2] * -1.0), (a[1], a[0], a[2] * -1.0), mask)
+        p, v, a = np.array(p), np.array(v), np.array(a)
         yaw = self.autopilot.state.yaw_rad
         if frame in (px4.FRAME_LOCAL_OFFSET_NED, px4.FRAME_BODY_OFFSET_NED):
             here_ned = np.array(self._state_fields()[0])  # the local NED position the state messages give
@@ -517,12 +566,13 @@ class VehicleLink:
 
     @staticmethod
     def _trajectory(msg, position, velocity, acceleration, mask: int) -> TrajectorySetpoint | str:
+        """The setpoint from world-frame three-vectors (arrays or tuples of floats), or why it is not flown."""
+        if not any(math.isfinite(x) for vector in (position, velocity, acceleration) for x in vector):
+            return "it gives none of position, velocity and acceleration"
         yaw = math.nan if mask & px4.IGNORE_YAW else float(msg.yaw)
         rate = math.nan if mask & px4.IGNORE_YAW_RATE else float(msg.yaw_rate)
-        sp = TrajectorySetpoint(position, velocity, acceleration, yaw, rate, int(msg.time_boot_ms))
-        if not sp.flies_something:
-            return "it gives none of position, velocity and acceleration"
-        return sp
+        return TrajectorySetpoint(np.array(position, dtype=np.float64), np.array(velocity, dtype=np.float64),
+                                  np.array(acceleration, dtype=np.float64), yaw, rate, int(msg.time_boot_ms))  # fmt: skip
 
     def _on_setpoint(self, msg, now_s: float, sp: TrajectorySetpoint | str) -> None:
         self.stats.setpoints_received += 1
@@ -533,7 +583,9 @@ class VehicleLink:
         self.autopilot.on_offboard_setpoint(sp, self.clock_ms())
         sent = self._state_sent_s.pop(sp.time_boot_ms, None)
         if sent is not None:
-            self.latencies_s.append(now_s - sent)
+            self.latencies_s.append(self._arrived_s - sent)
+            self.stats.setpoints_timed += 1
+            self.stats.setpoint_read_delay_us += max(0, round((time.time() - self._arrived_s) * 1e6))
         if sp.time_boot_ms == self.state_time_ms:
             self.step_setpoint = sp
             self.stats.setpoints_echoed += 1
@@ -725,12 +777,17 @@ class VehicleLink:
         if t != self.state_time_ms:
             self.step_setpoint = None  # a new state asks for a new echo
         self.state_time_ms = t
-        if t not in self._state_sent_s:
-            self._state_sent_s[t] = time.monotonic()
-            if len(self._state_sent_s) > 512:  # forget states nobody answered
-                del self._state_sent_s[next(iter(self._state_sent_s))]
         ned, v, _, _ = self._state_fields()
         self._send(self.mav.local_position_ned_encode(t, *ned, *v))
+        self._writer.state_written(t)
+
+    def state_left(self, time_boot_ms: int) -> None:
+        """The datagram with the LOCAL_POSITION_NED of ``time_boot_ms`` has just been sent: its latency starts now
+        (the first time that state is sent)."""
+        if time_boot_ms not in self._state_sent_s:
+            self._state_sent_s[time_boot_ms] = time.time()
+            if len(self._state_sent_s) > 512:  # forget states nobody answered
+                del self._state_sent_s[next(iter(self._state_sent_s))]
 
     def _odometry(self) -> None:
         s = self.autopilot.state
@@ -781,6 +838,25 @@ class VehicleLink:
                 self.send_message(msg_id)
         self._writer.flush()
 
+    def send_state_due(self, now_s: float) -> None:
+        """Send the step messages whose tick is due, together, LOCAL_POSITION_NED last: what a swarm host sends every
+        vehicle first, so that a round of states leaves before the rest of the streams (send_due sends them)."""
+        if now_s < self.next_state_due_s():
+            return
+        self._writer.begin()
+        for msg_id in STEP_MESSAGES:
+            stream = self.streams[msg_id]
+            if stream.interval_s is not None and now_s >= stream.next_due_s:
+                self._send_stream(msg_id, stream, now_s)
+        self._writer.flush()
+        self._forget_due()
+
+    def _send_stream(self, msg_id: int, stream: _Stream, now_s: float) -> None:
+        self.send_message(msg_id)
+        stream.next_due_s += stream.interval_s
+        if stream.next_due_s <= now_s:  # late (or first tick): restart the schedule, no burst
+            stream.next_due_s = next_phase_s(now_s, stream.interval_s)
+
     def send_due(self, now_s: float, *, state_messages: bool) -> None:
         """Send the streams whose tick is due, together (the step messages only if state_messages); MISSION_CURRENT
         every second while there is a mission (PX4's mission manager)."""
@@ -792,10 +868,7 @@ class VehicleLink:
                 continue
             if not state_messages and msg_id in STEP_MESSAGES:
                 continue
-            self.send_message(msg_id)
-            stream.next_due_s += stream.interval_s
-            if stream.next_due_s <= now_s:  # late (or first tick): restart the schedule, no burst
-                stream.next_due_s = next_phase_s(now_s, stream.interval_s)
+            self._send_stream(msg_id, stream, now_s)
         if self.mission.items and now_s >= self._mission_current_due_s:
             self._mission_current_due_s = now_s + 1.0
             self.send_message(mavlink.MAVLINK_MSG_ID_MISSION_CURRENT)
@@ -803,14 +876,22 @@ class VehicleLink:
         self.mission.tick(now_s)
         self._forget_due()
 
+    def next_state_due_s(self) -> float:
+        """When the next step message is due (what send_state_due sends)."""
+        self.next_due_s(state_messages=True)
+        return self._due_step_s
+
     def next_due_s(self, *, state_messages: bool) -> float:
         if self._due_s == -math.inf:
-            due = without_step = math.inf
+            due = without_step = step = math.inf
             for msg_id, stream in self.streams.items():
                 if stream.interval_s is not None:
                     due = min(due, stream.next_due_s)
                     if msg_id not in STEP_MESSAGES:
                         without_step = min(without_step, stream.next_due_s)
+                    else:
+                        step = min(step, stream.next_due_s)
+            self._due_step_s = step
             others = [self._mission_current_due_s] if self.mission.items else []
             mission_due = self.mission.next_due_s()
             if mission_due is not None:

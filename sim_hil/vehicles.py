@@ -386,7 +386,12 @@ class SimulatedSwarm:
                 elif now_s - self._last_state_sent_s >= LOCKSTEP_RESEND_S:
                     self._send_state(now_s)
         # Lockstep sends the step messages after each step; their schedule runs only while nobody gates the world.
+        # Every vehicle's state first, then the other streams: a runtime that waits for the round's last state waited
+        # for every vehicle's other streams before it too (at 50 vehicles a burst of several hundred messages).
         state_on_schedule = not lockstep or not gating
+        if state_on_schedule:
+            for link in self.links:
+                link.send_state_due(now_s)
         for link in self.links:
             link.send_due(now_s, state_messages=state_on_schedule)
 

@@ -160,6 +160,8 @@ def test_bench_e2e_reports_the_floor_beside_the_loop(tmp_path, capsys):
     assert figures["bridge_processes"] == 1 and figures["uavs"] == 2
     assert figures["median_above_floor_us"] == figures["latency"]["median_us"] - figures["floor"]["median_us"]
     assert len(figures["floor_median_by_vehicle_us"]) == len(figures["latency_median_by_vehicle_us"]) == 2
+    # the simulator's own wait (a setpoint that arrived, then waited for the vehicles' one thread) is reported apart
+    assert figures["host_read_delay_mean_us"] >= 0 and figures["floor_host_read_delay_mean_us"] >= 0
     assert "floor_median_ms" in capsys.readouterr().out
 
 

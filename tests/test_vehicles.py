@@ -631,3 +631,90 @@ def test_run_vehicles_serves_the_px4_sitl_ports_and_exits_cleanly(capsys):
     out = capsys.readouterr().out
     assert rc == 0
     assert "vehicle 1: udp 127.0.0.1:14580 -> 127.0.0.1:14540" in out and "free flight" in out and "start ground" in out
+
+
+def _setpoint_frame(mav, time_boot_ms: int, mask: int = px4.TYPE_MASK_ACCELERATION, frame=mavlink.MAV_FRAME_LOCAL_NED,
+                    values=(0.0,) * 9) -> bytes:  # fmt: skip
+    msg = mav.set_position_target_local_ned_encode(time_boot_ms, 1, 1, frame, mask, *values, 0.0, 0.0)
+    return bytes(msg.pack(mav))
+
+
+def test_a_local_ned_setpoint_is_read_value_for_value_as_ned_to_world_reads_it():
+    swarm = make_swarm(ONE, start="air")
+    try:
+        link = swarm.links[0]
+        rng = np.random.default_rng(3)
+        masks = (px4.TYPE_MASK_ACCELERATION, px4.TYPE_MASK_POSITION, px4.TYPE_MASK_VELOCITY, 0)
+        for mask in masks:
+            for values in (rng.normal(size=9), np.zeros(9), -np.zeros(9)):
+                msg = mavlink.MAVLink_set_position_target_local_ned_message(7, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                             *values, 0.0, 0.0)  # fmt: skip
+                sp = link._decode_local_setpoint(msg)
+                for field, bits, vector in (
+                    ("position", (px4.IGNORE_PX, px4.IGNORE_PY, px4.IGNORE_PZ), values[:3]),
+                    ("velocity", (px4.IGNORE_VX, px4.IGNORE_VY, px4.IGNORE_VZ), values[3:6]),
+                    ("acceleration", (px4.IGNORE_AX, px4.IGNORE_AY, px4.IGNORE_AZ), values[6:]),
+                ):
+                    ned = np.array([math.nan if mask & bit else float(x) for bit, x in zip(bits, vector)])
+                    want = ned_to_world(ned + link.origin_ned) if field == "position" else ned_to_world(ned)
+                    assert getattr(sp, field).tobytes() == want.tobytes(), (mask, field)  # bit for bit, NaNs too
+        nothing = mavlink.MAVLink_set_position_target_local_ned_message(7, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x01FF,
+                                                                         *([0.0] * 11))  # fmt: skip
+        assert "none of position" in link._decode_local_setpoint(nothing)
+    finally:
+        swarm.close()
+
+
+def test_setpoint_latency_ends_when_the_setpoint_reaches_the_vehicle_not_when_its_host_reads_it():
+    swarm = make_swarm(ONE, start="air")
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        gcs.bind(("127.0.0.1", swarm.gcs_ports[0]))
+        link = swarm.links[0]
+        link.send_state()  # the state (LOCAL_POSITION_NED) leaves now
+        sent_ms = link.state_time_ms
+        answer = mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
+        gcs.sendto(_setpoint_frame(answer, sent_ms), ("127.0.0.1", swarm.vehicle_ports[0]))
+        time.sleep(0.3)  # the host is busy elsewhere: the setpoint waits in the vehicle's socket
+        link.receive(time.monotonic())
+        assert link.stats.setpoints_timed == 1 and len(link.latencies_s) == 1
+        assert 0 <= link.latencies_s[0] < 0.15  # from the state's send to the setpoint's arrival
+        assert link.stats.setpoint_read_delay_us >= 250_000  # the wait for the host, counted apart
+    finally:
+        gcs.close()
+        swarm.close()
+
+
+def test_a_pass_sends_every_vehicles_state_before_any_vehicles_other_streams():
+    swarm = make_swarm(scenario_config("easy", uavs=3, obstacles=0), start="air")
+    try:
+        sent: list[tuple[int, bool]] = []  # (system id, the datagram holds a LOCAL_POSITION_NED)
+        for link in swarm.links:
+
+            def sendto(datagram, peer, link=link, real=link.sock.sendto):
+                parser = mavlink.MAVLink(None)
+                kinds = [m.get_type() for m in parser.parse_buffer(datagram) or []]
+                sent.append((link.system_id, "LOCAL_POSITION_NED" in kinds))
+                return real(datagram, peer)
+
+            link.sock = _Socket(link.sock, sendto)
+        swarm._started = True  # the world steps on its realtime schedule
+        swarm._next_step_s = math.inf
+        swarm._tick(1e6)  # every stream is due
+        states = [i for i, (_, state) in enumerate(sent) if state]
+        assert sorted(vid for vid, state in sent if state) == [1, 2, 3]
+        assert max(states) < min(i for i, (_, state) in enumerate(sent) if not state)
+    finally:
+        for link in swarm.links:
+            link.sock = getattr(link.sock, "inner", link.sock)
+        swarm.close()
+
+
+class _Socket:
+    """A socket whose sendto is watched."""
+
+    def __init__(self, inner, sendto) -> None:
+        self.inner, self.sendto = inner, sendto
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
