@@ -67,7 +67,9 @@ class RuntimeCore:
         self.kernels = _kernels.resolve(kernels)
         if self.kernels == "numba":
             _kernels.warm_up()  # compiled, or loaded from the cache, before the first tick (docs/FLIGHT.md: the cost)
-        self._fence_clear = _kernels.kernel("fence") if self.kernels == "numba" else None
+        compiled = self.kernels == "numba"
+        self._fence_clear, self._tick_clear, self._largest = (_kernels.kernel(k) if compiled else None
+                                                              for k in ("fence", "tick", "largest"))  # fmt: skip
         self.safety = safety or SafetyConfig()
         self.limits = limits or VehicleLimits()
         check_model_within_limits(actor, self.limits)
@@ -114,6 +116,7 @@ class RuntimeCore:
         self._velocity = np.zeros((len(ids), 3))
         self._received_s = np.full(len(ids), -np.inf)  # never: stale at any time
         self._flying = np.zeros(len(ids), dtype=bool)
+        self._everyone_fresh = np.ones(len(ids), dtype=bool)
         self._ego_rows = np.array([self._row_of[vid] for vid in self.egos], dtype=np.int64)
         self._fence_low, self._fence_high = low, high
         # the shield plans with the vehicle's limits, the mission's bodies and fence, and the model's step
@@ -167,16 +170,24 @@ class RuntimeCore:
         cfg, c = self.safety, self.counters
         c.ticks += 1
         a_axis = self._a_axis
-        age_s = now_s - self._received_s
-        fresh = age_s <= cfg.stale_neighbour_s
-        everyone = bool(fresh.all())
-        n_fresh = len(fresh) if everyone else int(np.count_nonzero(fresh))
-        c.neighbours_dropped_stale += len(self._latest) - n_fresh
         setpoints: list[Setpoint] = []
         wall_ns = time.time_ns()
         ego_rows = self._ego_rows
-        ego_ok = self._flying.take(ego_rows) & (age_s.take(ego_rows) <= cfg.stale_self_s)
-        if ego_ok.all():  # the common tick: every ego flying with fresh telemetry of its own
+        # The common tick, in one compiled call where there is one: every vehicle fresh and flying, every ego too.
+        common = self._tick_clear is not None and self._tick_clear(
+            now_s, self._received_s, self._flying, ego_rows, cfg.stale_neighbour_s, cfg.stale_self_s
+        )
+        if common:
+            fresh, everyone, ego_ok = self._everyone_fresh, True, None
+            c.neighbours_dropped_stale += len(self._latest) - len(fresh)
+        else:
+            age_s = now_s - self._received_s
+            fresh = age_s <= cfg.stale_neighbour_s
+            everyone = bool(fresh.all())
+            n_fresh = len(fresh) if everyone else int(np.count_nonzero(fresh))
+            c.neighbours_dropped_stale += len(self._latest) - n_fresh
+            ego_ok = self._flying.take(ego_rows) & (age_s.take(ego_rows) <= cfg.stale_self_s)
+        if common or ego_ok.all():  # the common tick: every ego flying with fresh telemetry of its own
             flying = self.egos
         else:
             flying = []
@@ -200,7 +211,7 @@ class RuntimeCore:
                 rows = np.flatnonzero(fresh)
                 p, v, in_flight = self._position[rows], self._velocity[rows], self._flying[rows]
             present = None  # the common tick: nobody grounded
-            if not in_flight.all():
+            if not common and not in_flight.all():
                 present = in_flight
                 c.neighbours_absent_grounded += int(np.count_nonzero(~present))
             builder, ego_idx, everyone_ego = self._layout(fresh, everyone, flying)
@@ -210,18 +221,19 @@ class RuntimeCore:
             p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
             flags = np.zeros(len(flying), dtype=np.int64)
             # The common tick takes none of these branches: each check is one whole-array test first.
-            largest = float(np.abs(accel).max())
+            largest = float(np.abs(accel).max()) if self._largest is None else self._largest(accel)
+            policy = None  # every ego's acceleration is the policy's (none held)
             if not math.isfinite(largest):  # a NaN or an inf anywhere
                 bad = ~np.isfinite(accel).all(axis=-1)
                 c.hold_bad_output += int(bad.sum())
                 accel[bad] = brake(v_ego[bad], a_axis, cfg.hold_time_constant_s)
                 flags[bad] |= FLAG_HOLD_BAD_OUTPUT
                 largest = float(np.abs(accel).max())
-            if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
                 policy = flags == 0
+            if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
                 shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
-                if shielded.intervened.any():
-                    changed = shielded.intervened & policy
+                if not shielded.untouched and shielded.intervened.any():
+                    changed = shielded.intervened if policy is None else shielded.intervened & policy
                     accel = np.where(changed[:, None], shielded.acceleration, accel)
                     flags[changed] |= FLAG_SHIELD
                     largest = float(np.abs(accel).max())

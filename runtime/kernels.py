@@ -51,7 +51,8 @@ def _compile() -> dict | None:
 
     with warnings.catch_warnings():  # a cache that cannot be written warns once per kernel; it still runs
         warnings.simplefilter("ignore", numba.NumbaWarning)
-        _compiled = {"graph": jit(_graph_one_world), "clear": jit(_shield_clear_one_world), "fence": jit(_fence_clear)}
+        _compiled = {"graph": jit(_graph_one_world), "clear": jit(_shield_clear_one_world), "fence": jit(_fence_clear),
+                     "tick": jit(_tick_clear), "largest": jit(_largest_abs)}  # fmt: skip
     return _compiled
 
 
@@ -73,7 +74,7 @@ def resolve(choice: str | None = None) -> str:
 
 
 def kernel(name: str):
-    """The compiled kernel `name` ("graph", "clear", "fence"); only after resolve() gave "numba"."""
+    """The compiled kernel `name` ("graph", "clear", "fence", "tick", "largest"); only after resolve() gave "numba"."""
     return _compiled[name]
 
 
@@ -87,6 +88,8 @@ def warm_up() -> None:
     _compiled["graph"](p, v, p + 1.0, np.ones((1, 3)), np.zeros((6, 3)), ego, gone, 4, 4, 2.0)
     _compiled["clear"](p, v, np.ones((1, 3)), np.zeros((2, 3)), ego, ~gone, np.zeros(_SHIELD_PARAMS))
     _compiled["fence"](p, v, np.zeros(3), np.ones(3), np.ones(3))
+    _compiled["tick"](1.0, np.zeros(2), np.ones(2, dtype=np.bool_), ego, 1.0, 0.5)
+    _compiled["largest"](p)
 
 
 # -- the kernels (plain Python here; numba compiles them) -------------------------------------------------------
@@ -260,3 +263,28 @@ def _fence_clear(p, v, low, high, a_max):
             if not (min(ahead, p[r, x]) >= low[x] and max(ahead, p[r, x]) <= high[x]):
                 return False
     return True
+
+
+def _tick_clear(now_s, received_s, flying, ego_rows, stale_neighbour_s, stale_self_s):
+    """RuntimeCore.tick's common case: every vehicle's telemetry fresh (its age within stale_neighbour_s), every one
+    flying, every ego's own within stale_self_s. received_s (N,) float64; flying (N,) bool; ego_rows (A,) int64."""
+    for r in range(received_s.shape[0]):
+        if not (now_s - received_s[r] <= stale_neighbour_s and flying[r]):
+            return False
+    for r in ego_rows:
+        if not now_s - received_s[r] <= stale_self_s:
+            return False
+    return True
+
+
+def _largest_abs(x):
+    """np.abs(x).max() of an (A, 3) array, NaN where any element is NaN (0 for no rows)."""
+    largest = 0.0
+    for r in range(x.shape[0]):
+        for k in range(x.shape[1]):
+            a = abs(x[r, k])
+            if a != a:
+                return a
+            if a > largest:
+                largest = a
+    return largest

@@ -95,6 +95,7 @@ class ShieldResult:
     intervened: np.ndarray  # (..., A) bool: differs from the nominal
     infeasible: np.ndarray  # (..., A) bool: no acceleration met every constraint; braking instead
     delta_mps2: np.ndarray  # (..., A) |a - a_nominal|
+    untouched: bool = False  # True: the common tick's result (every nominal met every constraint), nothing to count
 
 
 @dataclass
@@ -109,7 +110,7 @@ class ShieldCounters:
     def add(self, result: ShieldResult, counted: np.ndarray | None = None) -> None:
         """Count a result; ``counted`` (same shape as result.intervened) selects the decisions that were flown."""
         intervened, infeasible, delta = result.intervened, result.infeasible, result.delta_mps2
-        if not (np.count_nonzero(intervened) or np.count_nonzero(infeasible)):  # the common tick: nothing to sum
+        if result.untouched or not (np.count_nonzero(intervened) or np.count_nonzero(infeasible)):  # nothing to sum
             self.decisions += int(intervened.size if counted is None else np.count_nonzero(counted))
             return
         if counted is not None:
@@ -594,7 +595,7 @@ class Shield:
             return self._filter(p.reshape(b, n, 3), v.reshape(b, n, 3), obs, a0.reshape(b, na, 3), lead, ego_key, present)
         test = _bounded_get(self._tests, (lead, n, m, ego_key), lambda: _ClearTest(self, lead, n, m, ego_key))
         if test.passes(p, v, obs, a0, present):  # the common tick: nothing to do
-            return ShieldResult(given.copy(), test.no_flags, test.no_flags, test.no_delta)
+            return ShieldResult(given.copy(), test.no_flags, test.no_flags, test.no_delta, untouched=True)
         return self._filter(p.reshape(1, n, 3), v.reshape(1, n, 3), obs, a0.reshape(1, na, 3), lead, ego_key, present)
 
     def _filter(self, p, v, obs, a0, lead, ego_key, present) -> ShieldResult:
