@@ -1,9 +1,15 @@
 """`swarmnav bench runtime`: one tick for the swarm (graph build + inference + safety), no I/O, and beside it, on each
 tick's own inputs and in the same run, what it is made of: the graph build, the bare onnxruntime call, the safety
-shield (runtime/shield.py), and the same tick without the shield."""
+shield (runtime/shield.py), and the same tick without the shield; on the numpy path and on the compiled one
+(runtime/kernels.py) side by side, alternating tick by tick, and what the compiled path costs at start-up."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -11,14 +17,20 @@ import numpy as np
 from swarmnav.runtime.actor import OnnxActor
 from swarmnav.runtime.benchmark import latency_stats_us
 from swarmnav.runtime.core import RuntimeCore
-from swarmnav.runtime.graph import build_neighbour_graph
+from swarmnav.runtime.graph import NeighbourGraphBuilder, build_neighbour_graph
 from swarmnav.runtime.mission import Mission
 from swarmnav.runtime.safety import SafetyConfig
 from swarmnav.runtime.shield import Shield
 from swarmnav.runtime.wire import FLAG_SHIELD, Telemetry
 
+try:  # bench_ab runs this file against earlier commits, which have no compiled path
+    from swarmnav.runtime import kernels as _kernels
+except ImportError:
+    _kernels = None
+
 OBSTACLES = 45
 _WARMUP_TICKS = 200
+_NAMES = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off", "graph_one_off")
 
 
 def _clear_points(rng: np.random.Generator, n: int, obstacles: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -42,79 +54,173 @@ def _mission(n: int, rng: np.random.Generator) -> Mission:
     )  # fmt: skip
 
 
-def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000) -> dict:
+def _paths(kernels: tuple[str, ...] | None) -> tuple[str | None, ...]:
+    """The paths to time: numpy, and the compiled one where numba imports (None: a package without the choice)."""
+    if _kernels is None:
+        return (None,)
+    if kernels is None:
+        kernels = ("numpy", "numba") if _kernels.resolve("auto") == "numba" else ("numpy",)
+    return tuple(_kernels.resolve(k) for k in kernels)
+
+
+def _opt(path: str | None) -> dict:
+    return {} if path is None else {"kernels": path}
+
+
+def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tuple[str, ...] | None = None,
+                  startup: bool = True) -> dict:  # fmt: skip
     """Median/p99 of RuntimeCore.tick for `uavs` vehicles in swarm mode (`swarm`) and for one vehicle onboard
     (`one_vehicle`), as `swarmnav fly` flies them: behind the shield (cbf). Beside each tick, on that tick's inputs:
     the graph build (`graph`), the bare onnxruntime call on that graph (`inference`), the shield with the tick's
     accelerations (`shield`: what a tick spends in it), the shield acting (every UAV at v_max and full thrust toward
-    its nearest obstacle: every UAV's problem solved), and the same tick without the shield (`shield_off`).
-    Every sample of every figure comes from the same loop, so each ratio compares like with like on a busy machine."""
+    its nearest obstacle: every UAV's problem solved), and the same tick without the shield (`shield_off`). The graph
+    is the runtime's build (a builder per mission, obstacles and targets set once); `graph_one_off` is
+    build_neighbour_graph given everything on every call (its builder cached by layout), as training and tools call it.
+    Every sample of every figure comes from the same loop, so each ratio compares like with like on a busy machine.
+
+    kernels: the paths to time (default numpy and, where numba imports, numba), each tick on every path, the order
+    alternating. The top-level figures are the last path's (the one `fly` takes by default); every path's are under
+    its name, and `side_by_side` has one row per path and mode. startup: also time, in fresh processes, what the
+    compiled path costs before the first tick (numba's import and the kernels' compile: cache empty, cache filled,
+    no cache folder writable)."""
+    paths = _paths(kernels)
     rng = np.random.default_rng(0)
     mission = _mission(uavs, rng)
     actor = OnnxActor(onnx_path, threads=1)
-    out: dict = {"uavs": uavs, "obstacles": OBSTACLES, "intra_op_threads": 1, "tick_shield": "cbf"}
+    out: dict = {"uavs": uavs, "obstacles": OBSTACLES, "intra_op_threads": 1, "tick_shield": "cbf",
+                 "kernels": [p or "numpy" for p in paths]}  # fmt: skip
     velocity = np.array([0.3, -0.2, 0.1])
+    velocities = np.ascontiguousarray(np.broadcast_to(velocity, mission.starts.shape))  # as the runtime's arrays are
     run = actor.session.run
+    by_path: dict = {p or "numpy": {} for p in paths}
     for mode, egos in (("swarm", list(mission.vehicle_ids)), ("one_vehicle", [1])):
-        core = RuntimeCore(actor, mission, egos, safety=SafetyConfig(shield="cbf"))
-        bare = RuntimeCore(actor, mission, egos, safety=SafetyConfig(shield="off"))
-        shield = Shield(core.limits, uav_radius_m=mission.uav_radius_m, obstacle_radius_m=mission.obstacle_radius_m,
-                        sensor_range_m=mission.sensor_range_m, dt_s=actor.dt_s, fence_low=core.fence[0],
-                        fence_high=core.fence[1])  # fmt: skip
         ego_idx = [mission.vehicle_ids.index(vid) for vid in egos]
+        cores = {p: RuntimeCore(actor, mission, egos, safety=SafetyConfig(shield="cbf"), **_opt(p)) for p in paths}
+        bares = {p: RuntimeCore(actor, mission, egos, safety=SafetyConfig(shield="off"), **_opt(p)) for p in paths}
+        limits, fence = cores[paths[0]].limits, cores[paths[0]].fence
+        shields = {p: Shield(limits, uav_radius_m=mission.uav_radius_m, obstacle_radius_m=mission.obstacle_radius_m,
+                             sensor_range_m=mission.sensor_range_m, dt_s=actor.dt_s, fence_low=fence[0], fence_high=fence[1],
+                             **_opt(p)) for p in paths}  # fmt: skip
         # the acting case: every UAV at v_max straight at its nearest obstacle, full thrust at it on every axis
         nearest = mission.obstacles[np.linalg.norm(mission.obstacles[None] - mission.starts[:, None], axis=-1).argmin(-1)]
         toward = nearest - mission.starts
-        rush = toward / np.linalg.norm(toward, axis=-1, keepdims=True) * core.limits.v_max_mps
-        thrust = (np.sign(toward) * np.asarray(core.limits.a_max_axis_mps2))[ego_idx]
-        names = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off")
-        samples: dict[str, list[float]] = {name: [] for name in names}
-        interventions = {"tick": 0, "shield": 0, "shield_acting": 0}
-        velocities = np.broadcast_to(velocity, mission.starts.shape)
+        rush = toward / np.linalg.norm(toward, axis=-1, keepdims=True) * limits.v_max_mps
+        thrust = (np.sign(toward) * np.asarray(limits.a_max_axis_mps2))[ego_idx]
+        # the runtime's graph builder: one per mission, its obstacles and targets set once (RuntimeCore's)
+        shape = {"k": actor.k, "sensor_range_m": actor.sensor_range_m, "ego": ego_idx}
+        builders = {p: NeighbourGraphBuilder(uavs, mission.obstacles, mission.arena_size_m, **shape, **_opt(p)) for p in paths}
+        for builder in builders.values():
+            builder.set_targets(mission.targets)
+        samples = {p: {name: [] for name in _NAMES} for p in paths}
+        interventions = {p: {"tick": 0, "shield": 0, "shield_acting": 0} for p in paths}
         for i in range(ticks + _WARMUP_TICKS):
             now = time.monotonic()
             positions = mission.starts + 0.001 * (i % 100)
             for j, vid in enumerate(mission.vehicle_ids):
                 telemetry = Telemetry(vid, i, time.time_ns(), i * 100, tuple(positions[j]), tuple(velocity), armed=True,
                                       landed_state=2)  # fmt: skip
-                core.accept(telemetry, received_s=now)
-                bare.accept(telemetry, received_s=now)
-            t0 = time.perf_counter()
-            setpoints = core.tick(now)
-            t1 = time.perf_counter()
-            graph = build_neighbour_graph(positions, velocities, mission.targets, mission.obstacles, mission.arena_size_m,
-                                          k=actor.k, sensor_range_m=actor.sensor_range_m, ego=ego_idx)  # fmt: skip
-            t2 = time.perf_counter()
-            inputs = graph.as_inputs()
-            t3 = time.perf_counter()
-            (nominal,) = run(["acceleration"], inputs)
-            t4 = time.perf_counter()
-            result = shield.filter(positions, velocities, mission.obstacles, nominal.astype(np.float64), ego=ego_idx)
-            t5 = time.perf_counter()
-            acting = shield.filter(positions, rush, mission.obstacles, thrust, ego=ego_idx)
-            t6 = time.perf_counter()
-            bare.tick(now)
-            t7 = time.perf_counter()
-            if i >= _WARMUP_TICKS:
-                for name, seconds in zip(names, (t1 - t0, t2 - t1, t4 - t3, t5 - t4, t6 - t5, t7 - t6)):
-                    samples[name].append(seconds)
-                interventions["tick"] += sum(1 for sp in setpoints if sp.flags & FLAG_SHIELD)
-                interventions["shield"] += int(result.intervened.sum())
-                interventions["shield_acting"] += int(acting.intervened.sum())
-        out[mode] = {**latency_stats_us(samples["tick"]), "shield_interventions": interventions["tick"]}
-        for name in names[1:]:
-            key = {"graph": f"{mode}_graph", "inference": "inference" if mode == "swarm" else f"{mode}_inference"}.get(
-                name, f"{mode}_{name}"
-            )
-            out[key] = latency_stats_us(samples[name])
-            if name in interventions:
-                out[key]["interventions"] = interventions[name]
-        inference = out["inference" if mode == "swarm" else f"{mode}_inference"]["median_us"]
-        tick = out[mode]["median_us"]
-        out[f"{mode}_ratios"] = {
-            "tick_over_inference": tick / inference,
-            "tick_shield_off_over_inference": out[f"{mode}_shield_off"]["median_us"] / inference,
-            "shield_share_of_tick": out[f"{mode}_shield"]["median_us"] / tick,
-            "graph_share_of_tick": out[f"{mode}_graph"]["median_us"] / tick,
-        }
+                for p in paths:
+                    cores[p].accept(telemetry, received_s=now)
+                    bares[p].accept(telemetry, received_s=now)
+            for p in paths if i % 2 else paths[::-1]:
+                core, shield = cores[p], shields[p]
+                t0 = time.perf_counter()
+                setpoints = core.tick(now)
+                t1 = time.perf_counter()
+                graph = builders[p].build(positions, velocities, None)
+                t2 = time.perf_counter()
+                inputs = graph.as_inputs()
+                t3 = time.perf_counter()
+                (nominal,) = run(["acceleration"], inputs)
+                t4 = time.perf_counter()
+                result = shield.filter(positions, velocities, mission.obstacles, nominal.astype(np.float64), ego=ego_idx)
+                t5 = time.perf_counter()
+                acting = shield.filter(positions, rush, mission.obstacles, thrust, ego=ego_idx)
+                t6 = time.perf_counter()
+                bares[p].tick(now)
+                t7 = time.perf_counter()
+                build_neighbour_graph(positions, velocities, mission.targets, mission.obstacles, mission.arena_size_m,
+                                      k=actor.k, sensor_range_m=actor.sensor_range_m, ego=ego_idx, **_opt(p))  # fmt: skip
+                t8 = time.perf_counter()
+                if i >= _WARMUP_TICKS:
+                    for name, seconds in zip(_NAMES, (t1 - t0, t2 - t1, t4 - t3, t5 - t4, t6 - t5, t7 - t6, t8 - t7)):
+                        samples[p][name].append(seconds)
+                    counted = interventions[p]
+                    counted["tick"] += sum(1 for sp in setpoints if sp.flags & FLAG_SHIELD)
+                    counted["shield"] += int(result.intervened.sum())
+                    counted["shield_acting"] += int(acting.intervened.sum())
+        for p in paths:
+            by_path[p or "numpy"].update(_figures(mode, samples[p], interventions[p]))
+    rows = []
+    for path, figures in by_path.items():
+        for mode in ("swarm", "one_vehicle"):
+            inference = "inference" if mode == "swarm" else f"{mode}_inference"
+            rows.append({"kernels": path, "mode": mode, "tick_us": figures[mode]["median_us"],
+                         "graph_us": figures[f"{mode}_graph"]["median_us"],
+                         "graph_one_off_us": figures[f"{mode}_graph_one_off"]["median_us"],
+                         "shield_us": figures[f"{mode}_shield"]["median_us"],
+                         "inference_us": figures[inference]["median_us"],
+                         "tick_shield_off_us": figures[f"{mode}_shield_off"]["median_us"],
+                         "shield_acting_us": figures[f"{mode}_shield_acting"]["median_us"],
+                         **figures[f"{mode}_ratios"]})  # fmt: skip
+    out["side_by_side"] = rows
+    last = paths[-1] or "numpy"
+    out.update(by_path[last])  # the default path's figures where `swarmnav bench runtime` prints them
+    if len(by_path) > 1:
+        for path, figures in by_path.items():
+            out[path] = figures
+            for mode in ("swarm", "one_vehicle"):  # printed beside the default path's ratios
+                out[f"{mode}_ratios"][f"{path}_tick_over_inference"] = figures[f"{mode}_ratios"]["tick_over_inference"]
+    if startup and _kernels is not None and "numba" in out["kernels"]:
+        out["numba_startup"] = numba_startup_s()
+    return out
+
+
+def _figures(mode: str, samples: dict[str, list[float]], interventions: dict[str, int]) -> dict:
+    """One path's figures of one mode, as `swarmnav bench runtime` has always named them."""
+    out: dict = {mode: {**latency_stats_us(samples["tick"]), "shield_interventions": interventions["tick"]}}
+    for name in _NAMES[1:]:
+        key = {"graph": f"{mode}_graph", "inference": "inference" if mode == "swarm" else f"{mode}_inference"}.get(
+            name, f"{mode}_{name}"
+        )
+        out[key] = latency_stats_us(samples[name])
+        if name in interventions:
+            out[key]["interventions"] = interventions[name]
+    inference = out["inference" if mode == "swarm" else f"{mode}_inference"]["median_us"]
+    tick = out[mode]["median_us"]
+    out[f"{mode}_ratios"] = {
+        "tick_over_inference": tick / inference,
+        "tick_shield_off_over_inference": out[f"{mode}_shield_off"]["median_us"] / inference,
+        "shield_share_of_tick": out[f"{mode}_shield"]["median_us"] / tick,
+        "graph_share_of_tick": out[f"{mode}_graph"]["median_us"] / tick,
+    }
+    return out
+
+
+_STARTUP = """
+import json, sys, time
+if sys.argv[1] == "none":  # what numba is left with where no cache folder is writable
+    from numba.core import caching
+    caching.CacheImpl._locator_classes = []
+t0 = time.perf_counter()
+import numba
+t1 = time.perf_counter()
+from swarmnav.runtime import kernels
+kernels.resolve("numba")
+kernels.warm_up()
+t2 = time.perf_counter()
+print(json.dumps({"numba_import_s": t1 - t0, "kernels_ready_s": t2 - t1, "total_s": t2 - t0}))
+"""
+
+
+def numba_startup_s() -> dict:
+    """What a flight process pays before its first tick on the compiled path (RuntimeCore compiles the kernels when
+    it is made), each in a fresh process: the cache folder empty (the first start), the same folder again (every
+    later start), and no folder writable (every start compiles)."""
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        for name, arg in (("cache_empty", "cache"), ("cache_filled", "cache"), ("no_cache_folder", "none")):
+            done = subprocess.run([sys.executable, "-c", _STARTUP, arg], env=env, capture_output=True, text=True, check=True)
+            out[name] = json.loads(done.stdout.strip().splitlines()[-1])
     return out

@@ -248,11 +248,17 @@ class NeighbourGraphBuilder:
         if not p.flags.c_contiguous:
             p = np.ascontiguousarray(p)
         v = np.asarray(velocities, dtype=np.float64)
-        if not v.flags.c_contiguous or v.shape != p.shape:
-            v = np.ascontiguousarray(np.broadcast_to(v, p.shape))
+        if v.shape != p.shape:
+            v = np.broadcast_to(v, p.shape)
+        if not v.flags.c_contiguous:
+            v = np.ascontiguousarray(v)
         gone = self._nobody_gone if present is None else ~np.asarray(present, dtype=np.bool_).reshape(self.n_uavs)
-        return NeighbourGraph(*self._kernel(p, v, self._target_rows, self._obstacle_rows, self._wall_rows,
-                                            self._ego_index, gone, self.k, self._kk, self.sensor_range_m))  # fmt: skip
+        a, k = len(self.ego), self.k
+        graph = NeighbourGraph(np.empty((a, SELF_DIM), np.float32), np.zeros((a, k, NODE_DIM), np.float32),
+                               np.zeros((a, k, EDGE_DIM), np.float32), np.zeros((a, k), np.bool_))  # fmt: skip
+        self._kernel(p, v, self._target_rows, self._obstacle_rows, self._wall_rows, self._ego_index, gone, self._kk,
+                     self.sensor_range_m, graph.self_features, graph.node_features, graph.edge_features, graph.mask)  # fmt: skip
+        return graph
 
 
 def build_neighbour_graph(

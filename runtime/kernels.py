@@ -85,7 +85,9 @@ def warm_up() -> None:
         return
     p, v = np.zeros((2, 3)), np.zeros((2, 3))
     ego, gone = np.arange(2, dtype=np.int64), np.zeros(2, dtype=np.bool_)
-    _compiled["graph"](p, v, p + 1.0, np.ones((1, 3)), np.zeros((6, 3)), ego, gone, 4, 4, 2.0)
+    graph = (np.empty((2, 6), np.float32), np.zeros((2, 4, 14), np.float32), np.zeros((2, 4, 7), np.float32),
+             np.zeros((2, 4), np.bool_))  # fmt: skip
+    _compiled["graph"](p, v, p + 1.0, np.ones((1, 3)), np.zeros((6, 3)), ego, gone, 4, 2.0, *graph)
     _compiled["clear"](p, v, np.ones((1, 3)), np.zeros((2, 3)), ego, ~gone, np.zeros(_SHIELD_PARAMS))
     _compiled["fence"](p, v, np.zeros(3), np.ones(3), np.ones(3))
     _compiled["tick"](1.0, np.zeros(2), np.ones(2, dtype=np.bool_), ego, 1.0, 0.5)
@@ -93,19 +95,17 @@ def warm_up() -> None:
 
 
 # -- the kernels (plain Python here; numba compiles them) -------------------------------------------------------
-def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, k, kk, range_m):
+def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, self_features, node, edge, mask):
     """NeighbourGraphBuilder.build for one world: the same float64 operations per feature, in the same order.
 
     p, v, targets (N, 3); obstacles (M, 3); walls (6, 3) a point of each wall plane (wall w across axis w // 2);
-    ego (A,) int64; gone (N,) bool; k slots, kk of them that may hold an entity. Returns the graph's four arrays."""
+    ego (A,) int64; gone (N,) bool; kk of the K slots may hold an entity. Fills the graph's arrays, made by the
+    caller (self_features (A, 6), node (A, K, 14), edge (A, K, 7) float32 and mask (A, K) bool, all but the first
+    zeros): arrays a kernel returns cost a microsecond each to hand back to Python."""
     n, m, a = p.shape[0], obstacles.shape[0], ego.shape[0]
     nm = n + m
     wall0 = nm + n
     c = wall0 + 6
-    self_features = np.empty((a, 6), np.float32)
-    node = np.zeros((a, k, 14), np.float32)
-    edge = np.zeros((a, k, 7), np.float32)
-    mask = np.zeros((a, k), np.bool_)
     d2 = np.empty(c)
     keys = np.empty(kk)
     order = np.empty(kk, np.int64)
@@ -190,7 +190,6 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, k, kk, range_m)
         for x in range(3):
             self_features[r, x] = targets[i, x] - p[i, x]
             self_features[r, 3 + x] = v[i, x]
-    return self_features, node, edge, mask
 
 
 # the clear test's constants, one float64 array: dt, 1 / share - 1, the UAV and the obstacle centre gaps, k of a UAV
