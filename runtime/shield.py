@@ -295,7 +295,8 @@ def closest_acceleration(
 
 def _rows(x: np.ndarray) -> np.ndarray:
     """One world's (..., 3) array as the C-ordered (rows, 3) float64 array the compiled kernels take."""
-    x = x.reshape(-1, 3)
+    if x.ndim != 2:
+        x = x.reshape(-1, 3)
     return x if x.flags.c_contiguous else np.ascontiguousarray(x)
 
 
@@ -593,7 +594,8 @@ class Shield:
             # gamma < 1: `_filter`'s own test (which keeps (1 - gamma) of today's barrier). Many worlds at once (an
             # evaluation): some world needs the solver on almost every call, so the test would only add its cost.
             return self._filter(p.reshape(b, n, 3), v.reshape(b, n, 3), obs, a0.reshape(b, na, 3), lead, ego_key, present)
-        test = _bounded_get(self._tests, (lead, n, m, ego_key), lambda: _ClearTest(self, lead, n, m, ego_key))
+        key = (lead, n, m, ego_key)
+        test = self._tests.get(key) or _bounded_get(self._tests, key, lambda: _ClearTest(self, lead, n, m, ego_key))
         if test.passes(p, v, obs, a0, present):  # the common tick: nothing to do
             return ShieldResult(given.copy(), test.no_flags, test.no_flags, test.no_delta, untouched=True)
         return self._filter(p.reshape(1, n, 3), v.reshape(1, n, 3), obs, a0.reshape(1, na, 3), lead, ego_key, present)
