@@ -64,7 +64,7 @@ PROGRESS_WRITE_S = 5.0  # the results JSON is rewritten at most this often while
 HOST_BRIDGE_FROM_UAVS = 10
 HOST_BRIDGE_VEHICLES = 10
 BRIDGES = ("auto", "per-vehicle", "host")
-LOCKSTEP_SETPOINT_RATE_HZ = MIN_SETPOINT_RATE_HZ  # the bridges' re-send rate on the lockstep clock (see _run)
+SETPOINT_RATE_HZ = MIN_SETPOINT_RATE_HZ  # the bridges' re-send rate, either clock (see _run)
 RUNTIMES = ("policy", "echo")  # echo: bench_e2e's transport floor, a setpoint for each state at once
 
 
@@ -295,11 +295,13 @@ class SilHarness:
         # at the end the harness stops everything, so a bridge leaves its vehicle holding rather than landing it.
         envelope = self._envelope_args()
         rate = ["--telemetry-rate", str(min(self.position_rate_hz, 250.0)), "--on-exit", "hold"]
-        # Lockstep: a bridge re-sends the latest setpoint on the wall clock while the world waits for a step, which
-        # the vehicles' clock does not count; at 50 vehicles those copies were most of the setpoints the one vehicles
-        # process parsed (it fell behind its streams and every bridge held its vehicle). The fewest a bridge sends.
-        if self.clock == "lockstep":
-            rate += ["--setpoint-rate", str(LOCKSTEP_SETPOINT_RATE_HZ)]
+        # A bridge re-sends the latest setpoint when no new one came for a period: PX4's offboard keep-alive. Lockstep:
+        # it does so on the wall clock while the world waits for a step, which the vehicles' clock does not count; at
+        # 50 vehicles those copies were most of the setpoints the one vehicles process parsed (it fell behind its
+        # streams and every bridge held its vehicle). Realtime: the runtime answers every state (20-50 Hz), and at the
+        # default 20 Hz the re-sends raced the answers of a 20 Hz stream, copies the vehicles parsed and the bridges
+        # framed and signed for nothing. The fewest a bridge sends, on both clocks.
+        rate += ["--setpoint-rate", str(SETPOINT_RATE_HZ)]
         for first in range(1, n + 1, HOST_BRIDGE_VEHICLES) if self.host_bridge else ():
             last = min(n, first + HOST_BRIDGE_VEHICLES - 1)
             self._spawn(f"bridge{first}-{last}", [
