@@ -180,13 +180,15 @@ class NeighbourGraphBuilder:
         """New obstacle centres (as many, same leading shape) for the next builds."""
         obs = np.asarray(obstacles, dtype=np.float64)
         self._obstacles[...] = obs.transpose(self._feature_first)
-        self._obstacle_rows = np.array(obs, dtype=np.float64, order="C").reshape(-1, 3)
+        if self._kernel is not None:  # the compiled build reads them row by row
+            self._obstacle_rows = np.array(obs, dtype=np.float64, order="C").reshape(-1, 3)
 
     def set_targets(self, targets: np.ndarray) -> None:
         """The UAVs' targets (..., N, 3) for the next builds that are given none (a mission's targets do not move)."""
         t = np.asarray(targets, dtype=np.float64)
         self._target[...] = t.transpose(self._feature_first)
-        self._target_rows = np.array(t, dtype=np.float64, order="C").reshape(-1, 3)
+        if self._kernel is not None:
+            self._target_rows = np.array(t, dtype=np.float64, order="C").reshape(-1, 3)
 
     def build(
         self,
