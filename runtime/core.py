@@ -214,7 +214,7 @@ class RuntimeCore:
             if not common and not in_flight.all():
                 present = in_flight
                 c.neighbours_absent_grounded += int(np.count_nonzero(~present))
-            builder, ego_idx, everyone_ego = self._layout(fresh, everyone, flying)
+            builder, ego_idx, everyone_ego, shield_clear = self._layout(fresh, everyone, flying)
             graph = builder.build(p, v, None, present=present)  # the layout's targets, set when it was made
             accel = self.actor.accelerations(graph).astype(np.float64)
             # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
@@ -231,13 +231,16 @@ class RuntimeCore:
                 largest = float(np.abs(accel).max())
                 policy = flags == 0
             if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
-                shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
-                if not shielded.untouched and shielded.intervened.any():
-                    changed = shielded.intervened if policy is None else shielded.intervened & policy
-                    accel = np.where(changed[:, None], shielded.acceleration, accel)
-                    flags[changed] |= FLAG_SHIELD
-                    largest = float(np.abs(accel).max())
-                self.shield_counters.add(shielded, counted=policy)
+                if shield_clear is not None and present is None and policy is None and shield_clear(p, v, accel):
+                    self.shield_counters.decisions += len(flying)  # the common tick: every nominal met every constraint
+                else:
+                    shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
+                    if not shielded.untouched and shielded.intervened.any():
+                        changed = shielded.intervened if policy is None else shielded.intervened & policy
+                        accel = np.where(changed[:, None], shielded.acceleration, accel)
+                        flags[changed] |= FLAG_SHIELD
+                        largest = float(np.abs(accel).max())
+                    self.shield_counters.add(shielded, counted=policy)
                 c.shield = self.shield_counters
             if not self._within_limits(accel, largest):
                 accel, clamped = enforce_acceleration(self.limits, accel)
@@ -275,19 +278,22 @@ class RuntimeCore:
         return Setpoint(vehicle=vid, seq=self._seq, t_wall_ns=wall_ns, t_boot_ms=source.t_boot_ms,
                         acceleration=tuple(accel), flags=flags)  # fmt: skip
 
-    def _layout(self, fresh: np.ndarray, everyone: bool, flying: list[int]) -> tuple[NeighbourGraphBuilder, list[int], bool]:
+    def _layout(self, fresh: np.ndarray, everyone: bool, flying: list[int]) -> tuple:
         """The graph builder for this set of live vehicles and egos (the mission's obstacles and targets in it), the
-        egos' rows among the live vehicles, and whether those are all of them in order; cached: the set rarely
-        changes."""
+        egos' rows among the live vehicles, whether those are all of them in order, and the shield's compiled clear
+        test of that layout (None: none); cached: the set rarely changes."""
         key = (fresh.tobytes(), tuple(flying)) if not (everyone and flying is self.egos) else None
         cached = self._layout_cache.get("key", False)
         if cached is not False and cached == key:
-            return self._layout_cache["builder"], self._layout_cache["ego_idx"], self._layout_cache["everyone_ego"]
+            lay = self._layout_cache
+            return lay["builder"], lay["ego_idx"], lay["everyone_ego"], lay["shield_clear"]
         order = self._ids[fresh].tolist()
         ego_idx = [order.index(vid) for vid in flying]
         builder = NeighbourGraphBuilder(len(order), self.mission.obstacles, self.mission.arena_size_m, k=self.actor.k,
                                         sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, kernels=self.kernels)  # fmt: skip
         builder.set_targets(self._target_rows[fresh])  # the mission's: they do not move
+        shield_clear = None if self._shield is None else self._shield.compiled_clear_test(len(order), self.mission.obstacles,
+                                                                                          ego_idx)  # fmt: skip
         self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx,
-                              "everyone_ego": ego_idx == list(range(len(order)))}  # fmt: skip
-        return builder, ego_idx, self._layout_cache["everyone_ego"]
+                              "everyone_ego": ego_idx == list(range(len(order))), "shield_clear": shield_clear}  # fmt: skip
+        return builder, ego_idx, self._layout_cache["everyone_ego"], shield_clear

@@ -527,6 +527,20 @@ class Shield:
             self._kernels = _kernels.resolve(self._kernels_choice)
         return self._kernels
 
+    def compiled_clear_test(self, n: int, obstacles: np.ndarray, ego: list[int]):
+        """For one world of n UAVs among these obstacles (a mission's: they do not move) and these egos, the compiled
+        clear test as one call, ``clear(p, v, nominal) -> bool`` on C-ordered float64 (N, 3), (N, 3), (A, 3) arrays,
+        every UAV present: True exactly where `filter` would return the nominal untouched. None where there is no
+        compiled test (the numpy path, gamma < 1). The runtime's tick calls it before `filter`."""
+        if self._tests is None or self.kernels != "numba":
+            return None
+        obstacles = np.ascontiguousarray(np.asarray(obstacles, dtype=np.float64).reshape(-1, 3))
+        ego_key = tuple(int(i) for i in ego)
+        key = ((), n, len(obstacles), ego_key)
+        test = _bounded_get(self._tests, key, lambda: _ClearTest(self, (), n, len(obstacles), ego_key))
+        kernel, ego_index, everyone, params = test._kernel, test._ego_index, test._everyone_present, test._params
+        return lambda p, v, nominal: kernel(p, v, obstacles, nominal, ego_index, everyone, params)
+
     # -- the barrier -------------------------------------------------------------------------------------------
     def _lower_bound(self, s: np.ndarray, w: np.ndarray, beta: float | np.ndarray) -> np.ndarray:
         """lb of n . (relative acceleration) >= lb: the discrete-time CBF condition for gap s, normal speed w."""
