@@ -30,7 +30,7 @@ except ImportError:
 
 OBSTACLES = 45
 _WARMUP_TICKS = 200
-_NAMES = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off", "graph_one_off")
+_NAMES = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off", "graph_one_off", "shield_in_tick")
 
 
 def _clear_points(rng: np.random.Generator, n: int, obstacles: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -72,10 +72,12 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
     """Median/p99 of RuntimeCore.tick for `uavs` vehicles in swarm mode (`swarm`) and for one vehicle onboard
     (`one_vehicle`), as `swarmnav fly` flies them: behind the shield (cbf). Beside each tick, on that tick's inputs:
     the graph build (`graph`), the bare onnxruntime call on that graph (`inference`), the shield with the tick's
-    accelerations (`shield`: what a tick spends in it), the shield acting (every UAV at v_max and full thrust toward
+    accelerations (`shield_in_tick`: what a tick spends in it, timed right after inference; `shield`: Shield.filter
+    called whole, just after), the shield acting (every UAV at v_max and full thrust toward
     its nearest obstacle: every UAV's problem solved), and the same tick without the shield (`shield_off`). The graph
     is the runtime's build (a builder per mission, obstacles and targets set once); `graph_one_off` is
     build_neighbour_graph given everything on every call (its builder cached by layout), as training and tools call it.
+    The tick's shield call is Shield.compiled_clear_test where there is one, then Shield.filter only where it fails.
     Every sample of every figure comes from the same loop, so each ratio compares like with like on a busy machine.
 
     kernels: the paths to time (default numpy and, where numba imports, numba), each tick on every path, the order
@@ -111,6 +113,9 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
         builders = {p: NeighbourGraphBuilder(uavs, mission.obstacles, mission.arena_size_m, **shape, **_opt(p)) for p in paths}
         for builder in builders.values():
             builder.set_targets(mission.targets)
+        # what the tick itself calls on the common tick: the compiled clear test where there is one, else filter
+        clears = {p: getattr(shields[p], "compiled_clear_test", lambda *a: None)(uavs, mission.obstacles, ego_idx)
+                  for p in paths}  # fmt: skip
         samples = {p: {name: [] for name in _NAMES} for p in paths}
         interventions = {p: {"tick": 0, "shield": 0, "shield_acting": 0} for p in paths}
         for i in range(ticks + _WARMUP_TICKS):
@@ -133,6 +138,12 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                 t3 = time.perf_counter()
                 (nominal,) = run(["acceleration"], inputs)
                 t4 = time.perf_counter()
+                nominal64 = nominal.astype(np.float64)
+                t5a = time.perf_counter()
+                clear = clears[p]  # right after inference, as in the tick
+                if clear is None or not clear(positions, velocities, nominal64):
+                    shield.filter(positions, velocities, mission.obstacles, nominal64, ego=ego_idx)
+                t5b = time.perf_counter()
                 result = shield.filter(positions, velocities, mission.obstacles, nominal.astype(np.float64), ego=ego_idx)
                 t5 = time.perf_counter()
                 acting = shield.filter(positions, rush, mission.obstacles, thrust, ego=ego_idx)
@@ -143,7 +154,8 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                                       k=actor.k, sensor_range_m=actor.sensor_range_m, ego=ego_idx, **_opt(p))  # fmt: skip
                 t8 = time.perf_counter()
                 if i >= _WARMUP_TICKS:
-                    for name, seconds in zip(_NAMES, (t1 - t0, t2 - t1, t4 - t3, t5 - t4, t6 - t5, t7 - t6, t8 - t7)):
+                    for name, seconds in zip(_NAMES, (t1 - t0, t2 - t1, t4 - t3, t5 - t5b, t6 - t5, t7 - t6, t8 - t7,
+                                                     t5b - t5a)):  # fmt: skip
                         samples[p][name].append(seconds)
                     counted = interventions[p]
                     counted["tick"] += sum(1 for sp in setpoints if sp.flags & FLAG_SHIELD)
@@ -159,6 +171,7 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                          "graph_us": figures[f"{mode}_graph"]["median_us"],
                          "graph_one_off_us": figures[f"{mode}_graph_one_off"]["median_us"],
                          "shield_us": figures[f"{mode}_shield"]["median_us"],
+                         "shield_in_tick_us": figures[f"{mode}_shield_in_tick"]["median_us"],
                          "inference_us": figures[inference]["median_us"],
                          "tick_shield_off_us": figures[f"{mode}_shield_off"]["median_us"],
                          "shield_acting_us": figures[f"{mode}_shield_acting"]["median_us"],
@@ -191,7 +204,7 @@ def _figures(mode: str, samples: dict[str, list[float]], interventions: dict[str
     out[f"{mode}_ratios"] = {
         "tick_over_inference": tick / inference,
         "tick_shield_off_over_inference": out[f"{mode}_shield_off"]["median_us"] / inference,
-        "shield_share_of_tick": out[f"{mode}_shield"]["median_us"] / tick,
+        "shield_share_of_tick": out[f"{mode}_shield_in_tick"]["median_us"] / tick,
         "graph_share_of_tick": out[f"{mode}_graph"]["median_us"] / tick,
     }
     return out
