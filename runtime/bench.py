@@ -81,8 +81,8 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
     Every sample of every figure comes from the same loop, so each ratio compares like with like on a busy machine.
 
     kernels: the paths to time (default numpy and, where numba imports, numba), each tick on every path, the order
-    alternating. The top-level figures are the last path's (the one `fly` takes by default); every path's are under
-    its name, and `side_by_side` has one row per path and mode. startup: also time, in fresh processes, what the
+    alternating. The top-level figures are the last path's (the one `fly` takes by default), the others' under their
+    name (`numpy`), and `side_by_side` has one row per path and mode. startup: also time, in fresh processes, what the
     compiled path costs before the first tick (numba's import and the kernels' compile: cache empty, cache filled,
     no cache folder writable)."""
     paths = _paths(kernels)
@@ -181,7 +181,8 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
     out.update(by_path[last])  # the default path's figures where `swarmnav bench runtime` prints them
     if len(by_path) > 1:
         for path, figures in by_path.items():
-            out[path] = figures
+            if path != last:  # the default path's are the top-level ones
+                out[path] = figures
             for mode in ("swarm", "one_vehicle"):  # printed beside the default path's ratios
                 out[f"{mode}_ratios"][f"{path}_tick_over_inference"] = figures[f"{mode}_ratios"]["tick_over_inference"]
     if startup and _kernels is not None and "numba" in out["kernels"]:
