@@ -1,6 +1,7 @@
 """Software-in-the-loop: separate processes over real MAVLink and Zenoh reproduce the in-process evaluation."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -133,7 +134,8 @@ class RealtimeRig:
         cli = [sys.executable, "-m", "swarmnav.cli"]
         self.procs = {"runtime": subprocess.Popen(cli + ["fly", "--onnx", str(onnx), "--mission", str(mission), "--swarm",
                                                          "--zenoh-port", str(self.zenoh_port)],
-                                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)}  # fmt: skip
+                                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)}  # fmt: skip
+        self.wait_runtime_ready(60)
         self._bridge_cli = lambda i: (
             cli
             + [
@@ -151,6 +153,20 @@ class RealtimeRig:
         for i in range(uavs):
             self.start_bridge(i + 1)
         self.swarm.start()
+
+    def wait_runtime_ready(self, timeout_s: float) -> None:
+        """Until the runtime prints its "flying ..." line: its policy, kernels and Zenoh session are up. As an operator
+        would, the bridges start after it, so that they do not take the vehicles into OFFBOARD before it answers."""
+        import select
+
+        proc, printed, deadline = self.procs["runtime"], b"", time.monotonic() + timeout_s
+        while b"flying " not in printed:
+            left = deadline - time.monotonic()
+            if left <= 0 or proc.poll() is not None:
+                self.close()
+                raise AssertionError(f"the runtime did not start within {timeout_s:g} s: {printed!r}")
+            if select.select([proc.stdout], [], [], min(left, 0.5))[0]:
+                printed += os.read(proc.stdout.fileno(), 4096)
 
     def start_bridge(self, vehicle: int) -> None:
         self.procs[f"bridge{vehicle}"] = subprocess.Popen(self._bridge_cli(vehicle), stdout=subprocess.DEVNULL,
