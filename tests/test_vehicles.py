@@ -116,7 +116,20 @@ class Gcs:
                     return m
         raise AssertionError(f"no {kind} from vehicle {self.system_id} within {timeout_s} s")
 
+    def drain(self) -> None:
+        """Drop the datagrams waiting in the socket unread. A ground station reads its link all the time; a test that
+        waited without reading has a socket full of old telemetry, and the kernel drops what comes next (an ACK)."""
+        self.sock.setblocking(False)
+        try:
+            while True:
+                self.sock.recv(65535)
+        except BlockingIOError:
+            pass
+        finally:
+            self.sock.setblocking(True)
+
     def command(self, command: int, *params: float, on_wait=None, int_frame: int | None = None, xyz=None) -> int:
+        self.drain()  # the ACK below must find room in the socket
         p = list(params) + [0.0] * (7 - len(params))
         if int_frame is None:
             self.mav.send(self.mav.command_long_encode(self.system_id, 1, command, 0, *p))
