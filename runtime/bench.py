@@ -30,7 +30,8 @@ except ImportError:
 
 OBSTACLES = 45
 _WARMUP_TICKS = 200
-_NAMES = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off", "graph_one_off", "shield_in_tick")
+_NAMES = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off", "graph_one_off", "shield_in_tick",
+          "inference_in_tick")
 
 
 def _clear_points(rng: np.random.Generator, n: int, obstacles: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -74,7 +75,10 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
     the graph build (`graph`), the bare onnxruntime call on that graph (`inference`), the shield with the tick's
     accelerations (`shield_in_tick`: what a tick spends in it, timed right after inference; `shield`: Shield.filter
     called whole, just after), the shield acting (every UAV at v_max and full thrust toward
-    its nearest obstacle: every UAV's problem solved), and the same tick without the shield (`shield_off`). The graph
+    its nearest obstacle: every UAV's problem solved), and the same tick without the shield (`shield_off`). The tick's
+    own actor call (`inference_in_tick`, RuntimeCore.last_inference_s: the graph's inputs and onnxruntime, inside the
+    tick) is its inference under the tick's own conditions: the bare call is timed warm, right after the tick ran the
+    same model on the same inputs, while the tick follows the rest of the loop's work. The graph
     is the runtime's build (a builder per mission, obstacles and targets set once); `graph_one_off` is
     build_neighbour_graph given everything on every call (its builder cached by layout), as training and tools call it.
     The tick's shield call is Shield.compiled_clear_test where there is one, then Shield.filter only where it fails.
@@ -132,6 +136,7 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                 t0 = time.perf_counter()
                 setpoints = core.tick(now)
                 t1 = time.perf_counter()
+                in_tick = getattr(core, "last_inference_s", None)  # the tick's own actor call (None: an older package)
                 graph = builders[p].build(positions, velocities, None)
                 t2 = time.perf_counter()
                 inputs = graph.as_inputs()
@@ -155,8 +160,9 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                 t8 = time.perf_counter()
                 if i >= _WARMUP_TICKS:
                     for name, seconds in zip(_NAMES, (t1 - t0, t2 - t1, t4 - t3, t5 - t5b, t6 - t5, t7 - t6, t8 - t7,
-                                                     t5b - t5a)):  # fmt: skip
-                        samples[p][name].append(seconds)
+                                                     t5b - t5a, in_tick)):  # fmt: skip
+                        if seconds is not None:
+                            samples[p][name].append(seconds)
                     counted = interventions[p]
                     counted["tick"] += sum(1 for sp in setpoints if sp.flags & FLAG_SHIELD)
                     counted["shield"] += int(result.intervened.sum())
@@ -173,6 +179,7 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                          "shield_us": figures[f"{mode}_shield"]["median_us"],
                          "shield_in_tick_us": figures[f"{mode}_shield_in_tick"]["median_us"],
                          "inference_us": figures[inference]["median_us"],
+                         "inference_in_tick_us": figures.get(f"{mode}_inference_in_tick", {}).get("median_us"),
                          "tick_shield_off_us": figures[f"{mode}_shield_off"]["median_us"],
                          "shield_acting_us": figures[f"{mode}_shield_acting"]["median_us"],
                          **figures[f"{mode}_ratios"]})  # fmt: skip
@@ -194,6 +201,8 @@ def _figures(mode: str, samples: dict[str, list[float]], interventions: dict[str
     """One path's figures of one mode, as `swarmnav bench runtime` has always named them."""
     out: dict = {mode: {**latency_stats_us(samples["tick"]), "shield_interventions": interventions["tick"]}}
     for name in _NAMES[1:]:
+        if not samples[name]:  # a figure the package under test does not have (bench_ab's before side)
+            continue
         key = {"graph": f"{mode}_graph", "inference": "inference" if mode == "swarm" else f"{mode}_inference"}.get(
             name, f"{mode}_{name}"
         )
@@ -202,8 +211,10 @@ def _figures(mode: str, samples: dict[str, list[float]], interventions: dict[str
             out[key]["interventions"] = interventions[name]
     inference = out["inference" if mode == "swarm" else f"{mode}_inference"]["median_us"]
     tick = out[mode]["median_us"]
+    in_tick = out.get(f"{mode}_inference_in_tick", {}).get("median_us", float("nan"))
     out[f"{mode}_ratios"] = {
         "tick_over_inference": tick / inference,
+        "tick_over_inference_in_tick": tick / in_tick,
         "tick_shield_off_over_inference": out[f"{mode}_shield_off"]["median_us"] / inference,
         "shield_share_of_tick": out[f"{mode}_shield_in_tick"]["median_us"] / tick,
         "graph_share_of_tick": out[f"{mode}_graph"]["median_us"] / tick,

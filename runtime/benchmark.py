@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -57,10 +59,17 @@ def print_table(title: str, rows: list[dict], columns: list[str]) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
 
 
+def _command() -> dict:
+    """The command line that made the figures, when it was `swarmnav` (the report's way to regenerate them)."""
+    if Path(sys.argv[0]).name not in ("swarmnav", "cli.py"):
+        return {}
+    return {"command": shlex.join(["swarmnav", *sys.argv[1:]])}
+
+
 def write_json(path: str | Path | None, benchmark: str, figures: dict) -> None:
     if path is None:
         return
-    payload = {"benchmark": benchmark, "machine": machine_info(), **figures}
+    payload = {"benchmark": benchmark, **_command(), "machine": machine_info(), **figures}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")  # a temporary file, then a rename: never half a report

@@ -83,6 +83,7 @@ class RuntimeCore:
         self.shield_counters = ShieldCounters()  # what the shield did (safety.shield "cbf"); in counters["shield"]
         self._latest: dict[int, _Latest] = {}
         self._seq = 0
+        self.last_inference_s = 0.0  # what the last tick's actor call took (its share of the tick: swarmnav bench runtime)
         self.set_mission(mission)
 
     def check_mission(self, mission: Mission, source: str = "mission") -> None:
@@ -216,12 +217,19 @@ class RuntimeCore:
                 c.neighbours_absent_grounded += int(np.count_nonzero(~present))
             builder, ego_idx, everyone_ego, shield_clear = self._layout(fresh, everyone, flying)
             graph = builder.build(p, v, None, present=present)  # the layout's targets, set when it was made
-            accel = self.actor.accelerations(graph).astype(np.float64)
+            started = time.perf_counter()
+            nominal = self.actor.accelerations(graph)
+            self.last_inference_s = time.perf_counter() - started
+            if self._largest is None:
+                accel = nominal.astype(np.float64)
+                largest = float(np.abs(accel).max())
+            else:  # the float64 copy into this layout's buffer, and the largest component, in one compiled call
+                accel = self._layout_cache["accel"]
+                largest = self._largest(nominal, accel)
             # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
             p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
             flags = np.zeros(len(flying), dtype=np.int64)
             # The common tick takes none of these branches: each check is one whole-array test first.
-            largest = float(np.abs(accel).max()) if self._largest is None else self._largest(accel)
             policy = None  # every ego's acceleration is the policy's (none held)
             if not math.isfinite(largest):  # a NaN or an inf anywhere
                 bad = ~np.isfinite(accel).all(axis=-1)
@@ -290,10 +298,12 @@ class RuntimeCore:
         order = self._ids[fresh].tolist()
         ego_idx = [order.index(vid) for vid in flying]
         builder = NeighbourGraphBuilder(len(order), self.mission.obstacles, self.mission.arena_size_m, k=self.actor.k,
-                                        sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, kernels=self.kernels)  # fmt: skip
+                                        sensor_range_m=self.actor.sensor_range_m, ego=ego_idx, kernels=self.kernels,
+                                        reuse=True)  # fmt: skip
         builder.set_targets(self._target_rows[fresh])  # the mission's: they do not move
         shield_clear = None if self._shield is None else self._shield.compiled_clear_test(len(order), self.mission.obstacles,
                                                                                           ego_idx)  # fmt: skip
         self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx,
-                              "everyone_ego": ego_idx == list(range(len(order))), "shield_clear": shield_clear}  # fmt: skip
+                              "everyone_ego": ego_idx == list(range(len(order))), "shield_clear": shield_clear,
+                              "accel": np.empty((len(flying), 3))}  # fmt: skip
         return builder, ego_idx, self._layout_cache["everyone_ego"], shield_clear

@@ -24,7 +24,7 @@ cannot avoid them. Distances are between centres (for walls: to the plane).
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -59,9 +59,13 @@ class NeighbourGraph:
     node_features: np.ndarray  # (..., A, K, NODE_DIM) float32
     edge_features: np.ndarray  # (..., A, K, EDGE_DIM) float32
     mask: np.ndarray  # (..., A, K) bool
+    # the named inputs, made once, of a graph whose arrays are refilled in place (a reusing builder's)
+    inputs: dict[str, np.ndarray] | None = field(default=None, compare=False, repr=False)
 
     def as_inputs(self) -> dict[str, np.ndarray]:
         """The graph as the exported model's named inputs (agents flattened into the batch)."""
+        if self.inputs is not None:
+            return self.inputs
         k = self.mask.shape[-1]
         return {
             "self_features": self.self_features.reshape(-1, self.self_features.shape[-1]),
@@ -85,7 +89,9 @@ class NeighbourGraphBuilder:
 
     The onboard runtime keeps one per mission (its obstacles and targets never move); build_neighbour_graph keeps one
     per layout and thread and copies the obstacles in. Not thread-safe: a builder's scratch belongs to one caller at
-    a time. The graphs it returns are fresh arrays, never its buffers.
+    a time. The graphs it returns are fresh arrays, never its buffers, unless it was made with ``reuse=True`` (the
+    runtime's tick, which is done with a graph before it builds the next): then, on the compiled path, every build
+    refills and returns the same graph, its model inputs made once.
 
     How (the cost of a build is the number of numpy operations, not their size, so a build is 17 of them, each over
     whole contiguous rows): every entity is a column of a feature-major float64 table of absolute values (6, ..., C):
@@ -109,6 +115,7 @@ class NeighbourGraphBuilder:
         sensor_range_m: float = DEFAULT_SENSOR_RANGE_M,
         ego: np.ndarray | list[int] | tuple[int, ...] | None = None,
         kernels: str | None = None,
+        reuse: bool = False,
     ) -> None:
         obs = np.asarray(obstacles, dtype=np.float64)
         n, m = int(n_uavs), obs.shape[-2]
@@ -174,7 +181,18 @@ class NeighbourGraphBuilder:
         self._wall_rows = np.ascontiguousarray(wall_points.T)  # (6, 3)
         self._nobody_gone = np.zeros(n, dtype=np.bool_)
         self._target_rows = np.zeros((n, 3))
+        self._reused = self._new_graph(inputs=True) if reuse and self._kernel is not None else None
         self.set_obstacles(obs)
+
+    def _new_graph(self, inputs: bool = False) -> NeighbourGraph:
+        """Arrays for the compiled kernel to fill (every element), and with inputs, their model inputs made once."""
+        a, k = len(self.ego), self.k
+        graph = NeighbourGraph(np.empty((a, SELF_DIM), np.float32), np.empty((a, k, NODE_DIM), np.float32),
+                               np.empty((a, k, EDGE_DIM), np.float32), np.empty((a, k), np.bool_))  # fmt: skip
+        if not inputs:
+            return graph
+        return NeighbourGraph(graph.self_features, graph.node_features, graph.edge_features, graph.mask,
+                              inputs=graph.as_inputs())  # fmt: skip
 
     def set_obstacles(self, obstacles: np.ndarray) -> None:
         """New obstacle centres (as many, same leading shape) for the next builds."""
@@ -255,9 +273,7 @@ class NeighbourGraphBuilder:
         if not v.flags.c_contiguous:
             v = np.ascontiguousarray(v)
         gone = self._nobody_gone if present is None else ~np.asarray(present, dtype=np.bool_).reshape(self.n_uavs)
-        a, k = len(self.ego), self.k
-        graph = NeighbourGraph(np.empty((a, SELF_DIM), np.float32), np.zeros((a, k, NODE_DIM), np.float32),
-                               np.zeros((a, k, EDGE_DIM), np.float32), np.zeros((a, k), np.bool_))  # fmt: skip
+        graph = self._new_graph() if self._reused is None else self._reused
         self._kernel(p, v, self._target_rows, self._obstacle_rows, self._wall_rows, self._ego_index, gone, self._kk,
                      self.sensor_range_m, graph.self_features, graph.node_features, graph.edge_features, graph.mask)  # fmt: skip
         return graph

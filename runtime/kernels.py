@@ -91,7 +91,7 @@ def warm_up() -> None:
     _compiled["clear"](p, v, np.ones((1, 3)), np.zeros((2, 3)), ego, ~gone, np.zeros(_SHIELD_PARAMS))
     _compiled["fence"](p, v, np.zeros(3), np.ones(3), np.ones(3))
     _compiled["tick"](1.0, np.zeros(2), np.ones(2, dtype=np.bool_), ego, 1.0, 0.5)
-    _compiled["largest"](p)
+    _compiled["largest"](p.astype(np.float32), p)
 
 
 # -- the kernels (plain Python here; numba compiles them) -------------------------------------------------------
@@ -99,9 +99,10 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, se
     """NeighbourGraphBuilder.build for one world: the same float64 operations per feature, in the same order.
 
     p, v, targets (N, 3); obstacles (M, 3); walls (6, 3) a point of each wall plane (wall w across axis w // 2);
-    ego (A,) int64; gone (N,) bool; kk of the K slots may hold an entity. Fills the graph's arrays, made by the
-    caller (self_features (A, 6), node (A, K, 14), edge (A, K, 7) float32 and mask (A, K) bool, all but the first
-    zeros): arrays a kernel returns cost a microsecond each to hand back to Python."""
+    ego (A,) int64; gone (N,) bool; kk of the K slots may hold an entity. Fills every element of the graph's arrays,
+    made by the caller (self_features (A, 6), node (A, K, 14), edge (A, K, 7) float32 and mask (A, K) bool) and
+    reused from build to build by the runtime's builder: arrays a kernel returns, or that are made for each call,
+    cost a microsecond each."""
     n, m, a = p.shape[0], obstacles.shape[0], ego.shape[0]
     nm = n + m
     wall0 = nm + n
@@ -154,7 +155,12 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, se
         for slot in range(kk):
             j = order[slot]
             distance = np.sqrt(keys[slot])
-            if not distance <= range_m:  # out of range (or never seen): an empty slot, zeros as allocated
+            if not distance <= range_m:  # out of range (or never seen): an empty slot
+                for q in range(14):
+                    node[r, slot, q] = 0.0
+                for q in range(7):
+                    edge[r, slot, q] = 0.0
+                mask[r, slot] = False
                 continue
             for q in range(14):
                 row[q] = 0.0
@@ -187,6 +193,12 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, se
                 edge[r, slot, q] = node[r, slot, q]
             edge[r, slot, 6] = node[r, slot, 9]
             mask[r, slot] = True
+        for slot in range(kk, node.shape[1]):  # more slots than entities: the rest are empty
+            for q in range(14):
+                node[r, slot, q] = 0.0
+            for q in range(7):
+                edge[r, slot, q] = 0.0
+            mask[r, slot] = False
         for x in range(3):
             self_features[r, x] = targets[i, x] - p[i, x]
             self_features[r, 3 + x] = v[i, x]
@@ -276,14 +288,18 @@ def _tick_clear(now_s, received_s, flying, ego_rows, stale_neighbour_s, stale_se
     return True
 
 
-def _largest_abs(x):
-    """np.abs(x).max() of an (A, 3) array, NaN where any element is NaN (0 for no rows)."""
+def _largest_abs(x, out):
+    """out[...] = x (the actor's float32 output as float64) and np.abs(x).max() of the (A, 3) array, NaN where any
+    element is NaN (0 for no rows): the tick's conversion and its first limits test in one call."""
     largest = 0.0
+    nan = False
     for r in range(x.shape[0]):
         for k in range(x.shape[1]):
-            a = abs(x[r, k])
+            value = np.float64(x[r, k])
+            out[r, k] = value
+            a = abs(value)
             if a != a:
-                return a
-            if a > largest:
+                nan = True
+            elif a > largest:
                 largest = a
-    return largest
+    return np.nan if nan else largest

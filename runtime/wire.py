@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from swarmnav.runtime.errors import SwarmnavError
 
@@ -126,8 +127,10 @@ class Telemetry:
     alt_mm: int = 0
 
 
-@dataclass(frozen=True)
-class Setpoint:
+class Setpoint(NamedTuple):
+    """A setpoint (an immutable named tuple: the runtime makes one per ego per tick, and a tuple costs a third of a
+    frozen dataclass to make)."""
+
     vehicle: int
     seq: int
     t_wall_ns: int

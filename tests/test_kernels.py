@@ -143,6 +143,35 @@ def test_the_runtime_builder_with_its_targets_set_once_builds_the_numpy_graph():
         assert_same_graph(got, want, step)
 
 
+@needs_numba
+def test_a_reusing_builder_refills_one_graph_and_leaves_nothing_of_the_last_build():
+    """The runtime's builder (reuse=True) returns the same arrays every build, its model inputs views of them; each
+    build is the numpy graph, whatever the one before held: the swarm packed among the obstacles (every slot full),
+    then spread out of each other's range (most slots empty), UAVs crashing and coming back, then packed again."""
+    rng = np.random.default_rng(11)
+    arena = (6.0, 6.0, 2.0)
+    o = rng.uniform(0, arena, (45, 3))
+    t = rng.uniform(0, arena, (5, 3))
+    reusing = NeighbourGraphBuilder(5, o, arena, ego=[0, 1, 3], kernels="numba", reuse=True)
+    fresh = NeighbourGraphBuilder(5, o, arena, ego=[0, 1, 3], kernels="numpy")
+    for b in (reusing, fresh):
+        b.set_targets(t)
+    corners = np.array([[0.1, 0.1, 0.1], [5.9, 5.9, 1.9], [0.1, 5.9, 1.9], [5.9, 0.1, 0.1], [3.0, 3.0, 1.0]])
+    first = None
+    for step in range(30):
+        packed = step < 10 or step >= 20
+        p = rng.uniform([2.5, 2.5, 0.8], [3.5, 3.5, 1.2], (5, 3)) if packed else corners + rng.normal(0, 0.02, (5, 3))
+        v = rng.normal(0, 1, (5, 3))
+        present = None if step % 3 else rng.random(5) < 0.6
+        got, want = reusing.build(p, v, None, present=present), fresh.build(p, v, None, present=present)
+        assert_same_graph(got, want, step)
+        first = first or got
+        assert got is first  # the same graph, refilled
+        inputs = got.as_inputs()
+        assert all(np.shares_memory(inputs[name], getattr(got, name)) for name in GRAPH_ARRAYS)
+    assert fresh.build(p, v, None) is not fresh.build(p, v, None)  # without reuse: a new graph every build
+
+
 def test_batched_worlds_build_with_numpy_whatever_the_choice():
     """Training's batches stay on the numpy path (one call there already covers many rows): the same graphs."""
     builder = NeighbourGraphBuilder(5, np.zeros((4, 3, 3)), (6.0, 6.0, 2.0), kernels="auto")
