@@ -77,8 +77,12 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 # -- eval ----------------------------------------------------------------------------------------
-def load_policy(spec: str, config):
-    """`scripted:goto`, `scripted:apf`, a checkpoint (.pt) or an exported actor (.onnx)."""
+def load_policy(spec: str, config, actions: str = "mean", seed: int = 0):
+    """`scripted:goto`, `scripted:apf`, a checkpoint (.pt) or an exported actor (.onnx); actions "sample" (a graph
+    actor's checkpoint only): the training's Gaussian draws instead of the mean."""
+    if actions != "mean" and (spec.startswith("scripted:") or Path(spec).suffix == ".onnx"):
+        raise SwarmnavError(f"--actions {actions}: only a trained graph actor's checkpoint (.pt) samples; {spec} "
+                            f"has one action per observation (its mean)")  # fmt: skip
     if spec.startswith("scripted:"):
         from swarmnav.sim_hil.scripted import scripted_controller
 
@@ -93,10 +97,13 @@ def load_policy(spec: str, config):
     from swarmnav.train.recurrent_policy import RecurrentPolicy, is_recurrent_checkpoint
 
     if is_recurrent_checkpoint(path):  # RMAPPO, RMADDPG, RMATD3: a GRU actor with a memory per world
+        if actions != "mean":
+            raise SwarmnavError(f"--actions {actions}: {spec} is a baseline's recurrent actor, evaluated by its mean "
+                                f"(or, for RMADDPG/RMATD3, its deterministic action) only")  # fmt: skip
         return RecurrentPolicy(path)
     from swarmnav.train.policy import TorchPolicy
 
-    return TorchPolicy(path)
+    return TorchPolicy(path, actions=actions, seed=seed)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -108,7 +115,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, collision_model=args.collision_model, boundary=args.boundary)
     if args.max_steps is not None:
         config = dataclasses.replace(config, max_steps=args.max_steps)
-    policy = load_policy(args.policy, config)
+    policy = load_policy(args.policy, config, args.actions, args.seed)
     k = getattr(policy, "k", 24)
     shield = None
     if args.shield == "cbf":
@@ -120,7 +127,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     s = report.summary
     print(f"{args.policy} on {config.scenario} ({config.n_uavs} UAVs, "
           f"{config.n_obstacles} {config.obstacle_placement} obstacles), "
-          f"{s['episodes']} episodes from seed {args.seed}, shield {args.shield}:")  # fmt: skip
+          f"{s['episodes']} episodes from seed {args.seed}, shield {args.shield}, {args.actions} actions:")  # fmt: skip
     print("\n".join(summary_lines(s)))
     if shield is not None:
         sh = s["shield"]
@@ -130,6 +137,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         s["shield"] = {"mode": "off"}
     meta = getattr(policy, "meta", None) or getattr(getattr(policy, "actor", None), "metadata", None) or {}
     extra = {"label": args.label} if args.label else {}
+    if args.actions != "mean":  # absent: the mean (every evaluation before the option, and the default)
+        extra["actions"] = args.actions
+        extra["worlds"] = args.worlds  # sampled draws depend on how many worlds step together
     if meta.get("trained_env_steps") not in (None, ""):
         extra["trained_env_steps"] = int(meta["trained_env_steps"])
     _write_json(
@@ -640,12 +650,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the arena walls: a collision (default) or a stop without penalty")  # fmt: skip
     p.add_argument("--seed", type=typed.seed, default=1_000_000, help="episode i flies scenario seed + i")
     p.add_argument("--worlds", type=typed.int_in(1, 4096), default=32,
-                   help="worlds stepped in parallel (does not change results)")  # fmt: skip
+                   help="worlds stepped in parallel (does not change results with mean actions)")  # fmt: skip
     p.add_argument("--json", metavar="PATH", help="write the metrics and per-episode outcomes")
     p.add_argument("--label", help="row name in the results table (e.g. EC-InforMAPPO-CL)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--shield", choices=SHIELD_MODES, default="off",
                    help="cbf: every action through the runtime's safety shield (docs/FLIGHT.md); off: the policy")  # fmt: skip
+    p.add_argument("--actions", choices=("mean", "sample"), default="mean",
+                   help="mean: the deterministic action, as the exported actor flies (default); sample: a graph actor "
+                        "checkpoint's training draws a = tanh(u), u ~ N(mu, std), seeded by --seed (and --worlds)")  # fmt: skip
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed benchmarks: world, train")

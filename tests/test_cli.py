@@ -59,6 +59,26 @@ def test_eval_is_deterministic_and_independent_of_the_batch(tmp_path):
         assert x["returns"] == pytest.approx(y["returns"], rel=1e-9)
 
 
+def test_sampled_actions_are_the_training_draws_seeded_and_recorded(tmp_path):
+    """--actions sample: the same seed gives the same episodes, another seed other ones, and neither is the mean's;
+    the JSON says how the actions were taken (a mean evaluation's JSON has no such key: the default)."""
+    from swarmnav.policies import shipped_policy
+
+    teacher = str(shipped_policy(name="actor.pt"))
+    runs = {}
+    for name, extra in (("mean", []), ("s1", ["--actions", "sample"]), ("s1b", ["--actions", "sample"]),
+                        ("s2", ["--actions", "sample", "--seed", "1000001"])):  # fmt: skip
+        out = tmp_path / f"{name}.json"
+        main(["eval", "--policy", teacher, "--scenario", "easy", "--episodes", "4", "--worlds", "4", "--quiet",
+              "--json", str(out), *extra])  # fmt: skip
+        runs[name] = json.loads(out.read_text())
+    returns = {name: [e["returns"] for e in r["per_episode"]] for name, r in runs.items()}
+    assert returns["s1"] == returns["s1b"]  # the same draws
+    assert returns["s1"] != returns["mean"]  # draws, not the mean
+    assert returns["s1"][1:] != returns["s2"][:-1]  # seed 1,000,001's episodes 0-2 are seed 1,000,000's 1-3: other draws
+    assert runs["s1"]["actions"] == "sample" and runs["s1"]["worlds"] == 4 and "actions" not in runs["mean"]
+
+
 def test_overrides_reach_the_world(tmp_path):
     out = tmp_path / "o.json"
     main(["eval", "--policy", "scripted:goto", "--uavs", "3", "--obstacles", "4", "--episodes", "2", "--json", str(out),
@@ -82,6 +102,9 @@ def test_world_plot_and_mission(tmp_path):
         (["world", "--obstacles", "1000"], "too dense"),
         (["eval", "--policy", "scripted:nope", "--episodes", "1"], "unknown scripted controller"),
         (["eval", "--policy", "missing.pt", "--episodes", "1"], "no such policy file"),
+        (["eval", "--policy", "scripted:goto", "--actions", "sample"], "--actions sample: only a trained graph actor"),
+        (["eval", "--policy", "policies/ec-informappo-crash-ft/teacher.onnx", "--actions", "sample"],
+         "--actions sample: only a trained graph actor"),
         (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "argument --max-steps: 0 is out of range"),
         # every config field is its own flag; the old spellings say which flag replaced them
         (["train", "--set", "entropy_coef=0", "--out", "x"], "--set is gone: use --entropy-coef 0"),

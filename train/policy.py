@@ -1,4 +1,5 @@
-"""A trained actor as an evaluation policy: deterministic mean action a = tanh(mu)."""
+"""A trained actor as an evaluation policy: the deterministic mean action a = tanh(mu) (what the exported actor flies,
+and the MAPPO reference's evaluation), or with ``actions="sample"`` the training's own a = tanh(u), u ~ N(mu, std)."""
 
 from __future__ import annotations
 
@@ -11,15 +12,26 @@ from swarmnav.runtime.graph import NeighbourGraph
 from swarmnav.train.checkpoint import load_actor
 
 
+ACTION_MODES = ("mean", "sample")
+
+
 class TorchPolicy:
-    def __init__(self, path: str | Path, threads: int = 2) -> None:
+    def __init__(self, path: str | Path, threads: int = 2, actions: str = "mean", seed: int = 0) -> None:
+        if actions not in ACTION_MODES:
+            raise ValueError(f"actions must be one of {ACTION_MODES}, got {actions!r}")
         torch.set_num_threads(threads)
         self.actor, self.meta = load_actor(path)
         self.name = str(path)
         self.k = int(self.meta["k"])
+        self.actions = actions
+        # sampled actions: one generator for the whole evaluation (so a run depends on its seed and on how many worlds
+        # step together, which decides the order of the draws)
+        self._generator = torch.Generator().manual_seed(int(seed)) if actions == "sample" else None
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
         x = graph.as_inputs()
         with torch.no_grad():
             mu = self.actor(*(torch.from_numpy(x[n]) for n in ("self_features", "node_features", "edge_features", "mask")))
+            if self._generator is not None:
+                mu = mu + self.actor.std() * torch.randn(mu.shape, generator=self._generator, dtype=mu.dtype)
         return torch.tanh(mu).numpy().astype(np.float64).reshape(graph.self_features.shape[:-1] + (3,))
