@@ -147,7 +147,15 @@ def row_label(e: dict) -> str:
     shield = shield_of(e)
     if shield != "off" and "shield]" not in label:
         label = f"{label} [{shield} shield]"
+    if is_sampled(e) and "[sampled actions]" not in label:
+        label = f"{label} [sampled actions]"
     return label
+
+
+def is_sampled(e: dict) -> bool:
+    """An evaluation of sampled actions (`swarmnav eval --actions sample`): a row of its own, marked, and never the
+    figure of a policy's deterministic sections (shipped, distillation, SIL)."""
+    return e.get("actions", "mean") != "mean"
 
 
 def shield_of(e: dict) -> str:
@@ -237,7 +245,7 @@ def shipped_evaluations(evaluations: list[dict], folder: str) -> list[tuple[str,
     found = []
     for e in evaluations:
         run, name = policy_key(e).split("/", 1)
-        if run != folder:
+        if run != folder or is_sampled(e):
             continue
         if "clock" in e:
             found.append((f"SIL {e['clock']} (ONNX)", e))
@@ -481,7 +489,7 @@ def render_distillation(evaluations: list[dict]) -> list[str]:
     for e in evaluations:
         key = policy_key(e)
         run, name = key.split("/", 1)
-        if name in roles and "clock" not in e:
+        if name in roles and "clock" not in e and not is_sampled(e):
             groups.setdefault((run, *_world_of(e)), {})[roles[name]] = e
     rows = [(k, g) for k, g in groups.items() if "teacher" in g and "student" in g]
     if not rows:
@@ -536,7 +544,8 @@ def render_sil_agreement(evaluations: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
     ]
     for e in sorted(sil, key=lambda e: (policy_key(e), placement_of(e), e["clock"])):
-        refs = [r for r in evaluations if r is not e and policy_key(r) == policy_key(e) and _world_of(r)[:2] == _world_of(e)[:2]]
+        refs = [r for r in evaluations if r is not e and policy_key(r) == policy_key(e) and _world_of(r)[:2] == _world_of(e)[:2]
+                and not is_sampled(r)]
         refs = [r for r in refs if "clock" not in r or (e["clock"] == "realtime" and r["clock"] == "lockstep")]
         compared = []
         for r in sorted(refs, key=lambda r: "clock" in r):

@@ -1,7 +1,8 @@
 """The paper's Table 2, replicated: seven systems at the paper's 5M env steps, four metrics per scenario.
 
 A cell is an evaluation JSON (`swarmnav eval --json`) whose ``label`` is one of TABLE2_SYSTEMS exactly, flown in
-the paper's world (``collision_model`` "crash", walls a collision) from the evaluation seed 1,000,000. Where a
+the paper's world (``collision_model`` "crash", walls a collision) from the evaluation seed 1,000,000, the policy
+alone and its mean (deterministic) actions. Where a
 system has several such evaluations of a scenario, the one with the most episodes is taken. `swarmnav table`
 writes this table first in docs/RESULTS.md and the cells as docs/table2.json:
 ``{system: {scenario: {success_rate, collision_rate, collision_frequency, average_return, env_steps, episodes, seed}}}``.
@@ -23,10 +24,12 @@ TABLE2_FIELDS = ("success_rate", "collision_rate", "collision_frequency", "avera
 
 
 def is_table2_cell(e: dict) -> bool:
-    """An evaluation of one of the seven systems in the paper's world from the evaluation seed, the policy alone."""
+    """An evaluation of one of the seven systems in the paper's world from the evaluation seed, the policy alone and
+    its mean actions."""
     return (
         e.get("label") in TABLE2_SYSTEMS
         and (e.get("shield") or {}).get("mode", "off") == "off"
+        and e.get("actions", "mean") == "mean"
         and e.get("collision_model") == "crash"
         and e.get("boundary", "collision") == "collision"
         and int(e.get("seed", -1)) == EVALUATION_SEED_START

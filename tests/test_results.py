@@ -280,6 +280,22 @@ def test_the_shipped_policy_comes_second_with_the_return_scale_worked_out_on_its
     assert "196.66" in scale
 
 
+def test_sampled_actions_are_a_marked_row_of_their_own_and_never_a_table_2_or_shipped_figure():
+    from swarmnav.policies import FLOWN_POLICY_FOLDER
+
+    seeds = {1_000_000 + i: True for i in range(4)}
+    teacher = flown(f"policies/{FLOWN_POLICY_FOLDER}/actor.pt", "T", seeds)
+    sampled_teacher = {**teacher, "label": "S", "actions": "sample", "success_rate": 12.5}
+    cell = evaluation("EC-InforMAPPO-CL", "hard", 91.7)
+    sampled_cell = {**cell, "actions": "sample", "success_rate": 90.1}
+    table = render_table([sampled_teacher, teacher, sampled_cell, cell])  # the sampled first: they would win ties
+    assert "12.5" not in table.split("## The shipped policy")[1].split("## ")[0]
+    replica = table.split("## Table 2", 1)[1].split("\n## ", 1)[0]
+    assert "91.7 (97.0)" in replica and "90.1" not in replica
+    assert row(table, "EC-InforMAPPO-CL [sampled actions]")[2 + 2 * 4 + 1].startswith("90.1")
+    assert row(table, "S [sampled actions]")
+
+
 def test_the_shield_section_pairs_each_policy_with_itself_alone_and_table_2_stays_the_policy_alone():
     alone = {**evaluation("EC-InforMAPPO-CL", "hard", 96.0), "policy": "policies/run-a/teacher.onnx",
              "timeout_rate": 1.0, "shield": {"mode": "off"}}  # fmt: skip
