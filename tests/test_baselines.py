@@ -388,6 +388,40 @@ def test_off_policy_resume_continues_exactly(tmp_path, short_episodes):
     resumed.close()
 
 
+def test_an_off_policy_run_goes_on_from_its_checkpoint_without_the_replay(tmp_path, short_episodes):
+    """The file kept in git (WITHOUT_REPLAY, copied to checkpoint.pt elsewhere): everything but the replay as saved;
+    the replay refills from the current actor, no gradient step until it holds random_warmup_env_steps again, then
+    the schedule goes on."""
+    import shutil
+
+    from swarmnav.train.offpolicy import WITHOUT_REPLAY
+
+    short_episodes(max_steps=9, obstacles=3)
+    per_iteration = 2 * 30
+    run = tmp_path / "run"
+    first = small_off_policy(run, steps=6 * per_iteration, random_warmup_env_steps=40)
+    first.train(max_env_steps=2 * per_iteration, progress_bar=False)
+    first.close()
+    light, full = torch.load(run / WITHOUT_REPLAY, weights_only=False), torch.load(run / "checkpoint.pt", weights_only=False)
+    assert "replay" not in light and "replay" in full
+    assert (run / WITHOUT_REPLAY).stat().st_size < (run / "checkpoint.pt").stat().st_size
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    shutil.copy(run / WITHOUT_REPLAY, elsewhere / "checkpoint.pt")
+    resumed = OffPolicyTrainer.resume(elsewhere)
+    assert resumed.replay.written == 0 and resumed.refill_env_steps == 40
+    assert resumed.progress.env_steps == 2 * per_iteration and resumed.counters == first.counters
+    for name in ("actor", "critics", "actor_target", "critics_target"):
+        assert_same(params(getattr(resumed, name)), params(getattr(first, name)))
+    updates = resumed.counters["critic_updates"]
+    resumed.iterate()  # 60 env steps: the replay passes 40 at its 20th step per world, then learning resumes
+    refilled_at = 40 // 2  # steps per world
+    credit = (30 - refilled_at + 1) * 2  # env steps collected from the refilled step on
+    assert resumed.refill_env_steps == 0
+    assert resumed.counters["critic_updates"] - updates == credit // 4
+    resumed.close()
+
+
 # -- evaluation and the command line --------------------------------------------------------------
 def widened_actor_file(tmp_path, algo):
     """A fresh baseline actor file whose output layer is widened, so that the actor steers and its memory matters."""

@@ -161,6 +161,9 @@ def actor_sequence(
     return torch.tanh(actor.head(core.output_norm(torch.stack(out, dim=1)))), h
 
 
+WITHOUT_REPLAY = "checkpoint_without_replay.pt"  # beside checkpoint.pt: the run without its replay buffer
+
+
 class SequenceReplay:
     """A ring of time steps per world: step a of every world lives in slot a % slots.
 
@@ -287,6 +290,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
         self.replay = SequenceReplay(config.replay_size, config.n_worlds, N, self.obs_dim, config.hidden_dim)
         self.replay_rng = np.random.default_rng(seed + 2)
         self.counters = {"critic_updates": 0, "actor_updates": 0, "next_episode": 0, "update_credit": 0}
+        self.refill_env_steps = 0  # env steps the replay must hold before a gradient step (a resume without it)
         self._reset_memory()
 
     # -- worlds ---------------------------------------------------------------------------------
@@ -414,6 +418,10 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
             self._collect_step(explore_randomly=warm)
             if warm or not self.replay.can_sample(cfg.burn_in, cfg.chunk_length):
                 continue
+            if self.refill_env_steps:  # resumed without its replay: learn again once it has refilled
+                if self.replay.env_steps < self.refill_env_steps:
+                    continue
+                self.refill_env_steps = 0
             self.counters["update_credit"] += cfg.n_worlds
             while self.counters["update_credit"] >= cfg.env_steps_per_gradient_step:
                 self.counters["update_credit"] -= cfg.env_steps_per_gradient_step
@@ -428,9 +436,16 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save_checkpoint(self, path: Path | None = None) -> Path:
-        """Everything, the replay buffer included (about replay_size x 12 KB with 5 UAVs)."""
+        """Everything, the replay buffer included (about replay_size x 12 KB with 5 UAVs), and beside it the same
+        without the replay (`WITHOUT_REPLAY`, about 1 MB): what a run keeps in git to go on elsewhere (`resume`)."""
         path = path or self.out_dir / "checkpoint.pt"
-        payload = {
+        payload = self._checkpoint_payload()
+        save_atomic({k: v for k, v in payload.items() if k != "replay"}, path.with_name(WITHOUT_REPLAY))
+        save_atomic(payload, path)
+        return path
+
+    def _checkpoint_payload(self) -> dict:
+        return {
             **common_checkpoint(self),
             "actor": self.actor.state_dict(),
             "actor_target": self.actor_target.state_dict(),
@@ -442,20 +457,30 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
             "replay_rng": self.replay_rng.bit_generator.state,
             "counters": dict(self.counters),
             "memory": {"actor_h": self.actor_h.cpu(), "first": self.first.copy(), "episode_ids": self.episode_ids.copy()},
+            "refill_env_steps": self.refill_env_steps,
         }
-        save_atomic(payload, path)
-        return path
 
     @classmethod
     def resume(cls, out_dir: str | Path, **overrides) -> OffPolicyTrainer:
-        """Continue the run in ``out_dir`` from its checkpoint, exactly where it stopped."""
+        """Continue the run in ``out_dir`` from its checkpoint, exactly where it stopped. A checkpoint without its
+        replay (`WITHOUT_REPLAY`, copied to checkpoint.pt) continues with everything else as it was and an empty
+        replay, which refills from the current actor and its exploration noise: no gradient step until it holds
+        `random_warmup_env_steps` env steps again (as at the start of the run, whose warm-up also trains on
+        nothing), then the update-to-data schedule goes on."""
         ckpt = load_run_file(Path(out_dir) / "checkpoint.pt", kind=RECURRENT_TRAINING_KIND)
         if ckpt["algo"] not in ("rmaddpg", "rmatd3"):
             raise SwarmnavError(f"{out_dir}: holds a {ckpt['algo']} run, not rmaddpg or rmatd3")
         config = replace(RMADDPGConfig.from_dict(ckpt["config"]), **overrides)
         trainer = cls(config, curriculum_of(ckpt), ckpt["seed"], out_dir, n_uavs=ckpt["n_uavs"], placement=placement_of(ckpt))
-        for name in ("actor", "actor_target", "critics", "critics_target", "actor_opt", "critic_opt", "replay"):
+        for name in ("actor", "actor_target", "critics", "critics_target", "actor_opt", "critic_opt"):
             getattr(trainer, name).load_state_dict(ckpt[name])
+        if "replay" in ckpt:
+            trainer.replay.load_state_dict(ckpt["replay"])
+            trainer.refill_env_steps = int(ckpt.get("refill_env_steps", 0))
+        else:  # the replay stayed behind: refill it before learning from it
+            trainer.refill_env_steps = min(config.random_warmup_env_steps, config.replay_size)
+            print(f"{out_dir}: resuming without the replay buffer; it refills with {trainer.refill_env_steps:,} env "
+                  f"steps of the current actor before the next gradient step", flush=True)  # fmt: skip
         trainer.replay_rng.bit_generator.state = ckpt["replay_rng"]
         trainer.counters = dict(ckpt["counters"])
         restore_common(trainer, ckpt)
