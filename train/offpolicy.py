@@ -437,7 +437,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
     # -- checkpoints ---------------------------------------------------------------------------
     def save_checkpoint(self, path: Path | None = None) -> Path:
         """Everything, the replay buffer included (about replay_size x 12 KB with 5 UAVs), and beside it the same
-        without the replay (`WITHOUT_REPLAY`, about 1 MB): what a run keeps in git to go on elsewhere (`resume`)."""
+        without the replay (`WITHOUT_REPLAY`, 3.5 MB for RMATD3): what a run keeps in git to go on elsewhere (`resume`)."""
         path = path or self.out_dir / "checkpoint.pt"
         payload = self._checkpoint_payload()
         save_atomic({k: v for k, v in payload.items() if k != "replay"}, path.with_name(WITHOUT_REPLAY))
