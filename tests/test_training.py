@@ -443,11 +443,19 @@ def committed(pattern: str) -> list:
 
 
 def test_every_committed_training_checkpoint_reads_its_config_into_the_parts():
-    """Checkpoints written before the config's parts store it flat; later ones store it nested. Both read."""
+    """Checkpoints written before the config's parts store it flat; later ones store it nested. Both read; a
+    baseline's run reads into its own config class."""
+    from swarmnav.train.baseline_config import RMADDPGConfig, RMAPPOConfig
+
     paths = committed("policies/**checkpoint.pt")
     assert len(paths) >= 10
     for path in paths:
-        stored = torch.load(path, map_location="cpu", weights_only=False, mmap=True)["config"]
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+        stored = checkpoint["config"]
+        if checkpoint.get("algo") in ("rmappo", "rmaddpg", "rmatd3"):  # a baseline's run: its own config, always nested
+            cls = RMAPPOConfig if checkpoint["algo"] == "rmappo" else RMADDPGConfig
+            assert cls.from_dict(stored).to_dict() == stored, path
+            continue
         if stored.get("progress_reward", "euclidean") != "euclidean":  # a reward swarmnav no longer has: refused
             with pytest.raises(SwarmnavError, match="geodesic progress reward"):
                 MAPPOConfig.from_dict(stored)
