@@ -24,7 +24,7 @@ cannot avoid them. Distances are between centres (for walls: to the plane).
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -189,10 +189,7 @@ class NeighbourGraphBuilder:
         a, k = len(self.ego), self.k
         graph = NeighbourGraph(np.empty((a, SELF_DIM), np.float32), np.empty((a, k, NODE_DIM), np.float32),
                                np.empty((a, k, EDGE_DIM), np.float32), np.empty((a, k), np.bool_))  # fmt: skip
-        if not inputs:
-            return graph
-        return NeighbourGraph(graph.self_features, graph.node_features, graph.edge_features, graph.mask,
-                              inputs=graph.as_inputs())  # fmt: skip
+        return replace(graph, inputs=graph.as_inputs()) if inputs else graph
 
     def set_obstacles(self, obstacles: np.ndarray) -> None:
         """New obstacle centres (as many, same leading shape) for the next builds."""

@@ -152,15 +152,13 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, se
                 at -= 1
             keys[at] = s
             order[at] = j
+        node[r] = 0.0  # every slot empty until an entity fills it (the arrays are reused from build to build)
+        edge[r] = 0.0
+        mask[r] = False
         for slot in range(kk):
             j = order[slot]
             distance = np.sqrt(keys[slot])
-            if not distance <= range_m:  # out of range (or never seen): an empty slot
-                for q in range(14):
-                    node[r, slot, q] = 0.0
-                for q in range(7):
-                    edge[r, slot, q] = 0.0
-                mask[r, slot] = False
+            if not distance <= range_m:  # out of range (or never seen): an empty slot, zeroed above
                 continue
             for q in range(14):
                 row[q] = 0.0
@@ -193,12 +191,6 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, se
                 edge[r, slot, q] = node[r, slot, q]
             edge[r, slot, 6] = node[r, slot, 9]
             mask[r, slot] = True
-        for slot in range(kk, node.shape[1]):  # more slots than entities: the rest are empty
-            for q in range(14):
-                node[r, slot, q] = 0.0
-            for q in range(7):
-                edge[r, slot, q] = 0.0
-            mask[r, slot] = False
         for x in range(3):
             self_features[r, x] = targets[i, x] - p[i, x]
             self_features[r, 3 + x] = v[i, x]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from swarmnav.sim_hil.results import METRICS, PAPER_TABLE_2, SCENARIOS
+from swarmnav.sim_hil.results import METRICS, PAPER_TABLE_2, SCENARIOS, is_sampled, shield_of
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START
 
 TABLE2_SYSTEMS = ("RMADDPG", "RMATD3", "RMAPPO", "InforMAPPO", "EC-InforMAPPO", "EC-InforMAPPO-CL-3M-2M", "EC-InforMAPPO-CL")
@@ -28,8 +28,8 @@ def is_table2_cell(e: dict) -> bool:
     its mean actions."""
     return (
         e.get("label") in TABLE2_SYSTEMS
-        and (e.get("shield") or {}).get("mode", "off") == "off"
-        and e.get("actions", "mean") == "mean"
+        and shield_of(e) == "off"
+        and not is_sampled(e)
         and e.get("collision_model") == "crash"
         and e.get("boundary", "collision") == "collision"
         and int(e.get("seed", -1)) == EVALUATION_SEED_START

@@ -22,6 +22,7 @@ BOUNDARIES = ("collision", "stop")  # sim_hil.scenario.BOUNDARIES
 DEFAULT_PLACEMENT = "box"  # sim_hil.scenario.DEFAULT_PLACEMENT
 MAX_OBSTACLES = 1000  # runtime.mission.MAX_OBSTACLES: what a mission may hold
 SHIELD_MODES = ("off", "cbf")  # runtime.shield.SHIELD_MODES
+ACTION_MODES = ("mean", "sample")  # train.policy.ACTION_MODES (named here: the parser imports no torch)
 
 
 def _add_world_args(p: argparse.ArgumentParser, default_scenario: str = "hard") -> None:
@@ -656,7 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--shield", choices=SHIELD_MODES, default="off",
                    help="cbf: every action through the runtime's safety shield (docs/FLIGHT.md); off: the policy")  # fmt: skip
-    p.add_argument("--actions", choices=("mean", "sample"), default="mean",
+    p.add_argument("--actions", choices=ACTION_MODES, default="mean",
                    help="mean: the deterministic action, as the exported actor flies (default); sample: a graph actor "
                         "checkpoint's training draws a = tanh(u), u ~ N(mu, std), seeded by --seed (and --worlds)")  # fmt: skip
     p.set_defaults(func=cmd_eval)

@@ -23,7 +23,6 @@ class TorchPolicy:
         self.actor, self.meta = load_actor(path)
         self.name = str(path)
         self.k = int(self.meta["k"])
-        self.actions = actions
         # sampled actions: one generator for the whole evaluation (so a run depends on its seed and on how many worlds
         # step together, which decides the order of the draws)
         self._generator = torch.Generator().manual_seed(int(seed)) if actions == "sample" else None
