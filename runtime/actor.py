@@ -179,6 +179,31 @@ class OnnxActor:
         (out,) = self.session.run([OUTPUT_NAME], inputs)
         return out
 
+    def bound(self, graph: NeighbourGraph):
+        """A call that runs the model on ``graph``'s own arrays as they are at each call, into one output array it
+        returns every time: onnxruntime's I/O binding, with no input dict, no conversion and no output allocation per
+        call (measured in `swarmnav bench runtime`). For a graph whose arrays are refilled in place (a reusing
+        builder's); the call holds them, so they outlive it."""
+        if graph.inputs is None or not all(a.flags.c_contiguous for a in graph.inputs.values()):
+            raise ValueError("bound inference needs a graph refilled in place (a reusing builder's)")
+        inputs = graph.inputs
+        out = np.empty((len(inputs["self_features"]), 3), np.float32)
+        binding = self.session.io_binding()
+        for name, array in inputs.items():
+            binding.bind_input(name, "cpu", 0, array.dtype, array.shape, array.ctypes.data)
+        binding.bind_output(OUTPUT_NAME, "cpu", 0, np.float32, out.shape, out.ctypes.data)
+        run = self.session.run_with_iobinding
+        shape = graph.self_features.shape[:-1] + (3,)
+        result = out.reshape(shape)
+        held = (inputs, out)  # the bound memory lives as long as the call
+
+        def infer() -> np.ndarray:
+            run(binding)
+            return result
+
+        infer.held = held
+        return infer
+
 
 class OnnxPolicy:
     """An exported actor as an evaluation policy (the world takes u = acceleration / a_max)."""

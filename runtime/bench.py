@@ -31,7 +31,7 @@ except ImportError:
 OBSTACLES = 45
 _WARMUP_TICKS = 200
 _NAMES = ("tick", "graph", "inference", "shield", "shield_acting", "shield_off", "graph_one_off", "shield_in_tick",
-          "inference_in_tick")
+          "inference_in_tick", "inference_bound")  # fmt: skip
 
 
 def _clear_points(rng: np.random.Generator, n: int, obstacles: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -97,7 +97,9 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                  "kernels": [p or "numpy" for p in paths]}  # fmt: skip
     velocity = np.array([0.3, -0.2, 0.1])
     velocities = np.ascontiguousarray(np.broadcast_to(velocity, mission.starts.shape))  # as the runtime's arrays are
-    run = actor.session.run
+    # the bare call on a session of its own: calls of another kind between the tick's own (session.run between I/O-bound
+    # runs) slow both down, which no flight does
+    run = OnnxActor(onnx_path, threads=1).session.run
     by_path: dict = {p or "numpy": {} for p in paths}
     for mode, egos in (("swarm", list(mission.vehicle_ids)), ("one_vehicle", [1])):
         ego_idx = [mission.vehicle_ids.index(vid) for vid in egos]
@@ -143,6 +145,10 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                 t3 = time.perf_counter()
                 (nominal,) = run(["acceleration"], inputs)
                 t4 = time.perf_counter()
+                bound = getattr(core, "bound_inference", None)  # the tick's own bound call, its graph this tick's
+                if bound is not None:
+                    bound()
+                t4b = time.perf_counter()
                 nominal64 = nominal.astype(np.float64)
                 t5a = time.perf_counter()
                 clear = clears[p]  # right after inference, as in the tick
@@ -160,7 +166,7 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                 t8 = time.perf_counter()
                 if i >= _WARMUP_TICKS:
                     for name, seconds in zip(_NAMES, (t1 - t0, t2 - t1, t4 - t3, t5 - t5b, t6 - t5, t7 - t6, t8 - t7,
-                                                     t5b - t5a, in_tick)):  # fmt: skip
+                                                     t5b - t5a, in_tick, t4b - t4 if bound is not None else None)):  # fmt: skip
                         if seconds is not None:
                             samples[p][name].append(seconds)
                     counted = interventions[p]
@@ -180,6 +186,7 @@ def bench_runtime(onnx_path: str, uavs: int = 5, ticks: int = 5000, kernels: tup
                          "shield_in_tick_us": figures[f"{mode}_shield_in_tick"]["median_us"],
                          "inference_us": figures[inference]["median_us"],
                          "inference_in_tick_us": figures.get(f"{mode}_inference_in_tick", {}).get("median_us"),
+                         "inference_bound_us": figures.get(f"{mode}_inference_bound", {}).get("median_us"),
                          "tick_shield_off_us": figures[f"{mode}_shield_off"]["median_us"],
                          "shield_acting_us": figures[f"{mode}_shield_acting"]["median_us"],
                          **figures[f"{mode}_ratios"]})  # fmt: skip
@@ -212,9 +219,11 @@ def _figures(mode: str, samples: dict[str, list[float]], interventions: dict[str
     inference = out["inference" if mode == "swarm" else f"{mode}_inference"]["median_us"]
     tick = out[mode]["median_us"]
     in_tick = out.get(f"{mode}_inference_in_tick", {}).get("median_us", float("nan"))
+    bound = out.get(f"{mode}_inference_bound", {}).get("median_us", float("nan"))
     out[f"{mode}_ratios"] = {
         "tick_over_inference": tick / inference,
         "tick_over_inference_in_tick": tick / in_tick,
+        "tick_over_inference_bound": tick / bound,
         "tick_shield_off_over_inference": out[f"{mode}_shield_off"]["median_us"] / inference,
         "shield_share_of_tick": out[f"{mode}_shield_in_tick"]["median_us"] / tick,
         "graph_share_of_tick": out[f"{mode}_graph"]["median_us"] / tick,

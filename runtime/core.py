@@ -22,7 +22,7 @@ import numpy as np
 from swarmnav.runtime import kernels as _kernels
 from swarmnav.runtime.actor import OnnxActor, check_model_within_limits
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.runtime.graph import NeighbourGraphBuilder, squared_norm
+from swarmnav.runtime.graph import NeighbourGraph, NeighbourGraphBuilder, squared_norm
 from swarmnav.runtime.limits import VehicleLimits, enforce_acceleration
 from swarmnav.runtime.mission import SENSOR_RANGE_TOLERANCE_M, Mission, check_mission_within_limits, mission_fence
 from swarmnav.runtime.safety import SafetyConfig, SafetyCounters, brake, geofence
@@ -68,8 +68,8 @@ class RuntimeCore:
         if self.kernels == "numba":
             _kernels.warm_up()  # compiled, or loaded from the cache, before the first tick (docs/FLIGHT.md: the cost)
         compiled = self.kernels == "numba"
-        self._fence_clear, self._tick_clear, self._largest = (_kernels.kernel(k) if compiled else None
-                                                              for k in ("fence", "tick", "largest"))  # fmt: skip
+        self._fence_clear, self._tick_clear, self._largest, self._after = (
+            _kernels.kernel(k) if compiled else None for k in ("fence", "tick", "largest", "after"))  # fmt: skip
         self.safety = safety or SafetyConfig()
         self.limits = limits or VehicleLimits()
         check_model_within_limits(actor, self.limits)
@@ -217,60 +217,96 @@ class RuntimeCore:
                 c.neighbours_absent_grounded += int(np.count_nonzero(~present))
             builder, ego_idx, everyone_ego, shield_clear = self._layout(fresh, everyone, flying)
             graph = builder.build(p, v, None, present=present)  # the layout's targets, set when it was made
+            infer = self._layout_cache["infer"] if graph is self._layout_cache["graph"] else self._bind(graph)
             started = time.perf_counter()
-            nominal = self.actor.accelerations(graph)
+            nominal = self.actor.accelerations(graph) if infer is None else infer()
             self.last_inference_s = time.perf_counter() - started
-            if self._largest is None:
-                accel = nominal.astype(np.float64)
-                largest = float(np.abs(accel).max())
-            else:  # the float64 copy into this layout's buffer, and the largest component, in one compiled call
-                accel = self._layout_cache["accel"]
-                largest = self._largest(nominal, accel)
-            # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
-            p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
-            flags = np.zeros(len(flying), dtype=np.int64)
-            # The common tick takes none of these branches: each check is one whole-array test first.
-            policy = None  # every ego's acceleration is the policy's (none held)
-            if not math.isfinite(largest):  # a NaN or an inf anywhere
-                bad = ~np.isfinite(accel).all(axis=-1)
-                c.hold_bad_output += int(bad.sum())
-                accel[bad] = brake(v_ego[bad], a_axis, cfg.hold_time_constant_s)
-                flags[bad] |= FLAG_HOLD_BAD_OUTPUT
-                largest = float(np.abs(accel).max())
-                policy = flags == 0
-            if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
-                if shield_clear is not None and present is None and policy is None and shield_clear(p, v, accel):
-                    self.shield_counters.decisions += len(flying)  # the common tick: every nominal met every constraint
-                else:
-                    shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
-                    if not shielded.untouched and shielded.intervened.any():
-                        changed = shielded.intervened if policy is None else shielded.intervened & policy
-                        accel = np.where(changed[:, None], shielded.acceleration, accel)
-                        flags[changed] |= FLAG_SHIELD
-                        largest = float(np.abs(accel).max())
-                    self.shield_counters.add(shielded, counted=policy)
-                c.shield = self.shield_counters
-            if not self._within_limits(accel, largest):
-                accel, clamped = enforce_acceleration(self.limits, accel)
-                c.clamped += int(clamped.sum())
-                flags[clamped] |= FLAG_CLAMPED
-            if cfg.geofence and not (self._fence_clear is not None and
-                                     self._fence_clear(p_ego, v_ego, self._fence_low, self._fence_high, a_axis)):  # fmt: skip
-                accel, fenced = geofence(p_ego, v_ego, accel, self._fence_low, self._fence_high, a_axis)
-                if fenced.any():
-                    c.geofence += int(fenced.sum())
-                    flags[fenced] |= FLAG_GEOFENCE
-                    if not self._within_limits(accel):  # the braking inside the norm limit too
-                        accel, clamped = enforce_acceleration(self.limits, accel)
-                        c.clamped += int(clamped.sum())
-                        flags[clamped] |= FLAG_CLAMPED
+            lay = self._layout_cache
+            after = lay["after"] if present is None else None
+            if after is not None and self._after(nominal, lay["accel"], p, v, *after):
+                # the common tick in one compiled call: finite, inside the limits, clear of the shield's every
+                # constraint and of the fence: the nominal flies untouched
+                accel, flags = lay["accel"], lay["policy_flags"]
+                if self._shield is not None:
+                    self.shield_counters.decisions += len(flying)
+                    c.shield = self.shield_counters
+            else:
+                accel, flags = self._guard(nominal, p, v, present, flying, ego_idx, everyone_ego, shield_clear)
             latest, seq = self._latest, self._seq
-            for vid, row, flag in zip(flying, accel.tolist(), flags.tolist()):
+            for vid, row, flag in zip(flying, accel.tolist(), flags):
                 seq += 1
                 setpoints.append(Setpoint(vid, seq, wall_ns, latest[vid].telemetry.t_boot_ms, tuple(row), flag or FLAG_POLICY))
             self._seq = seq
         c.setpoints += len(setpoints)
         return setpoints
+
+    def _guard(self, nominal, p, v, present, flying, ego_idx, everyone_ego, shield_clear) -> tuple[np.ndarray, list[int]]:
+        """The tick's checks after inference one by one (the general path): a non-finite output brakes and holds, the
+        shield filters, the limits clamp, the geofence brakes. Returns the accelerations and each ego's flags."""
+        cfg, c, a_axis = self.safety, self.counters, self._a_axis
+        if self._largest is None:
+            accel = nominal.astype(np.float64)
+            largest = float(np.abs(accel).max())
+        else:  # the float64 copy into this layout's buffer, and the largest component, in one compiled call
+            accel = self._layout_cache["accel"]
+            largest = self._largest(nominal, accel)
+        # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
+        p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
+        flags = np.zeros(len(flying), dtype=np.int64)
+        # The common tick takes none of these branches: each check is one whole-array test first.
+        policy = None  # every ego's acceleration is the policy's (none held)
+        if not math.isfinite(largest):  # a NaN or an inf anywhere
+            bad = ~np.isfinite(accel).all(axis=-1)
+            c.hold_bad_output += int(bad.sum())
+            accel[bad] = brake(v_ego[bad], a_axis, cfg.hold_time_constant_s)
+            flags[bad] |= FLAG_HOLD_BAD_OUTPUT
+            largest = float(np.abs(accel).max())
+            policy = flags == 0
+        if self._shield is not None:  # the policy behind its safety filter; held UAVs brake as they are
+            if shield_clear is not None and present is None and policy is None and shield_clear(p, v, accel):
+                self.shield_counters.decisions += len(flying)  # the common tick: every nominal met every constraint
+            else:
+                shielded = self._shield.filter(p, v, self.mission.obstacles, accel, ego=ego_idx, present=present)
+                if not shielded.untouched and shielded.intervened.any():
+                    changed = shielded.intervened if policy is None else shielded.intervened & policy
+                    accel = np.where(changed[:, None], shielded.acceleration, accel)
+                    flags[changed] |= FLAG_SHIELD
+                    largest = float(np.abs(accel).max())
+                self.shield_counters.add(shielded, counted=policy)
+            c.shield = self.shield_counters
+        if not self._within_limits(accel, largest):
+            accel, clamped = enforce_acceleration(self.limits, accel)
+            c.clamped += int(clamped.sum())
+            flags[clamped] |= FLAG_CLAMPED
+        if cfg.geofence and not (self._fence_clear is not None and
+                                 self._fence_clear(p, v, self._layout_cache["ego_rows"], self._fence_low, self._fence_high,
+                                                   a_axis)):  # fmt: skip
+            accel, fenced = geofence(p_ego, v_ego, accel, self._fence_low, self._fence_high, a_axis)
+            if fenced.any():
+                c.geofence += int(fenced.sum())
+                flags[fenced] |= FLAG_GEOFENCE
+                if not self._within_limits(accel):  # the braking inside the norm limit too
+                    accel, clamped = enforce_acceleration(self.limits, accel)
+                    c.clamped += int(clamped.sum())
+                    flags[clamped] |= FLAG_CLAMPED
+        return accel, flags.tolist()
+
+    @property
+    def bound_inference(self):
+        """The actor call the tick makes on its current layout's graph (OnnxActor.bound), None where it makes the plain
+        call; called after a tick it runs the model on that tick's graph again (`swarmnav bench runtime`'s bare bound
+        call)."""
+        return self._layout_cache.get("infer")
+
+    def _bind(self, graph: NeighbourGraph):
+        """The actor bound to this layout's graph arrays (refilled in place by its builder: compiled, reusing), or None
+        for a graph made anew by each build (the numpy path), which goes through OnnxActor.accelerations."""
+        infer = None
+        bound = getattr(self.actor, "bound", None)
+        if graph.inputs is not None and bound is not None:  # OnnxActor's; a stand-in actor may have none
+            infer = bound(graph)
+        self._layout_cache["graph"], self._layout_cache["infer"] = graph, infer
+        return infer
 
     def _within_limits(self, accel: np.ndarray, largest: float | None = None) -> bool:
         """Every row already inside the limits. The common case is one whole-array test: the largest component
@@ -303,7 +339,17 @@ class RuntimeCore:
         builder.set_targets(self._target_rows[fresh])  # the mission's: they do not move
         shield_clear = None if self._shield is None else self._shield.compiled_clear_test(len(order), self.mission.obstacles,
                                                                                           ego_idx)  # fmt: skip
-        self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx,
+        ego_rows = np.array(ego_idx, dtype=np.int64)
+        after = None  # the arguments of the tick's one compiled call after inference (runtime/kernels.py _tick_after)
+        clear_args = None if self._shield is None else self._shield.compiled_clear_args(len(order), self.mission.obstacles,
+                                                                                        ego_idx)  # fmt: skip
+        if self._after is not None and (self._shield is None or clear_args is not None):
+            obstacles, _, everyone_present, params = clear_args or (
+                np.zeros((0, 3)), None, np.ones(len(order), dtype=bool), np.zeros(_kernels.SHIELD_PARAMS))  # fmt: skip
+            after = (obstacles, ego_rows, everyone_present, params, self._shield is not None, self._fence_low,
+                     self._fence_high, self._a_axis, self.safety.geofence, self._a_min_axis, self._a_norm_sq)  # fmt: skip
+        self._layout_cache = {"key": key, "builder": builder, "ego_idx": ego_idx, "ego_rows": ego_rows,
                               "everyone_ego": ego_idx == list(range(len(order))), "shield_clear": shield_clear,
-                              "accel": np.empty((len(flying), 3))}  # fmt: skip
+                              "accel": np.empty((len(flying), 3)), "graph": None, "infer": None, "after": after,
+                              "policy_flags": [FLAG_POLICY] * len(flying)}  # fmt: skip
         return builder, ego_idx, self._layout_cache["everyone_ego"], shield_clear

@@ -29,6 +29,7 @@ NEVER_M2 = 1e300  # graph.py's _NEVER_M2: a squared distance beyond any sensor r
 FAR_M2 = 1e18  # shield.py's _FAR_M2: out of sight
 
 _compiled: dict | None = None  # the dispatchers, once numba has imported
+_clear_jit = _fence_jit = _largest_jit = None  # three of them, as the globals _tick_after calls
 _numba_error: str | None = None
 
 
@@ -49,10 +50,16 @@ def _compile() -> dict | None:
         except RuntimeError:  # no writable cache folder: compile on every start instead
             return numba.njit(cache=False, nogil=True)(fn)
 
+    global _clear_jit, _fence_jit, _largest_jit
     with warnings.catch_warnings():  # a cache that cannot be written warns once per kernel; it still runs
         warnings.simplefilter("ignore", numba.NumbaWarning)
-        _compiled = {"graph": jit(_graph_one_world), "clear": jit(_shield_clear_one_world), "fence": jit(_fence_clear),
-                     "tick": jit(_tick_clear), "largest": jit(_largest_abs)}  # fmt: skip
+        compiled = {"graph": jit(_graph_one_world), "clear": jit(_shield_clear_one_world), "fence": jit(_fence_clear),
+                    "tick": jit(_tick_clear), "largest": jit(_largest_abs)}  # fmt: skip
+        # _tick_after calls three of them: numba resolves those globals when it compiles _tick_after, so they are
+        # the compiled kernels by then
+        _clear_jit, _fence_jit, _largest_jit = compiled["clear"], compiled["fence"], compiled["largest"]
+        compiled["after"] = jit(_tick_after)
+    _compiled = compiled
     return _compiled
 
 
@@ -74,7 +81,8 @@ def resolve(choice: str | None = None) -> str:
 
 
 def kernel(name: str):
-    """The compiled kernel `name` ("graph", "clear", "fence", "tick", "largest"); only after resolve() gave "numba"."""
+    """The compiled kernel `name` ("graph", "clear", "fence", "tick", "largest", "after"); only after resolve() gave
+    "numba"."""
     return _compiled[name]
 
 
@@ -88,10 +96,12 @@ def warm_up() -> None:
     graph = (np.empty((2, 6), np.float32), np.zeros((2, 4, 14), np.float32), np.zeros((2, 4, 7), np.float32),
              np.zeros((2, 4), np.bool_))  # fmt: skip
     _compiled["graph"](p, v, p + 1.0, np.ones((1, 3)), np.zeros((6, 3)), ego, gone, 4, 2.0, *graph)
-    _compiled["clear"](p, v, np.ones((1, 3)), np.zeros((2, 3)), ego, ~gone, np.zeros(_SHIELD_PARAMS))
-    _compiled["fence"](p, v, np.zeros(3), np.ones(3), np.ones(3))
+    _compiled["clear"](p, v, np.ones((1, 3)), np.zeros((2, 3)), ego, ~gone, np.zeros(SHIELD_PARAMS))
+    _compiled["fence"](p, v, ego, np.zeros(3), np.ones(3), np.ones(3))
     _compiled["tick"](1.0, np.zeros(2), np.ones(2, dtype=np.bool_), ego, 1.0, 0.5)
     _compiled["largest"](p.astype(np.float32), p)
+    _compiled["after"](p.astype(np.float32), np.empty((2, 3)), p, v, np.ones((1, 3)), ego, ~gone, np.zeros(SHIELD_PARAMS),
+                       True, np.zeros(3), np.ones(3), np.ones(3), True, 1.0, 3.0)  # fmt: skip
 
 
 # -- the kernels (plain Python here; numba compiles them) -------------------------------------------------------
@@ -198,13 +208,13 @@ def _graph_one_world(p, v, targets, obstacles, walls, ego, gone, kk, range_m, se
 
 # the clear test's constants, one float64 array: dt, 1 / share - 1, the UAV and the obstacle centre gaps, k of a UAV
 # and of an obstacle or a wall (1 / (2 beta)), the norm limit squared (negative: none), fence low, fence high, a_max_axis
-_SHIELD_PARAMS = 16
+SHIELD_PARAMS = 16
 
 
 def _shield_clear_one_world(p, v, obstacles, a0, ego, present, params):
     """_ClearTest.passes for one world: g = d - gap + w (dt - k min(w, 0)) >= 0 for every entity, wall and limit
     column, each g the float64 operations of the numpy chain in its order. p, v (N, 3); obstacles (M, 3); a0 (A, 3)
-    the egos' nominal accelerations; ego (A,) int64; present (N,) bool; params (_SHIELD_PARAMS,)."""
+    the egos' nominal accelerations; ego (A,) int64; present (N,) bool; params (SHIELD_PARAMS,)."""
     n, m, a = p.shape[0], obstacles.shape[0], ego.shape[0]
     dt, extra, uav_gap, obstacle_gap, k_uav, k_one, ball2 = (params[0], params[1], params[2], params[3], params[4],
                                                              params[5], params[6])  # fmt: skip
@@ -256,10 +266,10 @@ def _shield_clear_one_world(p, v, obstacles, a0, ego, present, params):
     return True
 
 
-def _fence_clear(p, v, low, high, a_max):
-    """geofence's common case: every position and its stopping point at full braking inside [low, high].
-    p, v (A, 3); low, high, a_max (3,)."""
-    for r in range(p.shape[0]):
+def _fence_clear(p, v, rows, low, high, a_max):
+    """geofence's common case: the position of every row and its stopping point at full braking inside [low, high].
+    p, v (N, 3); rows (A,) int64, the rows to test (the egos'); low, high, a_max (3,)."""
+    for r in rows:
         for x in range(3):
             stop = v[r, x] * abs(v[r, x]) / (2.0 * a_max[x])
             ahead = p[r, x] + stop
@@ -278,6 +288,23 @@ def _tick_clear(now_s, received_s, flying, ego_rows, stale_neighbour_s, stale_se
         if not now_s - received_s[r] <= stale_self_s:
             return False
     return True
+
+
+def _tick_after(
+    nominal, accel, p, v, obstacles, ego, present, params, shield_on, low, high, a_axis, fence_on, a_min_axis, a_norm_sq
+):
+    """RuntimeCore.tick's common case after inference, in one call: accel[...] = nominal (float32 -> float64), and True
+    exactly where every test the tick makes on it passes, so that the setpoints are the nominal untouched: every
+    component finite and inside the limits' whole-array test (_largest_abs, then the tick's own inequalities), the
+    shield's clear test where shield_on (_shield_clear_one_world's arguments), the geofence's on the egos' rows where
+    fence_on (_fence_clear's). False: the tick takes its general path, which decides the same things again one by one.
+    The parts are the kernels above, compiled (bound in _compile)."""
+    largest = _largest_jit(nominal, accel)
+    if not (largest <= a_min_axis and 3.0 * largest * largest <= a_norm_sq):  # NaN fails
+        return False
+    if shield_on and not _clear_jit(p, v, obstacles, accel, ego, present, params):
+        return False
+    return not fence_on or _fence_jit(p, v, ego, low, high, a_axis)
 
 
 def _largest_abs(x, out):

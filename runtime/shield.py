@@ -532,14 +532,24 @@ class Shield:
         clear test as one call, ``clear(p, v, nominal) -> bool`` on C-ordered float64 (N, 3), (N, 3), (A, 3) arrays,
         every UAV present: True exactly where `filter` would return the nominal untouched. None where there is no
         compiled test (the numpy path, gamma < 1). The runtime's tick calls it before `filter`."""
+        args = self.compiled_clear_args(n, obstacles, ego)
+        if args is None:
+            return None
+        kernel = _kernels.kernel("clear")
+        obstacles, ego_index, everyone, params = args
+        return lambda p, v, nominal: kernel(p, v, obstacles, nominal, ego_index, everyone, params)
+
+    def compiled_clear_args(self, n: int, obstacles: np.ndarray, ego: list[int]) -> tuple | None:
+        """The arguments of the compiled clear test besides p, v and the nominal, for compiled_clear_test's layout:
+        (obstacles, ego rows, everyone present, the test's constants); None where there is no compiled test. The
+        runtime's tick passes them to its one call after inference (runtime/kernels.py _tick_after)."""
         if self._tests is None or self.kernels != "numba":
             return None
         obstacles = np.ascontiguousarray(np.asarray(obstacles, dtype=np.float64).reshape(-1, 3))
         ego_key = tuple(int(i) for i in ego)
         key = ((), n, len(obstacles), ego_key)
         test = _bounded_get(self._tests, key, lambda: _ClearTest(self, (), n, len(obstacles), ego_key))
-        kernel, ego_index, everyone, params = test._kernel, test._ego_index, test._everyone_present, test._params
-        return lambda p, v, nominal: kernel(p, v, obstacles, nominal, ego_index, everyone, params)
+        return obstacles, test._ego_index, test._everyone_present, test._params
 
     # -- the barrier -------------------------------------------------------------------------------------------
     def _lower_bound(self, s: np.ndarray, w: np.ndarray, beta: float | np.ndarray) -> np.ndarray:

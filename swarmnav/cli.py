@@ -234,12 +234,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not args.onnx:
             raise SwarmnavError("bench runtime needs --onnx PATH")
         figures = bench_runtime(args.onnx[0], ticks=args.calls)
-        parts = ("", "_graph", "_inference", "_inference_in_tick", "_shield", "_shield_acting", "_shield_off")
+        parts = ("", "_graph", "_inference", "_inference_bound", "_inference_in_tick", "_shield", "_shield_acting",
+                 "_shield_off")  # fmt: skip
         key = {("swarm", "_inference"): "inference"}  # the name for the swarm's bare onnxruntime call
         rows = [{"mode": f"{m}{part.replace('_', ' ')}", **figures[key.get((m, part), f"{m}{part}")]}
-                for m in ("swarm", "one_vehicle") for part in parts]  # fmt: skip
+                for m in ("swarm", "one_vehicle") for part in parts if key.get((m, part), f"{m}{part}") in figures]  # fmt: skip
         print_table(f"runtime tick ({figures['uavs']} UAVs, 45 obstacles: graph + inference + shield + safety, one thread), "
-                    "and on each tick's inputs: the graph build, the bare onnxruntime call, the tick's own actor call, the shield, "
+                    "and on each tick's inputs: the graph build, the bare onnxruntime call (session.run; bound: the "
+                    "tick's I/O-bound call), the tick's own actor call, the shield, "
                     "the shield acting "
                     "(every UAV at v_max and full thrust at its nearest obstacle), the tick without the shield",
                     rows, ["mode", "median_us", "p90_us", "p99_us", "samples", "interventions"])  # fmt: skip

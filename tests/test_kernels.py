@@ -172,6 +172,33 @@ def test_a_reusing_builder_refills_one_graph_and_leaves_nothing_of_the_last_buil
     assert fresh.build(p, v, None) is not fresh.build(p, v, None)  # without reuse: a new graph every build
 
 
+def test_the_bound_actor_reads_each_refill_of_its_graph_as_session_run_does():
+    """OnnxActor.bound runs the model on the reusing builder's own arrays (onnxruntime's I/O binding): after every
+    refill it gives exactly what OnnxActor.accelerations gives on the same graph, in the one array it returns."""
+    from swarmnav.policies import shipped_policy
+    from swarmnav.runtime.actor import OnnxActor
+
+    actor = OnnxActor(shipped_policy())
+    rng = np.random.default_rng(5)
+    arena = (6.0, 6.0, 2.0)
+    builder = NeighbourGraphBuilder(5, rng.uniform(0, arena, (45, 3)), arena, ego=[0, 2, 4], kernels="numba", reuse=True)
+    builder.set_targets(rng.uniform(0, arena, (5, 3)))
+    graph = builder.build(rng.uniform(0, arena, (5, 3)), np.zeros((5, 3)), None)
+    infer = actor.bound(graph)
+    out, before = infer(), None
+    for step in range(12):
+        assert builder.build(rng.uniform(0, arena, (5, 3)), rng.normal(0, 1, (5, 3)), None) is graph
+        got = infer()
+        assert got is out and got.shape == (3, 3)
+        np.testing.assert_array_equal(got, actor.accelerations(graph))
+        assert before is None or not np.array_equal(got, before), step  # it follows the refill
+        before = got.copy()
+    numpy_builder = NeighbourGraphBuilder(5, rng.uniform(0, arena, (45, 3)), arena, kernels="numpy")
+    unbound = numpy_builder.build(rng.uniform(0, arena, (5, 3)), np.zeros((5, 3)), rng.uniform(0, arena, (5, 3)))
+    with pytest.raises(ValueError, match="refilled in place"):
+        actor.bound(unbound)  # a new graph every build: a binding would hold the first one's arrays
+
+
 def test_batched_worlds_build_with_numpy_whatever_the_choice():
     """Training's batches stay on the numpy path (one call there already covers many rows): the same graphs."""
     builder = NeighbourGraphBuilder(5, np.zeros((4, 3, 3)), (6.0, 6.0, 2.0), kernels="auto")
@@ -212,6 +239,42 @@ def test_the_compiled_clear_test_decides_as_the_numpy_one_on_random_states_near_
 
 
 @needs_numba
+def test_the_ticks_one_call_after_inference_is_exactly_its_parts_together():
+    """_tick_after (the common tick's one compiled call after inference) copies the nominal to float64 and says True
+    exactly where the largest-component test, the shield's clear test (shield on) and the fence's on the egos' rows
+    (fence on) all pass: random states near each test's edge, NaN and inf among the nominals."""
+    rng = np.random.default_rng(27)
+    after, clear, fence, largest = (kernels.kernel(k) for k in ("after", "clear", "fence", "largest"))
+    low, high = np.array([0.2, 0.2, 0.2]), np.array([5.8, 5.8, 1.8])
+    outcomes = {True: 0, False: 0}
+    for case in range(1500):
+        limits = VehicleLimits() if case % 3 else VehicleLimits(a_max_mps2=float(rng.uniform(1.5, 3.0)),
+                                                                 a_max_axis_mps2=tuple(rng.uniform(1.0, 2.5, 3)))  # fmt: skip
+        n, m = int(rng.integers(1, 7)), int(rng.integers(0, 40))
+        ego = sorted(rng.choice(n, int(rng.integers(1, n + 1)), replace=False).tolist())
+        p = rng.uniform(0.3, [5.7, 5.7, 1.7], (n, 3))
+        v = rng.normal(0, 0.8, (n, 3)) * rng.random()
+        obstacles = rng.uniform(0, [6, 6, 2], (m, 3)) * (1.0 if rng.random() < 0.5 else 3.0)
+        nominal = (rng.uniform(-3, 3, (len(ego), 3)) * rng.random()).astype(np.float32)
+        if case % 50 == 0:
+            nominal[-1, int(rng.integers(3))] = rng.choice([np.nan, np.inf, -np.inf])
+        shield = Shield(limits, fence_low=low, fence_high=high, kernels="numba")
+        o, rows, everyone, params = shield.compiled_clear_args(n, obstacles, ego)
+        a_axis = np.asarray(limits.a_max_axis_mps2, dtype=np.float64)
+        a_min, a_norm_sq = float(a_axis.min()), limits.a_max_mps2**2
+        shield_on, fence_on = case % 4 != 1, case % 4 != 2
+        accel, copy = np.empty((len(ego), 3)), np.empty((len(ego), 3))
+        big = largest(nominal, copy)
+        want = (big <= a_min and 3 * big * big <= a_norm_sq and (not shield_on or clear(p, v, o, copy, rows, everyone, params))
+                and (not fence_on or fence(p, v, rows, low, high, a_axis)))  # fmt: skip
+        got = after(nominal, accel, p, v, o, rows, everyone, params, shield_on, low, high, a_axis, fence_on, a_min, a_norm_sq)
+        assert got == want, case
+        np.testing.assert_array_equal(accel, nominal.astype(np.float64))
+        outcomes[bool(want)] += 1
+    assert min(outcomes.values()) > 300  # both answers, many times
+
+
+@needs_numba
 @pytest.mark.filterwarnings("ignore:invalid value encountered")
 def test_the_compiled_clear_test_fails_on_nan_or_inf_as_the_numpy_one():
     numpy_test, numba_test = clear_tests(VehicleLimits(), ShieldConfig(), 2, 1, [0, 1])
@@ -237,7 +300,7 @@ def test_the_geofence_kernel_agrees_with_the_geofences_common_case():
         _, fenced = geofence(p, v, np.zeros_like(p), low, high, a_max)
         stop = p + v * np.abs(v) / (2.0 * a_max)
         inside = bool((np.minimum(stop, p) >= low).all() and (np.maximum(stop, p) <= high).all())
-        assert fence(p, v, low, high, a_max) == inside
+        assert fence(p, v, np.arange(len(p)), low, high, a_max) == inside
         assert inside <= (not fenced.any())
         outcomes.add(inside)
     assert outcomes == {True, False}
@@ -345,12 +408,14 @@ def test_with_no_writable_cache_folder_the_kernels_still_compile_and_run(tmp_pat
         "caching.CacheImpl._locator_classes = []  # what numba is left with where no folder is writable\n"
         "import numpy as np\n"
         "from swarmnav.runtime import kernels\n"
-        "print(kernels.resolve('auto'), *(type(kernels.kernel(k)._cache).__name__ for k in ('graph', 'clear', 'fence')))\n"
+        "names = ('graph', 'clear', 'fence', 'after')\n"
+        "print(kernels.resolve('auto'), *(type(kernels.kernel(k)._cache).__name__ for k in names))\n"
         "p, v = np.array([[1.0, 1.0, 1.0], [0.1, 1.0, 1.0]]), np.array([[0.1, 0.0, 0.0], [-1.0, 0.0, 0.0]])\n"
         "fence = kernels.kernel('fence')\n"
-        "print(fence(p[:1], v[:1], np.full(3, 0.2), np.full(3, 5.8), np.full(3, 2.0)), fence(p, v, np.full(3, 0.2),\n"
-        "      np.full(3, 5.8), np.full(3, 2.0)))\n"
+        "rows = np.arange(2)\n"
+        "print(fence(p, v, rows[:1], np.full(3, 0.2), np.full(3, 5.8), np.full(3, 2.0)), fence(p, v, rows,\n"
+        "      np.full(3, 0.2), np.full(3, 5.8), np.full(3, 2.0)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["numba", "NullCache", "NullCache", "NullCache", "True", "False"]
+    assert out.stdout.split() == ["numba", "NullCache", "NullCache", "NullCache", "NullCache", "True", "False"]
