@@ -419,3 +419,22 @@ def test_with_no_writable_cache_folder_the_kernels_still_compile_and_run(tmp_pat
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["numba", "NullCache", "NullCache", "NullCache", "NullCache", "True", "False"]
+
+
+@needs_numba
+def test_bench_runtime_reports_the_bare_calls_beside_the_tick():
+    """`swarmnav bench runtime`'s figures from one short run: on the compiled path the tick, its own actor call, the
+    bare session.run and the bare bound call, each over every tick, and the ratios of the tick to each; the numpy path
+    (no bound call: its graph is new every build) has no bound figure."""
+    from swarmnav.policies import shipped_policy
+    from swarmnav.runtime.bench import bench_runtime
+
+    figures = bench_runtime(str(shipped_policy()), ticks=40, startup=False)
+    assert figures["kernels"] == ["numpy", "numba"]
+    for mode, bare in (("swarm", "inference"), ("one_vehicle", "one_vehicle_inference")):
+        for name in (mode, bare, f"{mode}_inference_bound", f"{mode}_inference_in_tick"):
+            assert figures[name]["samples"] == 40 and figures[name]["median_us"] > 0, name
+        ratios = figures[f"{mode}_ratios"]
+        assert ratios["tick_over_inference"] == figures[mode]["median_us"] / figures[bare]["median_us"]
+        assert ratios["tick_over_inference_bound"] == figures[mode]["median_us"] / figures[f"{mode}_inference_bound"]["median_us"]
+        assert f"{mode}_inference_bound" not in figures["numpy"]
