@@ -17,7 +17,7 @@ from swarmnav.sim_hil.scenario import scenario_config
 from swarmnav.train import runner as runner_module
 from swarmnav.train.baseline_config import RMADDPGConfig, RMAPPOConfig, RMATD3Config
 from swarmnav.train.checkpoint import load_actor
-from swarmnav.train.config import Curriculum, MAPPOConfig, Stage
+from swarmnav.train.config import FLAT_LAYOUTS, Curriculum, MAPPOConfig, Stage
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.networks import squashed_gaussian_log_prob
 from swarmnav.train.offpolicy import (
@@ -69,11 +69,13 @@ def test_flat_observation_layout_and_size():
     positions = np.array([[1.0, 1.0, 1.0], [1.5, 1.0, 1.0]])
     graph = build_neighbour_graph(positions, np.zeros((2, 3)), positions + [2.0, 0.0, 0.0], np.array([[1.0, 2.0, 1.0]]),
                                   (6.0, 6.0, 2.0), k=k)  # fmt: skip
-    flat = flat_observation(graph)
-    assert flat.shape == (2, 6 + k * 22) == (2, flat_observation_dim(k)) and flat.dtype == np.float32
+    for layout in FLAT_LAYOUTS:
+        flat = flat_observation(graph, layout)
+        assert flat.shape == (2, 6 + k * 22) == (2, flat_observation_dim(k)) and flat.dtype == np.float32
+        np.testing.assert_array_equal(flat[:, :6], graph.self_features)
     assert flat_observation_dim(24) == 534
+    flat = flat_observation(graph, "nearest")  # the graph's slots in its order
     for i in range(2):
-        np.testing.assert_array_equal(flat[i, :6], graph.self_features[i])
         for j in range(k):
             slot = flat[i, 6 + 22 * j : 6 + 22 * (j + 1)]
             np.testing.assert_array_equal(slot[:14], graph.node_features[i, j])
@@ -81,9 +83,51 @@ def test_flat_observation_layout_and_size():
             assert slot[21] == graph.mask[i, j]
     slots = flat[:, 6:].reshape(2, k, 22)
     assert (~graph.mask).any() and not slots[~graph.mask].any()  # empty slots: all zeros, mask 0 included
+    # typed: the same slots, each entity at its type's place; nothing dropped here (K holds them all)
+    typed = flat_observation(graph, "typed")[:, 6:].reshape(2, k, 22)
+    for i in range(2):
+        filled = sorted(map(tuple, slots[i][graph.mask[i]]))
+        assert sorted(map(tuple, typed[i][typed[i][:, 21] > 0])) == filled
+    kinds = typed[..., 10:14].argmax(-1)
+    assert (typed[:, 0, 12] == 1).all()  # the own target first
+    assert (kinds[:, 7] == 0).all() and (typed[:, 7, 21] == 1).all()  # one other UAV (N - 1 = 1 slot), in range
+    assert (kinds[:, 8:][typed[:, 8:, 21] > 0] == 1).all()  # then the obstacles
+    # the walls at their own places: -x, +x, -y, +y, -z, +z, each where in range (the arena is 2 m tall: both z)
+    for wall in range(6):
+        seen = typed[:, 1 + wall, 21] > 0
+        axis, sign = divmod(wall, 2)
+        assert (typed[seen, 1 + wall, 13] == 1).all()
+        assert (np.sign(typed[seen, 1 + wall, axis]) == (1 if sign else -1)).all()
+    assert (typed[:, 5:7, 21] == 1).all()
     # the centralised input: every agent's vector, own first, then the others in cyclic order
     x = torch.arange(3 * 2, dtype=torch.float32).reshape(3, 2)
     torch.testing.assert_close(centralised(x), torch.tensor([[0, 1, 2, 3, 4, 5], [2, 3, 4, 5, 0, 1], [4, 5, 0, 1, 2, 3.0]]))
+
+
+def test_in_the_typed_layout_a_nearer_target_does_not_move_the_walls():
+    """A UAV at mid-height of the 2 m arena with its target 1.2 m, then 0.8 m away: in the graph's nearest-first order
+    the target overtakes the floor and the ceiling (1 m away) and every slot's meaning shifts; in the typed layout
+    each entity keeps its place, and only the target's own numbers change."""
+    far, near = (build_neighbour_graph(np.array([[3.0, 3.0, 1.0]]), np.zeros((1, 3)), np.array([[3.0 + d, 3.0, 1.0]]),
+                                       np.zeros((0, 3)), (6.0, 6.0, 2.0), k=8) for d in (1.2, 0.8))  # fmt: skip
+    types = {layout: [flat_observation(g, layout)[0, 6:].reshape(8, 22)[:, 10:14].argmax(-1) for g in (far, near)]
+             for layout in FLAT_LAYOUTS}  # fmt: skip
+    assert (types["nearest"][0] != types["nearest"][1]).any()
+    np.testing.assert_array_equal(types["typed"][0], types["typed"][1])
+    a, b = (flat_observation(g, "typed")[0, 6:].reshape(8, 22) for g in (far, near))
+    np.testing.assert_array_equal(a[1:], b[1:])
+    assert not np.array_equal(a[0], b[0])
+
+
+def test_a_baseline_run_from_before_the_typed_layout_reads_as_nearest():
+    old = RMAPPOConfig().to_dict()
+    del old["flat_layout"]
+    assert RMAPPOConfig.from_dict(old).flat_layout == "nearest"
+    assert RMAPPOConfig.from_dict(RMAPPOConfig().to_dict()).flat_layout == "typed"
+    assert (
+        RMADDPGConfig.from_dict({k: v for k, v in RMADDPGConfig().to_dict().items() if k != "flat_layout"}).flat_layout
+        == "nearest"
+    )
 
 
 def test_gru_hidden_resets_at_an_episode_start():
@@ -282,7 +326,7 @@ def test_gradient_steps_equal_the_reference_implementation(tmp_path, short_episo
     short_episodes(max_steps=9)
     trainers = []
     for name in ("fast", "reference"):
-        t = small_off_policy(tmp_path / name, algo, n_uavs=3, minibatch_size=3 * 4 * 6, k=6)
+        t = small_off_policy(tmp_path / name, algo, n_uavs=3, minibatch_size=3 * 4 * 6, k=7)
         t._open_stage(0)
         for _ in range(30):
             t._collect_step(explore_randomly=True)

@@ -11,8 +11,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.train.config import PPOConfig, TrainingWorldConfig, saved_config
+from swarmnav.train.config import FLAT_LAYOUTS, PPOConfig, TrainingWorldConfig, saved_config
 from swarmnav.train.options import build, check_options, option, part
+
+
+def check_flat_layout(config) -> None:
+    if config.flat_layout == "typed" and config.k < 7:
+        raise SwarmnavError(f"k {config.k}: the typed flat layout needs at least 7 slots (the target and the six walls)")
 
 
 @dataclass
@@ -25,12 +30,16 @@ class RMAPPOConfig:
     # Recurrence (marlbenchmark/on-policy's rmappo: data_chunk_length 10, one GRU layer)
     chunk_length: int = option(10, "BPTT chunk, env steps: a rollout is cut into chunks of this length", low=1)
     k: int = option(24, "graph slots flattened into the observation", low=1)
+    flat_layout: str = option("typed", "where each entity goes in the flat observation: typed, fixed places by entity "
+                              "type (target, walls, UAVs, obstacles); nearest, the graph's nearest-first order, on "
+                              "which the baselines never arrived (train/recurrent.py)", choices=FLAT_LAYOUTS)  # fmt: skip
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
     device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
                          "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip
 
     def __post_init__(self) -> None:
         check_options(self)
+        check_flat_layout(self)
 
     def rollout_steps(self, n_agents: int) -> int:
         """Env steps per world per update: buffer_size's share, rounded down to whole chunks (at least one)."""
@@ -77,12 +86,16 @@ class RMADDPGConfig:
                                               "docs/BASELINES.md Speed)", low=1)  # fmt: skip
     steps_per_iteration: int = option(100, "steps of all worlds between log rows (1,600 env steps)", low=1)
     k: int = option(24, "graph slots flattened into the observation", low=1)
+    flat_layout: str = option("typed", "where each entity goes in the flat observation: typed, fixed places by entity "
+                              "type (target, walls, UAVs, obstacles); nearest, the graph's nearest-first order, on "
+                              "which the baselines never arrived (train/recurrent.py)", choices=FLAT_LAYOUTS)  # fmt: skip
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
     device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
                          "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip
 
     def __post_init__(self) -> None:
         check_options(self)
+        check_flat_layout(self)
         if self.world.replay_failed:
             raise SwarmnavError(f"{self.algo} draws every training scenario fresh: replay_failed must be 0, got "
                                 f"{self.world.replay_failed}")  # fmt: skip

@@ -7,7 +7,7 @@ comment says why not. docs/TRAINING.md explains each choice.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 from swarmnav.runtime.errors import SwarmnavError
 from swarmnav.sim_hil.scenario import BOUNDARIES, COLLISION_MODELS, COLLISION_REWARDS, D_OTHER_MEASURES
@@ -16,6 +16,7 @@ from swarmnav.train.options import build, check_options, derived, flatten_saved,
 GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
 BASELINE_ALGORITHMS = ("rmappo", "rmaddpg", "rmatd3")
+FLAT_LAYOUTS = ("typed", "nearest")  # the baselines' flat observation (train/recurrent.py)
 ALGORITHMS = GRAPH_ALGORITHMS + BASELINE_ALGORITHMS
 LR_SCHEDULES = ("constant", "curriculum", "stage")
 # A run that observed the stall memory (a 7th self feature, stall_horizon_s > 0): swarmnav no longer builds it.
@@ -156,6 +157,8 @@ def saved_config(cls: type, data: dict):
     if stall:
         raise SwarmnavError(STALL_MEMORY_GONE.format(stall))
     flat.pop("value_norm", None)
+    if "flat_layout" in {f.name for f in fields(cls)}:
+        flat.setdefault("flat_layout", "nearest")  # every baseline run before the typed layout
     return build(cls, **flat)
 
 

@@ -309,7 +309,7 @@ class OffPolicyTrainer(RecurrentCurriculumTrainer):
     def _collect_step(self, explore_randomly: bool) -> None:
         cfg, world = self.config, self.world
         W, N, D, H = cfg.n_worlds, self.n_agents, self.obs_dim, cfg.hidden_dim
-        obs = flat_observation(self.graph).reshape(W, N, D)
+        obs = flat_observation(self.graph, self.config.flat_layout).reshape(W, N, D)
         first = torch.from_numpy(np.repeat(self.first, N)).to(self.device)
         hidden_in = self.actor_h * (1.0 - first)[:, None]
         with torch.no_grad():

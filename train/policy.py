@@ -11,7 +11,6 @@ import torch
 from swarmnav.runtime.graph import NeighbourGraph
 from swarmnav.train.checkpoint import load_actor
 
-
 ACTION_MODES = ("mean", "sample")
 
 

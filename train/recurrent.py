@@ -1,12 +1,22 @@
 """The baselines' observation and networks: the graph flattened to a vector, GRU actors and critics.
 
-The flat observation of agent i is its self features followed by the K slots of the graph in
-order (nearest first), each slot its node features, its edge features and its mask bit:
+The flat observation of agent i is its self features followed by K slots, each slot an entity's node features,
+edge features and mask bit (22 numbers), D = 6 + 22 K (534 for K = 24). Empty slots are zeros with mask 0, as in
+the graph. No GNN: a slot's position is all the network knows of which entity it holds, so the layout decides
+what a position means. Two layouts (``flat_layout``):
 
-    [self (6) | slot 0: node (14), edge (7), mask (1) | slot 1 | ... | slot K-1]    D = 6 + 22 K
+- ``typed`` (the default): slots grouped by entity type at fixed places, as MPE's flat observations are (the
+  MAPPO reference's worlds: self, then landmarks, then the other agents):
 
-(534 for K = 24). Empty slots are zeros with mask 0, as in the graph. No GNN: the layout fixes
-which slot holds which neighbour, so the network must learn the nearest-first order itself.
+      [self (6) | own target | the 6 walls (-x, +x, -y, +y, -z, +z) | U other UAVs, nearest first |
+       K - 7 - U obstacles, nearest first]          U = min(N - 1, K - 7)
+
+  An entity the graph does not hold (out of range, or beyond the graph's K nearest) leaves its slot empty.
+- ``nearest``: the graph's own K slots in order, nearest first, whatever their type (the layout before ``typed``,
+  kept to read the actors trained on it). Measured, it is why every baseline trained on it never arrived: the
+  walls of a 2 m tall arena are about 1 m away, so the target, once nearer than them, jumps from a later slot to
+  slot 0, and the trained RMAPPO actor stopped exactly there: in an empty arena its UAVs flew straight at their
+  targets and held at 0.62-1.04 m, each within 0.1 m of its nearest wall's distance (docs/BASELINES.md).
 
 A centralised input (the critics') is the concatenation of every agent's vector in the agent's
 own frame of reference: row i is [x_i, x_(i+1), ..., x_(i-1)] (own first, the others in cyclic
@@ -26,6 +36,7 @@ import torch
 from torch import nn
 
 from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM, NeighbourGraph
+from swarmnav.train.config import FLAT_LAYOUTS
 from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN
 
 SLOT_DIM = NODE_DIM + EDGE_DIM + 1
@@ -36,11 +47,46 @@ def flat_observation_dim(k: int) -> int:
     return SELF_DIM + k * SLOT_DIM
 
 
-def flat_observation(graph: NeighbourGraph) -> np.ndarray:
-    """The graph as one vector per agent, (..., A, 6 + 22 K) float32 (layout in the module docstring)."""
+_TYPE_COLUMNS = slice(10, 14)  # the node features' one-hot entity type: uav, obstacle, target, wall
+_UAV, _OBSTACLE, _TARGET, _WALL = range(4)
+_FIXED_SLOTS = 7  # the target and the six walls
+
+
+def flat_observation(graph: NeighbourGraph, layout: str = "typed") -> np.ndarray:
+    """The graph as one vector per agent, (..., A, 6 + 22 K) float32 (the layouts in the module docstring; A, the
+    graph's agents, is the N of the typed layout)."""
     mask = graph.mask[..., None].astype(np.float32)
     slots = np.concatenate([graph.node_features, graph.edge_features, mask], axis=-1)
+    if layout == "typed":
+        slots = _typed_slots(slots, graph.node_features, graph.mask)
+    elif layout != "nearest":
+        raise ValueError(f"unknown flat layout {layout!r}: one of {', '.join(FLAT_LAYOUTS)}")
     return np.concatenate([graph.self_features, slots.reshape(slots.shape[:-2] + (-1,))], axis=-1)
+
+
+def _typed_slots(slots: np.ndarray, node: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The graph's slots (..., A, K, 22), nearest first, moved to the typed layout's places."""
+    k, agents = mask.shape[-1], mask.shape[-2]
+    if k < _FIXED_SLOTS:
+        raise ValueError(f"the typed flat layout needs K >= {_FIXED_SLOTS} (the target and six walls), got {k}")
+    uav_slots = min(agents - 1, k - _FIXED_SLOTS)
+    kind = np.where(mask, node[..., _TYPE_COLUMNS].argmax(-1), -1)
+    # a wall's offset lies on its own axis only: the axis and its sign name the wall (-x, +x, -y, +y, -z, +z)
+    axis = np.abs(node[..., :3]).argmax(-1)
+    high = np.take_along_axis(node[..., :3], axis[..., None], -1)[..., 0] > 0
+    uav, obstacle = kind == _UAV, kind == _OBSTACLE
+    uav_rank, obstacle_rank = np.cumsum(uav, -1) - 1, np.cumsum(obstacle, -1) - 1  # in nearest-first order
+    spare = k  # where what has no place goes (one slot past the end, dropped)
+    place = np.full(mask.shape, spare)
+    place = np.where(kind == _TARGET, 0, place)
+    place = np.where(kind == _WALL, 1 + 2 * axis + high, place)
+    place = np.where(uav & (uav_rank < uav_slots), _FIXED_SLOTS + uav_rank, place)
+    obstacle_slots = k - _FIXED_SLOTS - uav_slots
+    place = np.where(obstacle & (obstacle_rank < obstacle_slots), _FIXED_SLOTS + uav_slots + obstacle_rank, place)
+    rows = math.prod(mask.shape) // k
+    out = np.zeros((rows, k + 1, slots.shape[-1]), np.float32)
+    out[np.arange(rows)[:, None], place.reshape(rows, k)] = slots.reshape(rows, k, -1)
+    return out[:, :k].reshape(slots.shape)
 
 
 def own_first_order(n_agents: int) -> torch.Tensor:

@@ -41,6 +41,7 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
         stage = min(payload["progress"]["stage"], len(stages) - 1)
         meta = {
             "algo": payload["algo"], "hidden_dim": cfg["hidden_dim"], "k": cfg["k"], "obs_dim": flat_observation_dim(cfg["k"]),
+            "flat_layout": cfg.get("flat_layout", "nearest"),
             "world": dataclasses.asdict(
                 scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
             ),
@@ -49,6 +50,7 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
         }  # fmt: skip
     else:
         meta = {k: v for k, v in payload.items() if k != "actor"}
+        meta.setdefault("flat_layout", "nearest")  # actor files before the typed layout
     if meta["algo"] == "rmappo":
         actor = RecurrentGaussianActor(meta["obs_dim"], meta["hidden_dim"])
     elif meta["algo"] in ("rmaddpg", "rmatd3"):
@@ -80,7 +82,8 @@ class RecurrentPolicy:
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
         lead = graph.self_features.shape[:-1]  # (worlds..., agents)
-        obs = torch.from_numpy(flat_observation(graph).reshape(-1, lead[-1], flat_observation_dim(self.k)))
+        obs = flat_observation(graph, self.meta["flat_layout"])
+        obs = torch.from_numpy(obs.reshape(-1, lead[-1], flat_observation_dim(self.k)))
         worlds, agents = obs.shape[:2]
         if self.hidden is None or self.hidden.shape[:2] != (worlds, agents):
             self.hidden = torch.zeros(worlds, agents, self.actor.core.hidden_dim)

@@ -94,7 +94,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
     def _observe(self, graph: NeighbourGraph) -> tuple[torch.Tensor, torch.Tensor]:
         """Flat observations (B * N, D) and the critics' centralised inputs (B * N, N * D)."""
         B, N = self.config.n_worlds, self.n_agents
-        x = torch.from_numpy(flat_observation(graph).reshape(B, N, self.obs_dim)).to(self.device)
+        x = torch.from_numpy(flat_observation(graph, self.config.flat_layout).reshape(B, N, self.obs_dim)).to(self.device)
         return x.reshape(B * N, -1), centralised(x).reshape(B * N, -1)
 
     # -- one update ----------------------------------------------------------------------------
