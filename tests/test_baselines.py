@@ -4,6 +4,7 @@ import copy
 import csv
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,10 +125,11 @@ def test_a_baseline_run_from_before_the_typed_layout_reads_as_nearest():
     del old["flat_layout"]
     assert RMAPPOConfig.from_dict(old).flat_layout == "nearest"
     assert RMAPPOConfig.from_dict(RMAPPOConfig().to_dict()).flat_layout == "typed"
-    assert (
-        RMADDPGConfig.from_dict({k: v for k, v in RMADDPGConfig().to_dict().items() if k != "flat_layout"}).flat_layout
-        == "nearest"
-    )
+    old = {k: v for k, v in RMADDPGConfig().to_dict().items() if k != "flat_layout"}
+    assert RMADDPGConfig.from_dict(old).flat_layout == "nearest"
+    # an actor file from before it: evaluated on the layout it was trained on
+    old_actor = Path(__file__).resolve().parents[1] / "policies/budget-easy-300000/rmappo-easy-300k/actor.pt"
+    assert RecurrentPolicy(old_actor).meta["flat_layout"] == "nearest"
 
 
 def test_gru_hidden_resets_at_an_episode_start():

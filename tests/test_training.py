@@ -454,7 +454,10 @@ def test_every_committed_training_checkpoint_reads_its_config_into_the_parts():
         stored = checkpoint["config"]
         if checkpoint.get("algo") in ("rmappo", "rmaddpg", "rmatd3"):  # a baseline's run: its own config, always nested
             cls = RMAPPOConfig if checkpoint["algo"] == "rmappo" else RMADDPGConfig
-            assert cls.from_dict(stored).to_dict() == stored, path
+            read = cls.from_dict(stored).to_dict()
+            if "flat_layout" not in stored:  # a run from before the typed layout trained on the nearest-first one
+                assert read.pop("flat_layout") == "nearest", path
+            assert read == stored, path
             continue
         if stored.get("progress_reward", "euclidean") != "euclidean":  # a reward swarmnav no longer has: refused
             with pytest.raises(SwarmnavError, match="geodesic progress reward"):
