@@ -253,7 +253,8 @@ class RuntimeCore:
         # every array below is in the egos' order (`flying`): p and v are in id order, hence ego_idx
         p_ego, v_ego = (p, v) if everyone_ego else (p[ego_idx], v[ego_idx])
         flags = np.zeros(len(flying), dtype=np.int64)
-        # The common tick takes none of these branches: each check is one whole-array test first.
+        # Reached where the one compiled call after inference failed (or there is none): each check is one
+        # whole-array test first, its branch taken only where that fails.
         policy = None  # every ego's acceleration is the policy's (none held)
         if not math.isfinite(largest):  # a NaN or an inf anywhere
             bad = ~np.isfinite(accel).all(axis=-1)
