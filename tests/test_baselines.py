@@ -151,16 +151,19 @@ def test_gru_hidden_resets_at_an_episode_start():
 
 
 # -- RMAPPO ---------------------------------------------------------------------------------------
-def small_rmappo(out, steps=3 * 4 * 30, seed=0):
-    config = build(RMAPPOConfig, n_worlds=4, buffer_size=4 * 30 * 2, minibatch_size=40, ppo_epochs=2, k=8)
+def small_rmappo(out, steps=3 * 4 * 30, seed=0, **options):
+    config = build(RMAPPOConfig, n_worlds=4, buffer_size=4 * 30 * 2, minibatch_size=40, ppo_epochs=2, k=8, **options)
     return RMAPPOTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=2)
 
 
-def test_rmappo_chunks_replay_the_rollout_exactly(tmp_path, short_episodes):
+@pytest.mark.parametrize("critic_input", ["central", "local"])
+def test_rmappo_chunks_replay_the_rollout_exactly(tmp_path, short_episodes, critic_input):
     """Chunked BPTT from the stored hidden states reproduces the rollout's log-probabilities and values,
-    episode starts inside chunks included; without the resets it would not."""
+    episode starts inside chunks included; without the resets it would not. The critic sees every agent's
+    observation (central) or its own (local)."""
     short_episodes(max_steps=7)
-    t = small_rmappo(tmp_path)
+    t = small_rmappo(tmp_path, critic_input=critic_input)
+    assert t.critic.core.input_norm.normalized_shape == (t.obs_dim * (2 if critic_input == "central" else 1),)
     t._open_stage(0)
     t._rollout()  # the second rollout starts with hidden states carried over
     buf = t._rollout()

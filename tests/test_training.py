@@ -457,6 +457,8 @@ def test_every_committed_training_checkpoint_reads_its_config_into_the_parts():
             read = cls.from_dict(stored).to_dict()
             if "flat_layout" not in stored:  # a run from before the typed layout trained on the nearest-first one
                 assert read.pop("flat_layout") == "nearest", path
+            if checkpoint["algo"] == "rmappo" and "critic_input" not in stored:  # before the option: centralised
+                assert read.pop("critic_input") == "central", path
             assert read == stored, path
             continue
         if stored.get("progress_reward", "euclidean") != "euclidean":  # a reward swarmnav no longer has: refused

@@ -33,6 +33,9 @@ class RMAPPOConfig:
     flat_layout: str = option("typed", "where each entity goes in the flat observation: typed, fixed places by entity "
                               "type (target, walls, UAVs, obstacles); nearest, the graph's nearest-first order, on "
                               "which the baselines never arrived (train/recurrent.py)", choices=FLAT_LAYOUTS)  # fmt: skip
+    critic_input: str = option("central", "what the value critic sees: central, every agent's flat observation, own "
+                               "first (MAPPO's use_centralized_V); local, the agent's own (IPPO's)",
+                               choices=("central", "local"))  # fmt: skip
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
     device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
                          "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip

@@ -168,7 +168,7 @@ class RecurrentGaussianActor(nn.Module):
 
 
 class RecurrentValueCritic(nn.Module):
-    """RMAPPO's centralised critic: V_i from the recurrent core over agent i's centralised input."""
+    """RMAPPO's value critic: V_i from the recurrent core over agent i's input (centralised, or its own observation)."""
 
     def __init__(self, in_dim: int, hidden_dim: int = 64):
         super().__init__()

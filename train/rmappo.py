@@ -77,7 +77,8 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         self.n_agents = self.world_config(0).n_uavs  # the same in every stage
         self.obs_dim = flat_observation_dim(config.k)
         self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim).to(self.device)
-        self.critic = RecurrentValueCritic(self.n_agents * self.obs_dim, config.hidden_dim).to(self.device)
+        critic_dim = self.obs_dim * (self.n_agents if config.critic_input == "central" else 1)
+        self.critic = RecurrentValueCritic(critic_dim, config.hidden_dim).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.ppo.actor_lr, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.ppo.critic_lr, eps=1e-5)
@@ -92,9 +93,11 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         self.first = np.ones(self.config.n_worlds, np.float32)  # 1 where the next step starts an episode
 
     def _observe(self, graph: NeighbourGraph) -> tuple[torch.Tensor, torch.Tensor]:
-        """Flat observations (B * N, D) and the critics' centralised inputs (B * N, N * D)."""
+        """Flat observations (B * N, D) and the critic's inputs: centralised (B * N, N * D), or the same as the actor's."""
         B, N = self.config.n_worlds, self.n_agents
         x = torch.from_numpy(flat_observation(graph, self.config.flat_layout).reshape(B, N, self.obs_dim)).to(self.device)
+        if self.config.critic_input == "local":
+            return x.reshape(B * N, -1), x.reshape(B * N, -1)
         return x.reshape(B * N, -1), centralised(x).reshape(B * N, -1)
 
     # -- one update ----------------------------------------------------------------------------
@@ -180,7 +183,10 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         w = world[:, None]
         first = data["first"][times, w]
         own = data["obs"][times, w, agent[:, None]]  # (M, L, D)
-        everyone = data["obs"][times[:, :, None], w[:, :, None], own_first_order(N).to(chunks.device)[agent][:, None, :]]
+        if self.config.critic_input == "local":
+            everyone = own[:, :, None, :]
+        else:
+            everyone = data["obs"][times[:, :, None], w[:, :, None], own_first_order(N).to(chunks.device)[agent][:, None, :]]
         t0 = start * L
         mu, _ = self.actor.sequence(own, data["actor_h"][t0, world, agent], first)
         values, _ = self.critic.sequence(everyone.flatten(-2), data["critic_h"][t0, world, agent], first)
