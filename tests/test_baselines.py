@@ -31,7 +31,15 @@ from swarmnav.train.offpolicy import (
     td_targets,
 )
 from swarmnav.train.options import build
-from swarmnav.train.recurrent import ACTION_DIM, QCritic, RecurrentCore, centralised, flat_observation, flat_observation_dim
+from swarmnav.train.recurrent import (
+    ACTION_DIM,
+    QCritic,
+    RecurrentCore,
+    RecurrentGaussianActor,
+    centralised,
+    flat_observation,
+    flat_observation_dim,
+)
 from swarmnav.train.recurrent_policy import RecurrentPolicy
 from swarmnav.train.rmappo import RMAPPOTrainer
 from swarmnav.train.runner import PROGRESS_COLUMNS
@@ -130,6 +138,16 @@ def test_a_baseline_run_from_before_the_typed_layout_reads_as_nearest():
     # an actor file from before it: evaluated on the layout it was trained on
     old_actor = Path(__file__).resolve().parents[1] / "policies/budget-easy-300000/rmappo-easy-300k/actor.pt"
     assert RecurrentPolicy(old_actor).meta["flat_layout"] == "nearest"
+    assert RecurrentPolicy(old_actor).actor.squash == "tanh"  # and before the clip squash: tanh
+
+
+def test_an_rmappo_actor_file_flies_its_own_squash(tmp_path):
+    config = RMAPPOConfig(k=24, n_worlds=1, action_squash="clip")
+    trainer = RMAPPOTrainer(config, Curriculum("t", (Stage("easy", 1),)), 0, tmp_path, n_uavs=2)
+    path = trainer.save_actor(tmp_path / "clip.pt")
+    trainer.close()
+    policy = RecurrentPolicy(path)
+    assert policy.meta["action_squash"] == "clip" and policy.actor.squash == "clip"
 
 
 def test_gru_hidden_resets_at_an_episode_start():
@@ -156,13 +174,13 @@ def small_rmappo(out, steps=3 * 4 * 30, seed=0, **options):
     return RMAPPOTrainer(config, Curriculum("t", (Stage("easy", steps),)), seed, out, n_uavs=2)
 
 
-@pytest.mark.parametrize("critic_input", ["central", "local"])
-def test_rmappo_chunks_replay_the_rollout_exactly(tmp_path, short_episodes, critic_input):
+@pytest.mark.parametrize("critic_input, action_squash", [("central", "tanh"), ("local", "clip")])
+def test_rmappo_chunks_replay_the_rollout_exactly(tmp_path, short_episodes, critic_input, action_squash):
     """Chunked BPTT from the stored hidden states reproduces the rollout's log-probabilities and values,
     episode starts inside chunks included; without the resets it would not. The critic sees every agent's
-    observation (central) or its own (local)."""
+    observation (central) or its own (local); the action is tanh(u) or clip(u, -1, 1)."""
     short_episodes(max_steps=7)
-    t = small_rmappo(tmp_path, critic_input=critic_input)
+    t = small_rmappo(tmp_path, critic_input=critic_input, action_squash=action_squash)
     assert t.critic.core.input_norm.normalized_shape == (t.obs_dim * (2 if critic_input == "central" else 1),)
     t._open_stage(0)
     t._rollout()  # the second rollout starts with hidden states carried over
@@ -173,14 +191,40 @@ def test_rmappo_chunks_replay_the_rollout_exactly(tmp_path, short_episodes, crit
     chunks = torch.arange(3 * 4 * 2)
     with torch.no_grad():
         out = t._chunk_forward(data, chunks)
-        torch.testing.assert_close(squashed_gaussian_log_prob(out["u"], out["mu"], t.actor.std()), out["log_prob"],
+        torch.testing.assert_close(t.actor.log_prob(out["u"], out["mu"], t.actor.std()), out["log_prob"],
                                    rtol=0, atol=1e-4)  # fmt: skip
         rollout_values = t.value_norm.denormalize(out["norm_old_values"])
         torch.testing.assert_close(before.denormalize(out["values"]), rollout_values, rtol=1e-4, atol=1e-3)
         data["first"] = torch.zeros_like(data["first"])  # forget the episode starts: the replay goes wrong
         wrong = t._chunk_forward(data, chunks)
-        assert (squashed_gaussian_log_prob(wrong["u"], wrong["mu"], t.actor.std()) - out["log_prob"]).abs().max() > 1e-3
+        assert (t.actor.log_prob(wrong["u"], wrong["mu"], t.actor.std()) - out["log_prob"]).abs().max() > 1e-3
     t.close()
+
+
+def test_rmappo_action_squashes():
+    """tanh: a = tanh(u), log pi with the tanh's Jacobian; clip (the MAPPO reference's): a = clip(u, -1, 1), log pi
+    the Gaussian density of u itself. Evaluation flies the squashed mean either way."""
+    torch.manual_seed(0)
+    u, mu, std = torch.randn(64, 3) * 2, torch.randn(64, 3), torch.rand(3) + 0.3
+    tanh, clip = RecurrentGaussianActor(10, 8, "tanh"), RecurrentGaussianActor(10, 8, "clip")
+    torch.testing.assert_close(tanh.action(u), torch.tanh(u))
+    torch.testing.assert_close(clip.action(u), u.clamp(-1, 1))
+    assert clip.action(u).abs().max() == 1.0 and (clip.action(u).abs() == 1.0).any()
+    gaussian = torch.distributions.Normal(mu, std).log_prob(u).sum(-1)
+    torch.testing.assert_close(clip.log_prob(u, mu, std), gaussian)
+    torch.testing.assert_close(tanh.log_prob(u, mu, std), squashed_gaussian_log_prob(u, mu, std))
+    x, h, first = torch.randn(5, 10), torch.zeros(5, 8), torch.ones(5)
+    clip.load_state_dict(tanh.state_dict())
+    with torch.no_grad():
+        tanh.head.bias.fill_(3.0)
+        clip.head.bias.fill_(3.0)
+        a_tanh, _ = tanh.deterministic_step(x, h, first)
+        a_clip, _ = clip.deterministic_step(x, h, first)
+    mean, _ = tanh.step(x, h, first)
+    torch.testing.assert_close(a_tanh, torch.tanh(mean.detach()))
+    torch.testing.assert_close(a_clip, mean.detach().clamp(-1, 1))
+    with pytest.raises(ValueError, match="unknown action squash"):
+        RecurrentGaussianActor(10, 8, "softsign")
 
 
 def test_rmappo_resume_continues_exactly(tmp_path, short_episodes):

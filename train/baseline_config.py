@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.train.recurrent import ACTION_SQUASHES
 from swarmnav.train.config import FLAT_LAYOUTS, PPOConfig, TrainingWorldConfig, saved_config
 from swarmnav.train.options import build, check_options, option, part
 
@@ -36,6 +37,9 @@ class RMAPPOConfig:
     critic_input: str = option("central", "what the value critic sees: central, every agent's flat observation, own "
                                "first (MAPPO's use_centralized_V); local, the agent's own (IPPO's)",
                                choices=("central", "local"))  # fmt: skip
+    action_squash: str = option("tanh", "how the Gaussian's draw u becomes the action: tanh, a = tanh(u) (as the graph "
+                                "actors); clip, a = clip(u, -1, 1) (the MAPPO reference's: the environment clips)",
+                                choices=ACTION_SQUASHES)  # fmt: skip
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
     device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
                          "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip

@@ -37,10 +37,13 @@ from torch import nn
 
 from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM, NeighbourGraph
 from swarmnav.train.config import FLAT_LAYOUTS
-from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN
+from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN, squashed_gaussian_log_prob
 
 SLOT_DIM = NODE_DIM + EDGE_DIM + 1
 ACTION_DIM = 3
+# How RMAPPO's Gaussian draw u becomes the action: tanh (a = tanh(u), the graph actors' squash) or clip
+# (a = clip(u, -1, 1), the MAPPO reference's DiagGaussian with the environment clipping).
+ACTION_SQUASHES = ("tanh", "clip")
 
 
 def flat_observation_dim(k: int) -> int:
@@ -142,10 +145,14 @@ class RecurrentCore(nn.Module):
 
 
 class RecurrentGaussianActor(nn.Module):
-    """RMAPPO's actor: a = tanh(u), u ~ N(mu, exp(log_std)), mu from the recurrent core (as GraphActor's head)."""
+    """RMAPPO's actor: u ~ N(mu, exp(log_std)), mu from the recurrent core (as GraphActor's head), and the action
+    a = tanh(u) (``squash`` tanh) or clip(u, -1, 1) (clip)."""
 
-    def __init__(self, obs_dim: int, hidden_dim: int = 64):
+    def __init__(self, obs_dim: int, hidden_dim: int = 64, squash: str = "tanh"):
         super().__init__()
+        if squash not in ACTION_SQUASHES:
+            raise ValueError(f"unknown action squash {squash!r}: one of {', '.join(ACTION_SQUASHES)}")
+        self.squash = squash
         self.core = RecurrentCore(obs_dim, hidden_dim)
         self.head = _linear(hidden_dim, ACTION_DIM, 0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), -0.5))
@@ -161,10 +168,21 @@ class RecurrentGaussianActor(nn.Module):
     def std(self) -> torch.Tensor:
         return self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
 
+    def action(self, u: torch.Tensor) -> torch.Tensor:
+        """The action of a draw (or of the mean): tanh(u), or u clipped to [-1, 1]."""
+        return torch.tanh(u) if self.squash == "tanh" else u.clamp(-1.0, 1.0)
+
+    def log_prob(self, u: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+        """log pi of the draw u: with tanh, of a = tanh(u) (the Jacobian included, as the graph actors); with clip,
+        the Gaussian density of u itself, as the MAPPO reference (the environment's clip is not the policy's)."""
+        if self.squash == "tanh":
+            return squashed_gaussian_log_prob(u, mu, std)
+        return (-0.5 * ((u - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
     def deterministic_step(self, x, h, first):
-        """The evaluation action: the mean, squashed, tanh(mu)."""
+        """The evaluation action: the mean, squashed: tanh(mu) or clip(mu, -1, 1)."""
         mu, h = self.step(x, h, first)
-        return torch.tanh(mu), h
+        return self.action(mu), h
 
 
 class RecurrentValueCritic(nn.Module):

@@ -3,7 +3,7 @@
 The GRU keeps one hidden state per world and agent. `evaluate` calls `reset(worlds)` for the
 worlds whose episode just ended (their next step starts a new episode) and `reset()` before it
 starts, so every episode starts from a zero state whatever the batch of worlds. Actions are
-deterministic: tanh(mu) for RMAPPO's Gaussian, the actor's output for the deterministic actors.
+deterministic: tanh(mu) (or clip(mu, -1, 1)) for RMAPPO's Gaussian, the actor's output for the deterministic actors.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
         meta = {
             "algo": payload["algo"], "hidden_dim": cfg["hidden_dim"], "k": cfg["k"], "obs_dim": flat_observation_dim(cfg["k"]),
             "flat_layout": cfg.get("flat_layout", "nearest"),
+            "action_squash": cfg.get("action_squash", "tanh"),
             "world": dataclasses.asdict(
                 scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
             ),
@@ -51,8 +52,9 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
     else:
         meta = {k: v for k, v in payload.items() if k != "actor"}
         meta.setdefault("flat_layout", "nearest")  # actor files before the typed layout
+        meta.setdefault("action_squash", "tanh")  # and before the clip squash
     if meta["algo"] == "rmappo":
-        actor = RecurrentGaussianActor(meta["obs_dim"], meta["hidden_dim"])
+        actor = RecurrentGaussianActor(meta["obs_dim"], meta["hidden_dim"], meta["action_squash"])
     elif meta["algo"] in ("rmaddpg", "rmatd3"):
         actor = DeterministicRecurrentActor(meta["obs_dim"], meta["hidden_dim"])
     else:

@@ -36,7 +36,6 @@ from swarmnav.train.mappo import (
     ppo_step,
     scheduled_lr_fraction,
 )
-from swarmnav.train.networks import squashed_gaussian_log_prob
 from swarmnav.train.recurrent import (
     RecurrentGaussianActor,
     RecurrentValueCritic,
@@ -76,7 +75,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         )  # fmt: skip
         self.n_agents = self.world_config(0).n_uavs  # the same in every stage
         self.obs_dim = flat_observation_dim(config.k)
-        self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim).to(self.device)
+        self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim, config.action_squash).to(self.device)
         critic_dim = self.obs_dim * (self.n_agents if config.critic_input == "central" else 1)
         self.critic = RecurrentValueCritic(critic_dim, config.hidden_dim).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
@@ -135,9 +134,9 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
                 noise = torch.randn(mu.shape, generator=self.action_rng).to(self.device)
                 u = mu + std * noise
                 buf["u"][t] = u.cpu().numpy().reshape(B, N, 3)
-                buf["log_prob"][t] = squashed_gaussian_log_prob(u, mu, std).cpu().numpy().reshape(B, N)
+                buf["log_prob"][t] = self.actor.log_prob(u, mu, std).cpu().numpy().reshape(B, N)
                 buf["values"][t] = self.value_norm.denormalize(value).cpu().numpy().reshape(B, N)
-                step = world.step(torch.tanh(u).cpu().numpy().reshape(B, N, 3))
+                step = world.step(self.actor.action(u).cpu().numpy().reshape(B, N, 3))
                 buf["rewards"][t] = step.rewards
                 alive = step.alive
                 buf["dones"][t] = step.done[:, None] | (buf["alive"][t] > 0) & ~alive  # no bootstrap past a crash
@@ -212,7 +211,7 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
             for begin in range(0, n_chunks - mb_chunks + 1, mb_chunks):
                 out = self._chunk_forward(data, perm[begin : begin + mb_chunks])
                 std = self.actor.std()
-                log_prob = squashed_gaussian_log_prob(out["u"], out["mu"], std)
+                log_prob = self.actor.log_prob(out["u"], out["mu"], std)
                 policy_loss, ratio, log_ratio = ppo_policy_loss(
                     log_prob, out["log_prob"], out["advantages"], cfg.ppo.clip_ratio, out["alive"]
                 )
