@@ -405,6 +405,9 @@ def test_telemetry_in_the_world_frame_and_setpoints_out_as_ned_acceleration(swar
         vehicle.send(vehicle.mav.attitude_encode(1000, 0.1, -0.2, 1.5, 0.0, 0.0, 0.0))
         vehicle.send(vehicle.mav.global_position_int_encode(1000, 473977420, 85455940, 488000, 4000, 0, 0, 0, 0))
         vehicle.send(vehicle.mav.sys_status_encode(0, 0, 0, 0, 16000, 100, 87, 0, 0, 0, 0, 0, 0))
+        # its landed state before the position, from this thread: the fake's own 10 Hz EXTENDED_SYS_STATE may not have
+        # gone out yet on a loaded machine (the link is up from its first HEARTBEAT, sent before its thread starts)
+        vehicle.send(vehicle.mav.extended_sys_state_encode(0, vehicle.landed_state))
         # 1 m north, 2 m east, 0.5 m up of the vehicle's origin; moving 0.5 north, 0.25 west, 0.1 down
         vehicle.send(vehicle.local_position(1234, (1.0, 2.0, -0.5), (0.5, -0.25, 0.1)))
         assert wait_until(lambda: listener.telemetry, 5.0), "no telemetry"
