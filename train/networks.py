@@ -157,9 +157,14 @@ class GraphCritic(nn.Module):
         return self.head(torch.cat([pooled, per_world], dim=-1)).view(-1)
 
 
+def gaussian_log_prob(u: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """log N(u; mu, std) per dimension (not summed)."""
+    return -0.5 * ((u - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)
+
+
 def squashed_gaussian_log_prob(u: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
     """log pi(a) for a = tanh(u), u ~ N(mu, std): Gaussian log-density minus log|da/du|, summed over dims."""
-    log_normal = -0.5 * ((u - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)
+    log_normal = gaussian_log_prob(u, mu, std)
     # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
     log_det = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
     return (log_normal - log_det).sum(-1)

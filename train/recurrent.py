@@ -37,7 +37,7 @@ from torch import nn
 
 from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM, NeighbourGraph
 from swarmnav.train.config import FLAT_LAYOUTS
-from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN, squashed_gaussian_log_prob
+from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN, gaussian_log_prob, squashed_gaussian_log_prob
 
 SLOT_DIM = NODE_DIM + EDGE_DIM + 1
 ACTION_DIM = 3
@@ -177,7 +177,7 @@ class RecurrentGaussianActor(nn.Module):
         the Gaussian density of u itself, as the MAPPO reference (the environment's clip is not the policy's)."""
         if self.squash == "tanh":
             return squashed_gaussian_log_prob(u, mu, std)
-        return (-0.5 * ((u - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return gaussian_log_prob(u, mu, std).sum(-1)
 
     def deterministic_step(self, x, h, first):
         """The evaluation action: the mean, squashed: tanh(mu) or clip(mu, -1, 1)."""
