@@ -40,9 +40,9 @@ from swarmnav.train.recurrent import (
     flat_observation,
     flat_observation_dim,
 )
-from swarmnav.train.recurrent_policy import RecurrentPolicy
+from swarmnav.train.recurrent_policy import RecurrentPolicy, load_recurrent_actor
 from swarmnav.train.rmappo import RMAPPOTrainer
-from swarmnav.train.runner import PROGRESS_COLUMNS
+from swarmnav.train.runner import PROGRESS_COLUMNS, save_actor_file
 
 torch.set_num_threads(1)
 
@@ -225,6 +225,31 @@ def test_rmappo_action_squashes():
     torch.testing.assert_close(a_clip, mean.detach().clamp(-1, 1))
     with pytest.raises(ValueError, match="unknown action squash"):
         RecurrentGaussianActor(10, 8, "softsign")
+
+
+def test_rmappo_without_recurrence_is_the_mlp_alone_and_flies_from_its_actor_file(tmp_path, short_episodes):
+    """recurrence none (MAPPO's feed-forward base): no GRU weights, an output that neither the hidden state nor an
+    episode start changes, a sequence that is its steps; the actor file says so and evaluation builds the same net."""
+    short_episodes(max_steps=7)
+    t = small_rmappo(tmp_path, recurrence="none")
+    assert not any("gru" in name or "output_norm" in name for name in t.actor.state_dict())
+    assert not any("gru" in name for name in t.critic.state_dict())
+    x, first = torch.randn(6, t.obs_dim), torch.zeros(6)
+    with torch.no_grad():
+        mu, h = t.actor.step(x, torch.zeros(6, 64), first)
+        mu_other, _ = t.actor.step(x, torch.randn(6, 64), torch.ones(6))
+        seq, _ = t.actor.sequence(x.reshape(2, 3, -1), torch.zeros(2, 64), torch.zeros(2, 3))
+    torch.testing.assert_close(mu, mu_other)
+    torch.testing.assert_close(seq.reshape(6, 3), mu)
+    t.train(max_env_steps=2 * 4 * 30, progress_bar=False)
+    path = t.out_dir / "ff_actor.pt"
+    save_actor_file(t.actor, t.config, t.world_config(0), t.obs_dim, path)
+    actor, meta = load_recurrent_actor(path)
+    assert meta["recurrence"] == "none" and actor.core.recurrence == "none"
+    assert_same(params(actor), params(t.actor))
+    t.close()
+    with pytest.raises(ValueError, match="unknown recurrence"):
+        RecurrentGaussianActor(10, 8, "tanh", "lstm")
 
 
 def test_rmappo_resume_continues_exactly(tmp_path, short_episodes):

@@ -103,8 +103,10 @@ def test_world_plot_and_mission(tmp_path):
         (["eval", "--policy", "scripted:nope", "--episodes", "1"], "unknown scripted controller"),
         (["eval", "--policy", "missing.pt", "--episodes", "1"], "no such policy file"),
         (["eval", "--policy", "scripted:goto", "--actions", "sample"], "--actions sample: only a trained graph actor"),
-        (["eval", "--policy", "policies/ec-informappo-crash-ft/teacher.onnx", "--actions", "sample"],
-         "--actions sample: only a trained graph actor"),
+        (
+            ["eval", "--policy", "policies/ec-informappo-crash-ft/teacher.onnx", "--actions", "sample"],
+            "--actions sample: only a trained graph actor",
+        ),
         (["eval", "--policy", "scripted:goto", "--max-steps", "0"], "argument --max-steps: 0 is out of range"),
         # every config field is its own flag; the old spellings say which flag replaced them
         (["train", "--set", "entropy_coef=0", "--out", "x"], "--set is gone: use --entropy-coef 0"),

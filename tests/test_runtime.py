@@ -70,6 +70,7 @@ def test_runtime_imports_and_ticks_without_torch_or_pybullet(model, mission_file
         from swarmnav.runtime.mission import load_mission
         from swarmnav.runtime.wire import Telemetry
         import swarmnav.runtime.fly, swarmnav.cli
+        swarmnav.cli.build_parser()  # what `swarmnav fly` and `swarmnav bridge` parse their flags with
         m = load_mission({str(mission_file)!r})
         core = RuntimeCore(OnnxActor({str(model)!r}), m, list(m.vehicle_ids))
         for i, vid in enumerate(m.vehicle_ids):

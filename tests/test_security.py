@@ -595,7 +595,6 @@ def test_px4s_unsigned_whitelist_names_the_messages_pymavlink_knows():
     assert set(px4.SIGNING_ACCEPTED_UNSIGNED) == ids
 
 
-
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
 @pytest.mark.parametrize("dialect_name", ["common", "development"])
 def test_the_clocked_codec_frames_every_message_byte_for_byte_as_pymavlink(dialect_name, signed):

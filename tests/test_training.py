@@ -461,6 +461,8 @@ def test_every_committed_training_checkpoint_reads_its_config_into_the_parts():
                 assert read.pop("critic_input") == "central", path
             if checkpoint["algo"] == "rmappo" and "action_squash" not in stored:  # before the option: tanh
                 assert read.pop("action_squash") == "tanh", path
+            if checkpoint["algo"] == "rmappo" and "recurrence" not in stored:  # before the option: the GRU
+                assert read.pop("recurrence") == "gru", path
             assert read == stored, path
             continue
         if stored.get("progress_reward", "euclidean") != "euclidean":  # a reward swarmnav no longer has: refused

@@ -11,8 +11,14 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from swarmnav.runtime.errors import SwarmnavError
-from swarmnav.train.recurrent import ACTION_SQUASHES
-from swarmnav.train.config import FLAT_LAYOUTS, PPOConfig, TrainingWorldConfig, saved_config
+from swarmnav.train.config import (
+    ACTION_SQUASHES,
+    FLAT_LAYOUTS,
+    RECURRENCES,
+    PPOConfig,
+    TrainingWorldConfig,
+    saved_config,
+)
 from swarmnav.train.options import build, check_options, option, part
 
 
@@ -40,6 +46,9 @@ class RMAPPOConfig:
     action_squash: str = option("tanh", "how the Gaussian's draw u becomes the action: tanh, a = tanh(u) (as the graph "
                                 "actors); clip, a = clip(u, -1, 1) (the MAPPO reference's: the environment clips)",
                                 choices=ACTION_SQUASHES)  # fmt: skip
+    recurrence: str = option("gru", "what actor and critic remember: gru, a GRU cell after the MLP (MAPPO's "
+                             "use_recurrent_policy, the R of RMAPPO); none, the MLP alone (MAPPO's feed-forward base)",
+                             choices=RECURRENCES)  # fmt: skip
     torch_threads: int = option(1, "torch threads", low=1, high=256, speed=True)
     device: str = option("auto", "torch device: auto is CUDA when a GPU is present, else CPU (or cpu, cuda, cuda:N, "
                          "mps)", pattern=r"auto|cpu|cuda(:[0-9]+)?|mps", speed=True)  # fmt: skip

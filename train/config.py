@@ -17,6 +17,12 @@ GRAPH_ALGORITHMS = ("ec-informappo", "informappo")
 # The paper's baselines on the flat observation (train/baseline_config.py, docs/BASELINES.md).
 BASELINE_ALGORITHMS = ("rmappo", "rmaddpg", "rmatd3")
 FLAT_LAYOUTS = ("typed", "nearest")  # the baselines' flat observation (train/recurrent.py)
+# How RMAPPO's Gaussian draw u becomes the action: tanh (a = tanh(u), the graph actors' squash) or clip
+# (a = clip(u, -1, 1), the MAPPO reference's DiagGaussian with the environment clipping).
+ACTION_SQUASHES = ("tanh", "clip")
+# What RMAPPO's actor and critic remember: gru (MAPPO's use_recurrent_policy, the R of RMAPPO) or none (its
+# feed-forward MLP base: the same layers without the GRU cell).
+RECURRENCES = ("gru", "none")
 ALGORITHMS = GRAPH_ALGORITHMS + BASELINE_ALGORITHMS
 LR_SCHEDULES = ("constant", "curriculum", "stage")
 # A run that observed the stall memory (a 7th self feature, stall_horizon_s > 0): swarmnav no longer builds it.

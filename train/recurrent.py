@@ -36,14 +36,11 @@ import torch
 from torch import nn
 
 from swarmnav.runtime.graph import EDGE_DIM, NODE_DIM, SELF_DIM, NeighbourGraph
-from swarmnav.train.config import FLAT_LAYOUTS
+from swarmnav.train.config import ACTION_SQUASHES, FLAT_LAYOUTS, RECURRENCES
 from swarmnav.train.networks import LOG_STD_MAX, LOG_STD_MIN, gaussian_log_prob, squashed_gaussian_log_prob
 
 SLOT_DIM = NODE_DIM + EDGE_DIM + 1
 ACTION_DIM = 3
-# How RMAPPO's Gaussian draw u becomes the action: tanh (a = tanh(u), the graph actors' squash) or clip
-# (a = clip(u, -1, 1), the MAPPO reference's DiagGaussian with the environment clipping).
-ACTION_SQUASHES = ("tanh", "clip")
 
 
 def flat_observation_dim(k: int) -> int:
@@ -110,17 +107,25 @@ def _linear(in_dim: int, out_dim: int, gain: float) -> nn.Linear:
 
 
 class RecurrentCore(nn.Module):
-    """LayerNorm(input) -> 2 x (Linear, ReLU, LayerNorm) -> GRU cell -> LayerNorm; hidden (B, H)."""
+    """LayerNorm(input) -> 2 x (Linear, ReLU, LayerNorm) -> GRU cell -> LayerNorm; hidden (B, H).
 
-    def __init__(self, in_dim: int, hidden_dim: int = 64):
+    ``recurrence`` none leaves the GRU cell and its LayerNorm out (MAPPO's MLPBase): the features are the MLP's, and the
+    hidden state passes through unchanged, so the trainers and policies that carry one need no second path."""
+
+    def __init__(self, in_dim: int, hidden_dim: int = 64, recurrence: str = "gru"):
         super().__init__()
+        if recurrence not in RECURRENCES:
+            raise ValueError(f"unknown recurrence {recurrence!r}: one of {', '.join(RECURRENCES)}")
         self.hidden_dim = hidden_dim
+        self.recurrence = recurrence
         relu = math.sqrt(2)
         self.input_norm = nn.LayerNorm(in_dim)
         self.mlp = nn.Sequential(
             _linear(in_dim, hidden_dim, relu), nn.ReLU(), nn.LayerNorm(hidden_dim),
             _linear(hidden_dim, hidden_dim, relu), nn.ReLU(), nn.LayerNorm(hidden_dim),
         )  # fmt: skip
+        if recurrence == "none":
+            return
         self.gru = nn.GRUCell(hidden_dim, hidden_dim)
         for name, param in self.gru.named_parameters():
             if "weight" in name:
@@ -131,12 +136,17 @@ class RecurrentCore(nn.Module):
 
     def step(self, x: torch.Tensor, h: torch.Tensor, first: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One step: x (B, D), h (B, H), first (B,) 1.0 where an episode starts -> (features, new hidden)."""
-        h = self.gru(self.mlp(self.input_norm(x)), h * (1.0 - first)[:, None])
+        features = self.mlp(self.input_norm(x))
+        if self.recurrence == "none":
+            return features, h
+        h = self.gru(features, h * (1.0 - first)[:, None])
         return self.output_norm(h), h
 
     def sequence(self, x: torch.Tensor, h: torch.Tensor, first: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """T steps: x (B, T, D), h (B, H) entering step 0, first (B, T) -> (features (B, T, H), hidden after T)."""
         features = self.mlp(self.input_norm(x))
+        if self.recurrence == "none":
+            return features, h
         out = []
         for t in range(x.shape[1]):
             h = self.gru(features[:, t], h * (1.0 - first[:, t])[:, None])
@@ -146,14 +156,14 @@ class RecurrentCore(nn.Module):
 
 class RecurrentGaussianActor(nn.Module):
     """RMAPPO's actor: u ~ N(mu, exp(log_std)), mu from the recurrent core (as GraphActor's head), and the action
-    a = tanh(u) (``squash`` tanh) or clip(u, -1, 1) (clip)."""
+    a = tanh(u) (``squash`` tanh) or clip(u, -1, 1) (clip); ``recurrence`` none drops the core's GRU."""
 
-    def __init__(self, obs_dim: int, hidden_dim: int = 64, squash: str = "tanh"):
+    def __init__(self, obs_dim: int, hidden_dim: int = 64, squash: str = "tanh", recurrence: str = "gru"):
         super().__init__()
         if squash not in ACTION_SQUASHES:
             raise ValueError(f"unknown action squash {squash!r}: one of {', '.join(ACTION_SQUASHES)}")
         self.squash = squash
-        self.core = RecurrentCore(obs_dim, hidden_dim)
+        self.core = RecurrentCore(obs_dim, hidden_dim, recurrence)
         self.head = _linear(hidden_dim, ACTION_DIM, 0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), -0.5))
 
@@ -188,9 +198,9 @@ class RecurrentGaussianActor(nn.Module):
 class RecurrentValueCritic(nn.Module):
     """RMAPPO's value critic: V_i from the recurrent core over agent i's input (centralised, or its own observation)."""
 
-    def __init__(self, in_dim: int, hidden_dim: int = 64):
+    def __init__(self, in_dim: int, hidden_dim: int = 64, recurrence: str = "gru"):
         super().__init__()
-        self.core = RecurrentCore(in_dim, hidden_dim)
+        self.core = RecurrentCore(in_dim, hidden_dim, recurrence)
         self.head = _linear(hidden_dim, 1, 1.0)
 
     def step(self, x, h, first):

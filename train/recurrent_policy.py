@@ -43,6 +43,7 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
             "algo": payload["algo"], "hidden_dim": cfg["hidden_dim"], "k": cfg["k"], "obs_dim": flat_observation_dim(cfg["k"]),
             "flat_layout": cfg.get("flat_layout", "nearest"),
             "action_squash": cfg.get("action_squash", "tanh"),
+            "recurrence": cfg.get("recurrence", "gru"),
             "world": dataclasses.asdict(
                 scenario_config(stages[stage][0], uavs=payload["n_uavs"], placement=payload.get("placement"))
             ),
@@ -53,8 +54,9 @@ def load_recurrent_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
         meta = {k: v for k, v in payload.items() if k != "actor"}
         meta.setdefault("flat_layout", "nearest")  # actor files before the typed layout
         meta.setdefault("action_squash", "tanh")  # and before the clip squash
+        meta.setdefault("recurrence", "gru")  # and before the feed-forward option
     if meta["algo"] == "rmappo":
-        actor = RecurrentGaussianActor(meta["obs_dim"], meta["hidden_dim"], meta["action_squash"])
+        actor = RecurrentGaussianActor(meta["obs_dim"], meta["hidden_dim"], meta["action_squash"], meta["recurrence"])
     elif meta["algo"] in ("rmaddpg", "rmatd3"):
         actor = DeterministicRecurrentActor(meta["obs_dim"], meta["hidden_dim"])
     else:

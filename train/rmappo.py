@@ -75,9 +75,10 @@ class RMAPPOTrainer(RecurrentCurriculumTrainer):
         )  # fmt: skip
         self.n_agents = self.world_config(0).n_uavs  # the same in every stage
         self.obs_dim = flat_observation_dim(config.k)
-        self.actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim, config.action_squash).to(self.device)
+        actor = RecurrentGaussianActor(self.obs_dim, config.hidden_dim, config.action_squash, config.recurrence)
+        self.actor = actor.to(self.device)
         critic_dim = self.obs_dim * (self.n_agents if config.critic_input == "central" else 1)
-        self.critic = RecurrentValueCritic(critic_dim, config.hidden_dim).to(self.device)
+        self.critic = RecurrentValueCritic(critic_dim, config.hidden_dim, config.recurrence).to(self.device)
         self.value_norm = ValueNorm().to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.ppo.actor_lr, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.ppo.critic_lr, eps=1e-5)
