@@ -162,7 +162,7 @@ def cmd_replicate(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.only or []) - set(names))
     if unknown:
         raise SwarmnavError(f"--only: unknown system(s) {', '.join(unknown)}; choose from {', '.join(names)}")
-    replicate(args.runs, args.out, args.only)
+    replicate(args.runs, args.out, args.only, seed=args.seed)
     print(f"done: evaluations in {args.out}; `swarmnav table --runs {args.out} --out docs/RESULTS.md` writes Table 2")
     return 0
 
@@ -887,6 +887,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", default="runs/table2", help="folder of the training runs (checkpoints, logs)")
     p.add_argument("--out", default="policies/table2", help="folder of the shipped actors and their evaluations")
     p.add_argument("--only", nargs="+", metavar="SYSTEM", help="only these systems (names as in Table 2)")
+    p.add_argument("--seed", type=typed.seed, default=0,
+                   help="training seed: 0 is Table 2; another goes to <system>-seed<N> and its own rows")  # fmt: skip
     p.set_defaults(func=cmd_replicate)
 
     p = sub.add_parser("gate", help="the training world's A/B (crash vs fly-on, then three variants), resumable")

@@ -331,3 +331,9 @@ def test_the_gate_and_replicate_command_lines_are_the_options_they_mean(tmp_path
     assert arm.ppo.lr_schedule == walls.lr_schedule and (arm.compile, arm.update_procs, arm.rollout_procs) == (True, 2, 2)
     assert shipped.algo == "ec-informappo" and shipped.compile and shipped.rollout_procs == 2
     assert rmappo.algo == "rmappo" and "--compile" not in commands[2]
+    # a second training seed: its own run folder and seed; Table 2 (seed 0) stays where it is
+    replicate.train_system(tmp_path, replicate.SYSTEMS[2], seed=1)
+    second = build_parser().parse_args(commands[3])
+    assert (second.seed, second.out, second.algo) == (1, str(tmp_path / "informappo-seed1"), "informappo")
+    assert replicate.SYSTEMS[2].label(1) == "InforMAPPO (seed 1)" and replicate.SYSTEMS[2].label(0) == "InforMAPPO"
+    assert build_parser().parse_args(["replicate"]).seed == 0
