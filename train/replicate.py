@@ -15,7 +15,7 @@ are flown zero-shot). Each final actor is evaluated over 1000 episodes per scena
 paper's world, deterministic actions, with its system's name as the label; the actor and its three evaluation
 JSONs are copied to ``policies/table2/<system>/``. A finished step is never repeated; an interrupted run resumes.
 
-Table 2 is training seed 0. ``--seed S`` trains further seeds of the same systems (the issue's second seed of the
+Table 2 is training seed 0. ``--seed S`` trains further seeds of the same systems (for example a second seed of the
 EC-InforMAPPO / InforMAPPO pair): the run goes to ``<runs>/<system>-seed<S>``, the actor and its evaluations (the
 same 1000 episodes from seed 1,000,000) to ``<out>/<system>-seed<S>``, labelled "<system> (seed S)", so that
 `swarmnav table` lists each seed as its own row beside the paper's row of its system.
