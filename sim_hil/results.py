@@ -169,7 +169,7 @@ def is_result(e: dict) -> bool:
 
 
 def render_table(evaluations: list[dict]) -> str:
-    from swarmnav.sim_hil.table2 import render_table2, table2_cells
+    from swarmnav.sim_hil.table2 import render_seeds, render_table2, seed_cells, table2_cells
 
     evaluations = [e for e in evaluations if is_result(e)]
     rows: dict[str, dict[str, dict]] = {}
@@ -191,6 +191,7 @@ def render_table(evaluations: list[dict]) -> str:
     lines.extend(render_shipped(evaluations))
     lines.extend(render_shield(evaluations))
     lines.extend(render_claims(cells, replica_claim_pairs(cells), "## The paper's claims, on the Table 2 replica"))
+    lines.extend(render_seeds(seed_cells(evaluations)))
     lines.extend(render_claims(rows, claim_pairs(rows), "## The paper's claims, in the other worlds and runs"))
     lines.extend(render_return_scale(evaluations))
     lines.extend([

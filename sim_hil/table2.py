@@ -14,21 +14,31 @@ from the reward terms): compare success, collisions and their frequency, and ret
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
-from swarmnav.sim_hil.results import METRICS, PAPER_TABLE_2, SCENARIOS, is_sampled, shield_of
+from swarmnav.sim_hil.results import METRICS, ORDERING, PAPER_TABLE_2, SCENARIOS, is_sampled, render_claims, shield_of
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START
 
 TABLE2_SYSTEMS = ("RMADDPG", "RMATD3", "RMAPPO", "InforMAPPO", "EC-InforMAPPO", "EC-InforMAPPO-CL-3M-2M", "EC-InforMAPPO-CL")
 TABLE2_FIELDS = ("success_rate", "collision_rate", "collision_frequency", "average_return", "env_steps", "episodes", "seed")
 
 
+# A further training seed of a Table 2 system: `swarmnav replicate --seed N` labels its evaluations so.
+SEED_LABEL = re.compile(r"^(?P<system>.+) \(seed (?P<seed>[0-9]+)\)$")
+
+
 def is_table2_cell(e: dict) -> bool:
     """An evaluation of one of the seven systems in the paper's world from the evaluation seed, the policy alone and
     its mean actions."""
+    return e.get("label") in TABLE2_SYSTEMS and follows_table2_protocol(e)
+
+
+def follows_table2_protocol(e: dict) -> bool:
+    """Flown as a Table 2 cell is, whatever its label: the paper's world, the evaluation seed, the policy alone and
+    its mean actions."""
     return (
-        e.get("label") in TABLE2_SYSTEMS
-        and shield_of(e) == "off"
+        shield_of(e) == "off"
         and not is_sampled(e)
         and e.get("collision_model") == "crash"
         and e.get("boundary", "collision") == "collision"
@@ -93,6 +103,80 @@ def render_table2(cells: dict[str, dict[str, dict]]) -> list[str]:
             out.append(f"**not yet trained** (`swarmnav replicate --only {system}`)")
         lines.append("| " + " | ".join(out) + " |")
     lines.append("")
+    return lines
+
+
+def seed_cells(evaluations: list[dict]) -> dict[str, dict[int, dict[str, dict]]]:
+    """{system: {training seed: {scenario: evaluation}}} of the systems trained with more than one seed: seed 0 is the
+    Table 2 cell, seed N the evaluations labelled "<system> (seed N)" flown as Table 2's are (the most episodes
+    winning)."""
+    by_system: dict[str, dict[int, dict[str, dict]]] = {s: {0: row} for s, row in table2_cells(evaluations).items()}
+    for e in filter(follows_table2_protocol, evaluations):
+        m = SEED_LABEL.match(e.get("label", ""))
+        if not m or m["system"] not in TABLE2_SYSTEMS or int(m["seed"]) == 0:
+            continue
+        row = by_system.setdefault(m["system"], {}).setdefault(int(m["seed"]), {})
+        if e["scenario"] not in row or e["episodes"] > row[e["scenario"]]["episodes"]:
+            row[e["scenario"]] = e
+    return {system: dict(sorted(seeds.items())) for system, seeds in by_system.items() if len(seeds) > 1}
+
+
+def pooled(evaluations: list[dict]) -> dict:
+    """Several evaluations of one scenario as one: their episodes together, the rates weighted by episodes."""
+    episodes = sum(e["episodes"] for e in evaluations)
+    mean = lambda key: sum(e[key] * e["episodes"] for e in evaluations) / episodes  # noqa: E731
+    records = [x for e in evaluations for x in e.get("per_episode") or []]
+    return {"episodes": episodes, "success_rate": mean("success_rate"), "collision_rate": mean("collision_rate"),
+            "average_return": mean("average_return"), "per_episode": records if records else None}  # fmt: skip
+
+
+def seeds_text(seeds) -> str:
+    return "seeds " + ", ".join(str(s) for s in seeds)
+
+
+def render_seeds(seeds_of: dict[str, dict[int, dict[str, dict]]]) -> list[str]:
+    """Every training seed of the systems that have several, then the paper's claims between them seed by seed and
+    over the seeds' episodes together."""
+    if not seeds_of:
+        return []
+    lines = [
+        "## Table 2, training seeds",
+        "",
+        "The systems trained with more than one seed (`swarmnav replicate --seed N`; seed 0 is Table 2's row), each "
+        "evaluated as Table 2 is. Success / collision % per scenario.",
+        "",
+        "| system | training seed | " + " | ".join(f"{s} success / collision %" for s in SCENARIOS) + " |",
+        "|---|---|" + "---|" * len(SCENARIOS),
+    ]
+    for system, seeds in seeds_of.items():
+        for seed, row in seeds.items():
+            cells = [f"{row[s]['success_rate']:.1f} / {row[s]['collision_rate']:.1f}" if s in row else "-" for s in SCENARIOS]
+            lines.append(f"| {system} | {seed} | " + " | ".join(cells) + " |")
+    lines.append("")
+    rows: dict[str, dict[str, dict]] = {}
+    pairs: list[tuple[str, str, str]] = []
+    for better, worse in ORDERING:
+        common = sorted(set(seeds_of.get(better, {})) & set(seeds_of.get(worse, {})))
+        if len(common) < 2:
+            continue
+        for scenario in SCENARIOS:
+            if not all(scenario in seeds_of[s][n] for s in (better, worse) for n in common):
+                continue
+            for label in (better, worse):
+                for n in common:
+                    rows.setdefault(f"{label} (seed {n})", {})[scenario] = seeds_of[label][n][scenario]
+                together = pooled([seeds_of[label][n][scenario] for n in common])
+                rows.setdefault(f"{label} ({seeds_text(common)})", {})[scenario] = together
+            pairs += [(f"{better} (seed {n})", f"{worse} (seed {n})", scenario) for n in common]
+            pairs.append((f"{better} ({seeds_text(common)})", f"{worse} ({seeds_text(common)})", scenario))
+    claims = render_claims(rows, pairs, "### The paper's claims over the training seeds")
+    if claims:
+        note = (
+            "Between systems trained with the same seeds: seed by seed, then over all their episodes together (the "
+            "seeds' evaluations pooled). Pooling takes the episodes of every seed as one sample: with two seeds it "
+            "cannot measure how far training seeds differ, only whether a difference holds on both."
+        )
+        lines += claims[:2] + [note, ""] + claims[2:]
     return lines
 
 

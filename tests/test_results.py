@@ -323,3 +323,34 @@ def test_the_claims_are_judged_on_the_table_2_replica_too():
     assert claims["EC-InforMAPPO > InforMAPPO"][1:3] == ["hard", "90.0 vs 92.0 (94.9 vs 93.0)"]
     assert claims["EC-InforMAPPO-CL > EC-InforMAPPO"][2] == "95.0 vs 90.0 (97.0 vs 94.9)"
     assert table.index("## Table 2, replicated") < table.index("## The paper's claims, on the Table 2 replica")
+
+
+def seeded(label, scenario, arrived_per_episode):
+    """An evaluation with per-episode records: episode i has arrived_per_episode[i] of its 5 UAVs arrived, none collided."""
+    episodes = [{"seed": 1_000_000 + i, "arrived": [j < n for j in range(5)], "collisions": [0] * 5,
+                 "returns": [10.0 * n] * 5} for i, n in enumerate(arrived_per_episode)]  # fmt: skip
+    success = 100.0 * sum(arrived_per_episode) / (5 * len(arrived_per_episode))
+    return {**evaluation(label, scenario, success), "episodes": len(episodes), "per_episode": episodes,
+            "average_return": float(sum(10.0 * n for n in arrived_per_episode) / len(arrived_per_episode))}  # fmt: skip
+
+
+def test_a_second_training_seed_gets_its_rows_and_the_claims_seed_by_seed_and_pooled():
+    cells = [seeded("EC-InforMAPPO", "hard", [5] * 10), seeded("InforMAPPO", "hard", [4] * 10),
+             seeded("EC-InforMAPPO (seed 1)", "hard", [3] * 10), seeded("InforMAPPO (seed 1)", "hard", [4] * 10),
+             seeded("RMAPPO (seed 1)", "hard", [1] * 10)]  # fmt: skip  # RMAPPO has no seed 0: no seeds row
+    other_world = {**seeded("RMAPPO", "hard", [5] * 10), "label": "RMAPPO (seed 2)", "collision_model": "fly-on"}
+    table = render_table(cells + [other_world])
+    section = table.split("## Table 2, training seeds")[1].split("\n## ")[0]
+    rows = section.split("###")[0].splitlines()
+    seeds = [line.split(" | ")[:3] for line in rows if line.startswith("| ") and "---" not in line][1:]
+    assert seeds == [["| InforMAPPO", "0", "-"], ["| InforMAPPO", "1", "-"], ["| EC-InforMAPPO", "0", "-"],
+                     ["| EC-InforMAPPO", "1", "-"]]  # fmt: skip
+    claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in section.splitlines() if " > " in line}
+    assert list(claims) == ["EC-InforMAPPO (seed 0) > InforMAPPO (seed 0)", "EC-InforMAPPO (seed 1) > InforMAPPO (seed 1)",
+                            "EC-InforMAPPO (seeds 0, 1) > InforMAPPO (seeds 0, 1)"]  # fmt: skip
+    assert claims["EC-InforMAPPO (seed 0) > InforMAPPO (seed 0)"][2].startswith("100.0 vs 80.0")
+    assert claims["EC-InforMAPPO (seed 1) > InforMAPPO (seed 1)"][4] == "reversed"
+    pooled = claims["EC-InforMAPPO (seeds 0, 1) > InforMAPPO (seeds 0, 1)"]
+    assert pooled[2].startswith("80.0 vs 80.0 (94.9 vs 93.0)")  # 20 episodes each: (100 + 60) / 2 against 80
+    assert pooled[3:5] == ["1.0000", "no clear difference"]
+    assert "RMAPPO" not in section
