@@ -19,6 +19,7 @@ from swarmnav.train import runner as runner_module
 from swarmnav.train.baseline_config import RMADDPGConfig, RMAPPOConfig, RMATD3Config
 from swarmnav.train.checkpoint import load_actor
 from swarmnav.train.config import FLAT_LAYOUTS, Curriculum, MAPPOConfig, Stage
+from swarmnav.train.flat_actor_ab import ACTORS, DiagnosticTrainer, fly, load_arm, typed_flat
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.networks import squashed_gaussian_log_prob
 from swarmnav.train.offpolicy import (
@@ -250,6 +251,34 @@ def test_rmappo_without_recurrence_is_the_mlp_alone_and_flies_from_its_actor_fil
     t.close()
     with pytest.raises(ValueError, match="unknown recurrence"):
         RecurrentGaussianActor(10, 8, "tanh", "lstm")
+
+
+@pytest.mark.parametrize("actor", ACTORS)
+def test_the_flat_actor_ab_trains_rmappos_actor_on_its_observation_in_the_graph_trainer(tmp_path, short_episodes, actor):
+    """train/flat_actor_ab.py: the graph trainer's inputs, flattened, are exactly RMAPPO's typed observation; each arm's
+    actor trains; its files are refused by the tools that load actors."""
+    short_episodes(max_steps=7)
+    config = build(MAPPOConfig, n_worlds=4, buffer_size=4 * 30 * 2, minibatch_size=40, ppo_epochs=2, k=8)
+    t = DiagnosticTrainer(config, Curriculum("t", (Stage("easy", 2 * 4 * 30),)), 0, tmp_path, n_uavs=2, actor=actor,
+                          hidden_dim=16)  # fmt: skip
+    t._open_stage(0)
+    inputs = t._tensors(t.graph)
+    np.testing.assert_array_equal(typed_flat(*inputs, n_agents=2).numpy(), flat_observation(t.graph, "typed").reshape(8, -1))
+    before = params(t.actor)
+    t.train(progress_bar=False)
+    assert any(not torch.equal(before[name], value) for name, value in t.actor.state_dict().items())
+    t.close()
+    loaded, steps = load_arm(tmp_path / "actor.pt", actor, 8, 2)
+    assert steps == t.progress.env_steps
+    assert_same(params(loaded), params(t.actor))
+    flown = fly(loaded, "easy", 3, k=8, n_uavs=2)  # every UAV's flight, its nearest approach recorded once
+    assert flown["flights"] == 6
+    assert abs(sum(flown["rates_percent"].values()) - 100.0) < 1e-6
+    if actor == "graph":  # the control is EC-InforMAPPO's own actor, in its own file
+        return
+    for name in ("actor.pt", "checkpoint.pt"):
+        with pytest.raises(SwarmnavError, match="not a swarmnav"):
+            load_actor(tmp_path / name)
 
 
 def test_rmappo_resume_continues_exactly(tmp_path, short_episodes):
