@@ -19,7 +19,7 @@ from swarmnav.train import runner as runner_module
 from swarmnav.train.baseline_config import RMADDPGConfig, RMAPPOConfig, RMATD3Config
 from swarmnav.train.checkpoint import load_actor
 from swarmnav.train.config import FLAT_LAYOUTS, Curriculum, MAPPOConfig, Stage
-from swarmnav.train.flat_actor_ab import ACTORS, DiagnosticTrainer, fly, load_arm, typed_flat
+from swarmnav.train.flat_actor_ab import ACTORS, DiagnosticTrainer, arm_file, fly, load_arm, typed_flat
 from swarmnav.train.mappo import MAPPOTrainer
 from swarmnav.train.networks import squashed_gaussian_log_prob
 from swarmnav.train.offpolicy import (
@@ -268,7 +268,7 @@ def test_the_flat_actor_ab_trains_rmappos_actor_on_its_observation_in_the_graph_
     t.train(progress_bar=False)
     assert any(not torch.equal(before[name], value) for name, value in t.actor.state_dict().items())
     t.close()
-    loaded, steps = load_arm(tmp_path / "actor.pt", actor, 8, 2)
+    loaded, steps = load_arm(arm_file(tmp_path, actor), actor, 8, 2)
     assert steps == t.progress.env_steps
     assert_same(params(loaded), params(t.actor))
     flown = fly(loaded, "easy", 3, k=8, n_uavs=2)  # every UAV's flight, its nearest approach recorded once
@@ -276,7 +276,8 @@ def test_the_flat_actor_ab_trains_rmappos_actor_on_its_observation_in_the_graph_
     assert abs(sum(flown["rates_percent"].values()) - 100.0) < 1e-6
     if actor == "graph":  # the control is EC-InforMAPPO's own actor, in its own file
         return
-    for name in ("actor.pt", "checkpoint.pt"):
+    assert not (tmp_path / "actor.pt").exists()  # every actor.pt is one `swarmnav eval` flies
+    for name in ("arm.pt", "checkpoint.pt"):
         with pytest.raises(SwarmnavError, match="not a swarmnav"):
             load_actor(tmp_path / name)
 

@@ -17,8 +17,9 @@ is replaced (``graph`` keeps EC-InforMAPPO's own, the control), by one of:
   a masked mean over the slots, then the graph actor's head on [that, self features]. The graph actor with its
   attention replaced by a mean: entities share weights, but none is weighed against another.
 
-An arm is not resumable (it takes minutes). But for ``graph``'s, an arm's actor.pt and checkpoint.pt hold its actor
-only, under a kind of their own, which `swarmnav eval`, `export` and `train --resume` refuse in one line. Each arm
+An arm is not resumable (it takes minutes). But for ``graph`` (whose files are `swarmnav train`'s), an arm's actor
+file is arm.pt and its checkpoint.pt holds that actor only, under a kind of their own, which `swarmnav eval`, `export`
+and `train --resume` refuse in one line. Each arm
 writes its progress.csv (the training columns of every run): compare the arms' training success and collisions at the
 same env steps (docs/BASELINES.md).
 """
@@ -117,8 +118,11 @@ class DiagnosticTrainer(MAPPOTrainer):
                 "actor": self.actor.state_dict()}  # fmt: skip
 
     def save_actor(self, path: Path) -> Path:
+        """graph's actor file as `swarmnav train` writes it; any other arm's as arm.pt (arm_stage0_easy.pt, ...): every
+        actor.pt of the project is one `swarmnav eval` flies."""
         if self.actor_kind == "graph":
             return super().save_actor(path)
+        path = path.with_name(path.name.replace("actor", "arm", 1))
         save_atomic(self._payload(), path)
         return path
 
@@ -195,7 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     config = MAPPOConfig()  # compile off, one process each for rollout and update: the actor is not GraphActor
     if args.fly_only:
         try:
-            actor, steps = load_arm(Path(args.out) / "actor.pt", args.actor, config.k, scenario_config(args.scenario).n_uavs)
+            n_uavs = scenario_config(args.scenario).n_uavs
+            actor, steps = load_arm(arm_file(Path(args.out), args.actor), args.actor, config.k, n_uavs)
         except SwarmnavError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -219,8 +224,13 @@ def write_fly(args: argparse.Namespace, actor: nn.Module, env_steps: int) -> int
     return 0
 
 
+def arm_file(out: Path, kind: str) -> Path:
+    """Where an arm trained into ``out`` left its final actor."""
+    return out / ("actor.pt" if kind == "graph" else "arm.pt")
+
+
 def load_arm(path: Path, kind: str, k: int, n_agents: int) -> tuple[nn.Module, int]:
-    """An arm's trained actor and its env steps, from the actor.pt it wrote."""
+    """An arm's trained actor and its env steps, from the file it wrote (arm_file)."""
     if kind == "graph":
         actor, meta = load_actor(path)
         return actor, int(meta.get("trained_env_steps", 0))
