@@ -47,13 +47,17 @@ def follows_table2_protocol(e: dict) -> bool:
     )
 
 
+def keep_most_episodes(row: dict[str, dict], e: dict) -> None:
+    """Put e in its scenario's place of row unless an evaluation with at least as many episodes is there."""
+    if e["scenario"] not in row or e["episodes"] > row[e["scenario"]]["episodes"]:
+        row[e["scenario"]] = e
+
+
 def table2_cells(evaluations: list[dict]) -> dict[str, dict[str, dict]]:
     """{system: {scenario: evaluation}} of the Table 2 cells found, the most episodes winning."""
     cells: dict[str, dict[str, dict]] = {}
     for e in filter(is_table2_cell, evaluations):
-        row = cells.setdefault(e["label"], {})
-        if e["scenario"] not in row or e["episodes"] > row[e["scenario"]]["episodes"]:
-            row[e["scenario"]] = e
+        keep_most_episodes(cells.setdefault(e["label"], {}), e)
     return {system: cells[system] for system in TABLE2_SYSTEMS if system in cells}
 
 
@@ -115,9 +119,7 @@ def seed_cells(evaluations: list[dict]) -> dict[str, dict[int, dict[str, dict]]]
         m = SEED_LABEL.match(e.get("label", ""))
         if not m or m["system"] not in TABLE2_SYSTEMS or int(m["seed"]) == 0:
             continue
-        row = by_system.setdefault(m["system"], {}).setdefault(int(m["seed"]), {})
-        if e["scenario"] not in row or e["episodes"] > row[e["scenario"]]["episodes"]:
-            row[e["scenario"]] = e
+        keep_most_episodes(by_system.setdefault(m["system"], {}).setdefault(int(m["seed"]), {}), e)
     return {system: dict(sorted(seeds.items())) for system, seeds in by_system.items() if len(seeds) > 1}
 
 

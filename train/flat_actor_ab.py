@@ -43,7 +43,8 @@ from swarmnav.train.checkpoint import load_actor, read_payload, save_atomic
 from swarmnav.train.config import MAPPOConfig, curriculum_preset
 from swarmnav.train.mappo import MAPPOTrainer, losses_function, policy_and_value_function
 from swarmnav.train.networks import INIT_LOG_STD, LOG_STD_MAX, LOG_STD_MIN, _mlp
-from swarmnav.train.recurrent import ACTION_DIM, RecurrentCore, _linear, _typed_slots, flat_observation_dim
+from swarmnav.train.policy import actor_mean, squashed_actions
+from swarmnav.train.recurrent import ACTION_DIM, RecurrentCore, _linear, flat_observation, flat_observation_dim
 
 ACTORS = ("graph", "flat", "flat-tanh", "pooled")
 # The arms' actor and checkpoint files have a kind of their own: every other tool refuses them in one line.
@@ -54,13 +55,11 @@ VALIDATION_SEED = 1_500_000  # the gate's validation episodes: neither training 
 def typed_flat(self_features, node_features, edge_features, mask, n_agents: int) -> torch.Tensor:
     """The typed flat observation (train/recurrent.py:flat_observation) of a batch of graph inputs whose agents of one
     world are adjacent, (W * n_agents, 6 + 22 K)."""
-    m = mask.detach().cpu().numpy().astype(bool)
-    node = node_features.detach().cpu().numpy()
-    rows, k = m.shape
-    slots = np.concatenate([node, edge_features.detach().cpu().numpy(), m[..., None].astype(np.float32)], axis=-1)
-    shape = (rows // n_agents, n_agents, k)
-    typed = _typed_slots(slots.reshape(shape + (-1,)), node.reshape(shape + (-1,)), m.reshape(shape))
-    flat = np.concatenate([self_features.detach().cpu().numpy(), typed.reshape(rows, -1)], axis=-1)
+    rows, k = mask.shape
+    shape = (rows // n_agents, n_agents)
+    arrays = (x.detach().cpu().numpy() for x in (self_features, node_features, edge_features, mask))
+    graph = NeighbourGraph(*(a.reshape(shape + a.shape[1:]) for a in arrays))
+    flat = flat_observation(graph, "typed").reshape(rows, -1)
     return torch.from_numpy(flat).to(self_features.device)
 
 
@@ -154,13 +153,10 @@ class ApproachPolicy:
             self._nearest[w] = np.inf
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
-        x = graph.as_inputs()
         d = np.sqrt((graph.self_features[..., :3] ** 2).sum(-1))  # (worlds, UAVs)
         self._nearest = d if self._nearest is None else np.minimum(self._nearest, d)
-        inputs = (torch.from_numpy(x[n]) for n in ("self_features", "node_features", "edge_features", "mask"))
         with torch.no_grad():
-            mu = self.actor(*inputs)
-        return torch.tanh(mu).numpy().astype(np.float64).reshape(graph.self_features.shape[:-1] + (3,))
+            return squashed_actions(actor_mean(self.actor, graph), graph)
 
 
 def fly(actor: nn.Module, scenario: str, episodes: int, seed: int = VALIDATION_SEED, *, k: int = DEFAULT_K,

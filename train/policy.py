@@ -27,9 +27,19 @@ class TorchPolicy:
         self._generator = torch.Generator().manual_seed(int(seed)) if actions == "sample" else None
 
     def act(self, graph: NeighbourGraph) -> np.ndarray:
-        x = graph.as_inputs()
         with torch.no_grad():
-            mu = self.actor(*(torch.from_numpy(x[n]) for n in ("self_features", "node_features", "edge_features", "mask")))
+            mu = actor_mean(self.actor, graph)
             if self._generator is not None:
                 mu = mu + self.actor.std() * torch.randn(mu.shape, generator=self._generator, dtype=mu.dtype)
-        return torch.tanh(mu).numpy().astype(np.float64).reshape(graph.self_features.shape[:-1] + (3,))
+        return squashed_actions(mu, graph)
+
+
+def actor_mean(actor: torch.nn.Module, graph: NeighbourGraph) -> torch.Tensor:
+    """A graph actor's pre-tanh mean mu on every agent of the graph, (agents, 3)."""
+    x = graph.as_inputs()
+    return actor(*(torch.from_numpy(x[n]) for n in ("self_features", "node_features", "edge_features", "mask")))
+
+
+def squashed_actions(u: torch.Tensor, graph: NeighbourGraph) -> np.ndarray:
+    """a = tanh(u) in the graph's (..., N, 3) shape, float64 as the world takes it."""
+    return torch.tanh(u).numpy().astype(np.float64).reshape(graph.self_features.shape[:-1] + (3,))
