@@ -1,10 +1,12 @@
 """DAgger distillation of a trained actor into a smaller student with the same graph contract.
 
 Each round the student flies the world (all three scenarios; the teacher flies the first
-round), the teacher labels every observation with its deterministic action tanh(mu), the
-labelled observations join the dataset, and the student fits the whole dataset by MSE on
-the action (as rsl_rl's distillation does). Rounds continue until ``steps`` env steps
-have been flown. The options are DistillConfig's (export/distill_config.py).
+round), the teacher labels every observation with its deterministic action tanh(mu) (with
+``shield="cbf"``: that action through the runtime's safety shield, the shielded teacher being
+the expert), the labelled observations join the dataset, and the student fits the whole
+dataset by MSE on the action (as rsl_rl's distillation does). Rounds continue until ``steps``
+env steps have been flown. ``student_init="teacher"`` starts the student as a copy of the
+teacher instead of fresh weights. The options are DistillConfig's (export/distill_config.py).
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ import torch
 from swarmnav.export.distill_config import SCENARIOS, DistillConfig
 from swarmnav.export.onnx_export import sha256_of
 from swarmnav.runtime.actor import INPUT_NAMES
+from swarmnav.runtime.errors import SwarmnavError
+from swarmnav.runtime.shield import ShieldCounters
+from swarmnav.sim_hil.evaluate import shield_actions, world_shield
 from swarmnav.sim_hil.scenario import EVALUATION_SEED_START, LEGACY_PLACEMENT, scenario_config
 from swarmnav.sim_hil.world import BatchedWorld
 from swarmnav.train.checkpoint import ACTOR_KIND, load_actor, save_atomic
@@ -35,6 +40,12 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
     k = int(meta["k"])
     tied = meta["algo"] == "informappo"
     student = GraphActor(cfg.hidden_dim, cfg.gnn_layers, tied_edge=tied, heads=cfg.attention_heads)
+    if cfg.student_init == "teacher":
+        shape = (int(meta["hidden_dim"]), int(meta["gnn_layers"]), int(meta.get("attention_heads", 1)))
+        if shape != (cfg.hidden_dim, cfg.gnn_layers, cfg.attention_heads):
+            raise SwarmnavError(f"--student-init teacher: the student must have the teacher's shape (--hidden-dim "
+                                f"{shape[0]} --gnn-layers {shape[1]} --attention-heads {shape[2]})")  # fmt: skip
+        student.load_state_dict(teacher.state_dict())
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     data: dict[str, list[np.ndarray]] = {n: [] for n in (*INPUT_NAMES, "target")}
@@ -46,6 +57,8 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
               for s in SCENARIOS}  # fmt: skip
     graphs = {s: w.reset([int(rng.integers(0, EVALUATION_SEED_START)) for _ in range(counts[s])])
               for s, w in worlds.items()}  # fmt: skip
+    shields = {s: world_shield(w.config) for s, w in worlds.items()} if cfg.shield == "cbf" else None
+    interventions = ShieldCounters()
 
     def fit(epochs: int) -> tuple[int, float]:
         """``epochs`` passes over everything labelled so far; the dataset size and the mean minibatch MSE."""
@@ -73,6 +86,10 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
                     inputs = graphs[scenario].as_inputs()
                     with torch.no_grad():
                         label = torch.tanh(teacher(*_obs_tensors(inputs))).numpy()
+                        if shields is not None:  # the shielded teacher is the expert: what it would fly here
+                            shape = (counts[scenario], -1, 3)
+                            label = shield_actions(shields[scenario], world, label.reshape(shape), interventions)
+                            label = label.reshape(-1, 3).astype(np.float32)
                         act = label if pilot is teacher else torch.tanh(student(*_obs_tensors(inputs))).numpy()
                     for n in INPUT_NAMES:
                         data[n].append(inputs[n])
@@ -81,7 +98,8 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
                     flown += counts[scenario]
             flying = time.perf_counter() - started
             size, mse = fit(cfg.epochs_per_round)
-            log(f"round {round_ + 1}/{cfg.rounds}: {size:,} labelled observations, action MSE {mse:.5f} "
+            changed = f", the shield changed {interventions.as_dict()['interventions']:,} labels" if shields else ""
+            log(f"round {round_ + 1}/{cfg.rounds}: {size:,} labelled observations, action MSE {mse:.5f}{changed} "
                 f"(flying {flying:.0f} s, fitting {time.perf_counter() - started - flying:.0f} s)")  # fmt: skip
     finally:
         for w in worlds.values():
@@ -107,6 +125,9 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
         "distill_epochs": cfg.rounds * cfg.epochs_per_round,
         "distill_lr": [cfg.lr, cfg.lr],  # [first, last]: constant
         "distill_placement": placement,
+        "distill_seed": cfg.seed,
+        "distill_shield": cfg.shield,
+        "distill_student_init": cfg.student_init,
     }
     if "schema" not in payload:
         from swarmnav.runtime.graph import GRAPH_SCHEMA_VERSION

@@ -28,6 +28,12 @@ class DistillConfig:
     seed: int = option(0, "seed of the student's weights and of the worlds flown", low=0, high=MAX_SEED)
     placement: str | None = option(None, "obstacle placement of the worlds flown; unset: the teacher's",
                                    choices=PLACEMENTS)  # fmt: skip
+    shield: str = option("off", "cbf: the teacher's labels are its actions through the runtime's safety shield "
+                         "(docs/FLIGHT.md), so the student learns what the shielded teacher flies; off: the teacher's "
+                         "own", choices=("off", "cbf"))  # fmt: skip
+    student_init: str = option("fresh", "teacher: the student starts as a copy of the teacher (its shape: "
+                               "--hidden-dim, --gnn-layers and --attention-heads as the teacher's); fresh: new "
+                               "weights", choices=("fresh", "teacher"))  # fmt: skip
 
     def __post_init__(self) -> None:
         check_options(self)

@@ -6,10 +6,10 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
-FLOWN_POLICY_FOLDER = "ec-informappo-crash-ft"
-# The teacher's own ONNX export: its distilled student lost 2.4 points of success on hard (docs/EXPORT.md), and at
-# this size both cost the same per inference, where onnxruntime's per-call overhead dominates.
-FLOWN_POLICY_FILE = "teacher.onnx"
+FLOWN_POLICY_FOLDER = "ec-informappo-shield-distilled"
+# A student of the teacher's own size that learned the runtime shield's corrections over rounds of DAgger
+# (docs/EXPORT.md, "Learning the shield"); actor.pt beside it is the round's teacher.
+FLOWN_POLICY_FILE = "student.onnx"
 
 
 def shipped_policy(folder: str = FLOWN_POLICY_FOLDER, name: str = FLOWN_POLICY_FILE) -> Path:

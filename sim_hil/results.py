@@ -159,8 +159,10 @@ def is_sampled(e: dict) -> bool:
 
 
 def shield_of(e: dict) -> str:
-    """The runtime's safety shield the evaluation flew behind ("off": the policy alone)."""
-    return (e.get("shield") or {}).get("mode", "off")
+    """The runtime's safety shield the evaluation flew behind ("off": the policy alone). `swarmnav eval` writes
+    {"mode": ..., counters}, `swarmnav sil` the mode alone."""
+    shield = e.get("shield") or "off"
+    return shield if isinstance(shield, str) else shield.get("mode", "off")
 
 
 def is_result(e: dict) -> bool:
@@ -270,9 +272,10 @@ def render_shipped(evaluations: list[dict]) -> list[str]:
     lines = [
         "## The shipped policy",
         "",
-        f"policies/{FLOWN_POLICY_FOLDER}/: its teacher (actor.pt) and the ONNX file `swarmnav sil` flies "
-        f"({FLOWN_POLICY_FILE}) through the runtime, Zenoh, the bridges and the simulated MAVLink vehicles "
-        "(docs/FLIGHT.md), each evaluated in process on the same episodes, and SIL runs of that file. It was trained "
+        f"policies/{FLOWN_POLICY_FOLDER}/: the ONNX file `swarmnav sil` flies ({FLOWN_POLICY_FILE}) through the "
+        "runtime, Zenoh, the bridges and the simulated MAVLink vehicles (docs/FLIGHT.md), the torch actor it was "
+        "exported from and, where it was distilled, its teacher (actor.pt), each evaluated in process on the same "
+        "episodes, and SIL runs of that file. It was trained "
         "longer than the paper's 5M env steps (docs/TRAINING.md); the paper's column is EC-InforMAPPO-CL, the policy "
         "alone: rows behind the shield (docs/FLIGHT.md) are the runtime's safety filter on top. Rows in the paper's "
         "world first.",
@@ -285,7 +288,7 @@ def render_shipped(evaluations: list[dict]) -> list[str]:
         world = split_mark(row_label({**e, "label": "-"}))[1].replace("] [", ", ").strip(" []") or "the paper's"
         p = paper.get(e["scenario"])
         timeout = f"{e['timeout_rate']:.1f}" if "timeout_rate" in e else "-"
-        shield = (e.get("shield") or {}).get("mode", "off")
+        shield = shield_of(e)
         flown = role if shield == "off" else f"{role} behind the {shield} shield"
         lines.append(
             f"| {flown} | {world} | {e['scenario']} | {e['episodes']} | {e['success_rate']:.1f} | "
@@ -479,6 +482,11 @@ def _world_of(e: dict) -> tuple:
     return (e["scenario"], placement_of(e), e.get("seed"))
 
 
+def _flown_as(e: dict) -> tuple:
+    """What else decides the episodes' outcomes besides the scenarios: the collision model, the walls, the shield."""
+    return (collision_model_of(e), e.get("boundary", "collision"), shield_of(e))
+
+
 def _rates(e: dict) -> str:
     return f"{e['success_rate']:.1f} / {e['collision_rate']:.1f}"
 
@@ -491,7 +499,7 @@ def render_distillation(evaluations: list[dict]) -> list[str]:
         key = policy_key(e)
         run, name = key.split("/", 1)
         if name in roles and "clock" not in e and not is_sampled(e):
-            groups.setdefault((run, *_world_of(e)), {})[roles[name]] = e
+            groups.setdefault((run, *_world_of(e), *_flown_as(e)), {})[roles[name]] = e
     rows = [(k, g) for k, g in groups.items() if "teacher" in g and "student" in g]
     if not rows:
         return []
@@ -507,7 +515,8 @@ def render_distillation(evaluations: list[dict]) -> list[str]:
         "| ONNX vs torch: episodes that differ |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for (run, scenario, placement, _seed), g in sorted(rows, key=lambda r: (r[0][0], r[0][2], SCENARIOS.index(r[0][1]))):
+    for (run, scenario, placement, *_), g in sorted(rows, key=lambda r: (r[0][0], r[0][2], SCENARIOS.index(r[0][1]),
+                                                                         r[0][4:])):  # fmt: skip
         t, st, onnx = g["teacher"], g["student"], g.get("onnx")
         delta = st["success_rate"] - t["success_rate"]
         parity = differing_episodes(onnx, st) if onnx else None
@@ -546,7 +555,7 @@ def render_sil_agreement(evaluations: list[dict]) -> list[str]:
     ]
     for e in sorted(sil, key=lambda e: (policy_key(e), placement_of(e), e["clock"])):
         refs = [r for r in evaluations if r is not e and policy_key(r) == policy_key(e) and _world_of(r)[:2] == _world_of(e)[:2]
-                and not is_sampled(r)]
+                and _flown_as(r) == _flown_as(e) and not is_sampled(r)]  # fmt: skip
         refs = [r for r in refs if "clock" not in r or (e["clock"] == "realtime" and r["clock"] == "lockstep")]
         compared = []
         for r in sorted(refs, key=lambda r: "clock" in r):

@@ -230,6 +230,39 @@ def test_distillation_fits_the_teacher_and_records_its_rounds(fresh_actor, tmp_p
     assert fitted < 0.5 * fresh
 
 
+def test_a_student_started_from_the_teacher_learns_only_where_the_shield_changed_its_action(fresh_actor, tmp_path, capsys):
+    """--student-init teacher: the student starts as the teacher. Taught by the teacher itself it has nothing to learn
+    (every label is its own action, the loss and its gradients 0); taught by the shielded teacher (--shield cbf) it
+    learns the shield's corrections, which the log counts."""
+    teacher_pt, _ = fresh_actor
+    teacher, _ = load_actor(teacher_pt)
+    common = ["--teacher", str(teacher_pt), "--hidden-dim", "64", "--student-init", "teacher", "--steps", "4800",
+              "--rounds", "2"]  # fmt: skip
+    assert main(["distill", *common, "--out", str(tmp_path / "plain.pt")]) == 0
+    assert "shield" not in capsys.readouterr().out
+    plain, meta = load_actor(tmp_path / "plain.pt")
+    assert meta["distill_shield"] == "off" and meta["distill_student_init"] == "teacher"
+    for name, value in teacher.state_dict().items():
+        assert torch.equal(plain.state_dict()[name], value), name
+    assert main(["distill", *common, "--shield", "cbf", "--out", str(tmp_path / "shielded.pt")]) == 0
+    changed = [int(line.split("the shield changed ")[1].split(" ")[0].replace(",", ""))
+               for line in capsys.readouterr().out.splitlines() if "the shield changed" in line]  # fmt: skip
+    assert len(changed) == 2 and 0 < changed[0] <= changed[1]
+    shielded, meta = load_actor(tmp_path / "shielded.pt")
+    assert meta["distill_shield"] == "cbf"
+    assert any(not torch.equal(shielded.state_dict()[n], v) for n, v in teacher.state_dict().items())
+
+
+def test_a_student_started_from_the_teacher_must_have_its_shape(fresh_actor, tmp_path, capsys):
+    teacher_pt, _ = fresh_actor
+    # the student's default width is 20, the teacher's 64
+    assert main(["distill", "--teacher", str(teacher_pt), "--out", str(tmp_path / "s.pt"), "--student-init", "teacher",
+                 "--steps", "4800", "--rounds", "2"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert "must have the teacher's shape (--hidden-dim 64" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "s.pt").exists()
+
+
 @pytest.mark.parametrize(("steps", "rounds", "message"), [("960", "0", "--rounds: 0 is out of range"),
                                                           ("40", "2", "cannot fill 2 rounds")])  # fmt: skip
 def test_distillation_refuses_impossible_settings_in_one_line(fresh_actor, tmp_path, capsys, steps, rounds, message):

@@ -226,22 +226,35 @@ def test_distillation_and_sil_sections_count_the_episodes_that_end_differently()
     teacher = flown("/abs/policies/run-a/actor.pt", "T", seeds)
     student = flown("policies/run-a/student.pt", "S", seeds)
     onnx = flown("policies/run-a/student.onnx", "S (ONNX)", flipped)
-    lockstep = flown("policies/run-a/student.onnx", "SIL lockstep", seeds, clock="lockstep",
+    # `swarmnav sil` writes the shield's mode alone
+    lockstep = flown("policies/run-a/student.onnx", "SIL lockstep", seeds, clock="lockstep", shield="off",
                      setpoint_latency={"median_us": 2500.0, "p99_us": 7000.0})  # fmt: skip
     first_four = dict(list(flipped.items())[:4])
     realtime = flown("policies/run-a/student.onnx", "SIL realtime", first_four, clock="realtime")
     other_world = flown("policies/run-a/student.onnx", "other", seeds, placement="uniform")
-    table = render_table([teacher, student, onnx, lockstep, realtime, other_world])
+    shielded = [flown(f"policies/run-a/{name}", "shielded", flipped, shield={"mode": "cbf"})
+                for name in ("student.pt", "student.onnx")]  # fmt: skip
+    table = render_table([teacher, student, onnx, lockstep, realtime, other_world, *shielded])
     distil = table.split("## Distillation")[1].split("##")[0]
     assert row(distil, "run-a")[1:4] == ["hard", "box", "10"]
     assert row(distil, "run-a")[-1] == "1 of 10 |"  # ONNX against student.pt on the same seeds
+    assert sum(line.startswith("| run-a |") for line in distil.splitlines()) == 1  # the shielded pair has no teacher
     sil = [line.split(" | ") for line in table.split("## SIL against")[1].splitlines() if line.startswith("| ")][1:]
     by = {(r[0], r[4]): r for r in sil}
-    assert by[("| lockstep, run-a/student.onnx", "in-process eval")][6] == "1 of 10"  # the uniform eval is not used
+    assert by[("| lockstep, run-a/student.onnx", "in-process eval")][6] == "1 of 10"  # nor the uniform or shielded
+    assert sum(r[0] == "| lockstep, run-a/student.onnx" for r in sil) == 1
     assert by[("| lockstep, run-a/student.onnx", "in-process eval")][7] == "2.50 / 7.00 |"
     assert by[("| realtime, run-a/student.onnx", "SIL lockstep")][6] == "1 of 4"
     assert by[("| realtime, run-a/student.onnx", "in-process eval")][6] == "0 of 4"
     assert by[("| realtime, run-a/student.onnx", "in-process eval")][7] == "- |"  # no latency recorded
+
+
+def test_the_shield_is_read_from_eval_and_from_sil_reports():
+    """`swarmnav eval` writes {"mode": ..., counters}, `swarmnav sil` the mode alone; reports before either: off."""
+    from swarmnav.sim_hil.results import shield_of
+
+    assert shield_of({"shield": {"mode": "cbf", "interventions": 3}}) == "cbf" == shield_of({"shield": "cbf"})
+    assert shield_of({"shield": {"mode": "off"}}) == "off" == shield_of({"shield": "off"}) == shield_of({})
 
 
 def test_a_system_not_trained_yet_is_a_row_that_says_so_beside_the_papers_figures():

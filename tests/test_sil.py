@@ -82,6 +82,8 @@ def test_the_main_job_runs_with_no_arguments_but_the_episode_count(tmp_path):
     data = json.loads(out.read_text())
     reference = in_process(DEFAULT_POLICY, "hard", 2, 1_000_000)
     assert data["interrupted"] is False and data["episodes"] == 2 and data["scenario"] == "hard"
+    # the world it flew, as eval records it: `swarmnav table` marks and compares reports by it
+    assert (data["collision_model"], data["boundary"], data["shield"]) == ("crash", "collision", "off")
     for key in ("success_rate", "collision_rate", "collision_frequency"):
         assert data[key] == reference.summary[key], key
     assert data["average_return"] == pytest.approx(reference.summary["average_return"], rel=2e-3)
