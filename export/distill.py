@@ -87,8 +87,8 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
                     with torch.no_grad():
                         label = torch.tanh(teacher(*_obs_tensors(inputs))).numpy()
                         if shields is not None:  # the shielded teacher is the expert: what it would fly here
-                            shape = (counts[scenario], -1, 3)
-                            label = shield_actions(shields[scenario], world, label.reshape(shape), interventions)
+                            per_world = label.reshape(counts[scenario], -1, 3)
+                            label = shield_actions(shields[scenario], world, per_world, interventions)
                             label = label.reshape(-1, 3).astype(np.float32)
                         act = label if pilot is teacher else torch.tanh(student(*_obs_tensors(inputs))).numpy()
                     for n in INPUT_NAMES:
@@ -98,7 +98,7 @@ def distill(teacher_path: str | Path, out_path: str | Path, config: DistillConfi
                     flown += counts[scenario]
             flying = time.perf_counter() - started
             size, mse = fit(cfg.epochs_per_round)
-            changed = f", the shield changed {interventions.as_dict()['interventions']:,} labels" if shields else ""
+            changed = f", the shield changed {interventions.interventions:,} labels" if shields else ""
             log(f"round {round_ + 1}/{cfg.rounds}: {size:,} labelled observations, action MSE {mse:.5f}{changed} "
                 f"(flying {flying:.0f} s, fitting {time.perf_counter() - started - flying:.0f} s)")  # fmt: skip
     finally:
